@@ -1,0 +1,23 @@
+"""Array aliases used in signatures. Letters: N points, M outputs, K neighbours, B batch."""
+from __future__ import annotations
+
+from os import PathLike
+from typing import Union
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+PathLikeStr = Union[str, "PathLike[str]"]
+
+
+def as_points(name: str, value: object, *, allow_empty: bool = True) -> FloatArray:
+    """Coerce ``value`` to ``(N, 3) float64`` or raise ``ValueError`` naming ``name``."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (N, 3) array of coordinates, got shape {arr.shape}")
+    if not allow_empty and arr.shape[0] == 0:
+        raise ValueError(f"{name}: expected at least one point, got 0")
+    return arr

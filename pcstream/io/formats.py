@@ -1,0 +1,69 @@
+"""Dispatch by file extension: the only place that knows which module reads what."""
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Iterable
+from pathlib import Path
+
+from pcstream.errors import InputError
+from pcstream.io.base import Reader, WriteOptions, Writer
+from pcstream.io.points import CloudHeader, PointChunk
+
+__all__ = ["FORMATS", "format_of", "open_reader", "open_writer", "read", "write"]
+
+# extension → (format name, module under pcstream.io that defines Reader / Writer classes)
+FORMATS: dict[str, tuple[str, str]] = {
+    ".las": ("las", "las"),
+    ".laz": ("laz", "las"),
+    ".ply": ("ply", "ply"),
+    ".pcd": ("pcd", "pcd"),
+    ".xyz": ("xyz", "text"),
+    ".txt": ("txt", "text"),
+    ".csv": ("csv", "text"),
+    ".npy": ("npy", "npy"),
+    ".parquet": ("parquet", "parquet"),
+}
+
+
+def format_of(path: str | os.PathLike[str]) -> str:
+    """The format name for ``path``'s extension, or :class:`InputError`."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in FORMATS:
+        known = ", ".join(sorted(FORMATS))
+        raise InputError(f"{path}: unknown extension {suffix or '(none)'!r}; known: {known}")
+    return FORMATS[suffix][0]
+
+
+def _module(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
+    format_of(path)
+    return importlib.import_module(f"pcstream.io.{FORMATS[Path(path).suffix.lower()][1]}")
+
+
+def open_reader(path: str | os.PathLike[str]) -> Reader:
+    """A chunked reader for ``path``, chosen by extension; validates the file's header."""
+    reader: Reader = _module(path).Reader(path)
+    return reader
+
+
+def open_writer(path: str | os.PathLike[str], like: CloudHeader, options: WriteOptions = WriteOptions()) -> Writer:
+    """An atomic chunked writer for ``path``, chosen by extension, shaped like ``like``."""
+    writer: Writer = _module(path).Writer(path, like, options)
+    return writer
+
+
+def write(path: str | os.PathLike[str], chunks: Iterable[PointChunk] | PointChunk, like: CloudHeader,
+          options: WriteOptions = WriteOptions()) -> int:
+    """Write ``chunks`` to ``path`` atomically; returns the number of points written."""
+    if isinstance(chunks, PointChunk):
+        chunks = [chunks]
+    with open_writer(path, like, options) as writer:
+        for chunk in chunks:
+            writer.write(chunk)
+    return writer.count
+
+
+def read(path: str | os.PathLike[str]) -> tuple[PointChunk, CloudHeader]:
+    """Read a whole (small) file: all its points in one chunk, and its header."""
+    with open_reader(path) as reader:
+        return PointChunk.concat(reader.chunks(), reader.header.dims), reader.header
