@@ -40,9 +40,12 @@ def _module(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
     return importlib.import_module(f"pcstream.io.{FORMATS[Path(path).suffix.lower()][1]}")
 
 
-def open_reader(path: str | os.PathLike[str]) -> Reader:
-    """A chunked reader for ``path``, chosen by extension; validates the file's header."""
-    reader: Reader = _module(path).Reader(path)
+def open_reader(path: str | os.PathLike[str], **options: object) -> Reader:
+    """A chunked reader for ``path``, chosen by extension; validates the file's header.
+
+    ``options`` go to the format's reader (e.g. ``drop_nan=True`` for PCD).
+    """
+    reader: Reader = _module(path).Reader(path, **options)
     return reader
 
 

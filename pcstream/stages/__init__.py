@@ -1,0 +1,126 @@
+"""The stage contract: what the engine may know about a per-tile algorithm.
+
+A stage is a pure function on numpy arrays plus a declaration. It never imports dask or
+zarr and knows nothing of tiles beyond what :class:`StageContext` tells it. The engine
+composes stages like ``dask.array.map_overlap``: it loads a tile's core and halo in
+tile-local coordinates, runs the stages in order, and keeps what falls in the core.
+
+Stage declarations are registered by name with the module path that defines them, so the
+engine can plan a run (halo, memory) for ``punet`` without importing torch until a task
+actually runs it.
+"""
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Generic, NamedTuple, TypeVar
+
+import numpy as np
+
+from pcstream._typing import BoolArray, FloatArray
+from pcstream.errors import InputError
+
+__all__ = ["Stage", "GlobalStat", "StageContext", "StageResult", "STAGE_MODULES", "get_stage", "stage_names"]
+
+S = TypeVar("S")
+
+
+class StageResult(NamedTuple):
+    """What a stage returns for a tile of N input points.
+
+    keep: (N,) bool, False for points the stage judges noise, or None (keep all).
+    scores: (N,) float64 per-point score (e.g. TPDn saliency), or None.
+    generated: (M, 3) float64 new points in the same tile-local frame, or None.
+    """
+
+    keep: BoolArray | None = None
+    scores: FloatArray | None = None
+    generated: FloatArray | None = None
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What the engine tells a stage about the tile it runs on.
+
+    core: (N,) bool, True for points owned by this tile (False: halo copies).
+    spacing: typical nearest-neighbour spacing of the whole dataset, in coordinate units.
+    stat: the merged global statistic (see :class:`GlobalStat`), or None.
+    options: the stage's options (already validated), by name.
+    threads: CPU threads the stage may use (torch.set_num_threads, etc.).
+    """
+
+    core: BoolArray
+    spacing: float
+    stat: Any = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+    threads: int = 1
+
+
+@dataclass(frozen=True)
+class GlobalStat(Generic[S]):
+    """A statistic merged over all tiles before the stage runs (two passes).
+
+    partial(xyz, attrs, ctx) -> S from one tile (the stage restricts itself to ctx.core);
+    merge(a, b) -> S associative, applied in tile order; the result reaches the stage's
+    ``run`` as ``ctx.stat``.
+    """
+
+    partial: Callable[[FloatArray, dict[str, np.ndarray], StageContext], S]
+    merge: Callable[[S, S], S]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A per-tile algorithm and what the engine must know to schedule it.
+
+    run(xyz: (N, 3) float64 tile-local, attrs: name → (N,) arrays, ctx) -> StageResult.
+    halo(spacing) -> the neighbourhood radius (coordinate units) the stage needs around a
+    core point for its answer there to equal the untiled answer.
+    bytes_per_point: peak working memory per input point (for the memory plan).
+    imports: heavy modules a worker must import to run it (for the fixed cost per process).
+    """
+
+    name: str
+    summary: str
+    run: Callable[[FloatArray, dict[str, np.ndarray], StageContext], StageResult]
+    halo: Callable[[float], float]
+    bytes_per_point: float
+    imports: tuple[str, ...] = ()
+    global_stat: GlobalStat[Any] | None = None
+    generates: bool = False
+
+
+def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    return StageResult()
+
+
+IDENTITY = Stage(
+    name="none",
+    summary="identity: every point passes unchanged (engine correctness tests)",
+    run=_identity,
+    halo=lambda spacing: 0.0,
+    bytes_per_point=0.0,
+)
+
+# name → "module:attribute" of its Stage declaration (imported only when asked for).
+STAGE_MODULES: dict[str, str] = {
+    "none": "pcstream.stages:IDENTITY",
+    "tpdn": "pcstream.denoise.stage:TPDN",
+    "sor": "pcstream.denoise.stage:SOR",
+    "radius": "pcstream.denoise.stage:RADIUS",
+    "punet": "pcstream.upsample.stage:PUNET",
+}
+
+
+def stage_names() -> list[str]:
+    return list(STAGE_MODULES)
+
+
+def get_stage(name: str) -> Stage:
+    """The declaration of stage ``name``, or :class:`InputError` listing the known names."""
+    if name not in STAGE_MODULES:
+        raise InputError(f"unknown stage {name!r}; known stages: {', '.join(STAGE_MODULES)}")
+    module, attribute = STAGE_MODULES[name].split(":")
+    stage: Stage = getattr(importlib.import_module(module), attribute)
+    return stage
