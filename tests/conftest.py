@@ -1,6 +1,7 @@
 """Shared fixtures: the real data in ../shared/data, skipped with a reason when absent."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -8,7 +9,7 @@ import pytest
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def shared(*parts: str) -> Path:
+def shared_path(*parts: str) -> Path:
     """Path under ../shared/data, or skip the test naming what is missing."""
     path = DATA.joinpath(*parts)
     if not path.exists():
@@ -17,5 +18,6 @@ def shared(*parts: str) -> Path:
 
 
 @pytest.fixture
-def data_dir() -> Path:
-    return shared()
+def shared() -> Callable[..., Path]:
+    """``shared("las", "simple.las")`` → the path, or the test is skipped with a reason."""
+    return shared_path
