@@ -86,6 +86,7 @@ class Writer(ABC):
             raise InputError(f"{self.path}: the output directory {self.path.parent} does not exist")
         self.tmp_path = self.path.with_name(f".{self.path.name}.{os.getpid()}.partial")
         self.count = 0
+        self.dropped_invalid = 0  # points a writer dropped under ``drop_invalid``
         self._done = False
 
     @abstractmethod

@@ -1,0 +1,23 @@
+# The two commands of the README's quick start: `make demo` and `make test`.
+VENV ?= .venv
+EXAMPLE := examples/data/part_scan.laz
+
+.PHONY: setup demo test check example
+
+setup:
+	bash scripts/setup.sh $(VENV) editable
+
+demo: setup
+	mkdir -p out
+	$(VENV)/bin/pcstream info $(EXAMPLE)
+	$(VENV)/bin/pcstream convert $(EXAMPLE) -o out/part_scan.ply
+	$(VENV)/bin/pcstream info out/part_scan.ply
+
+test:
+	bash scripts/test.sh
+
+check:
+	$(VENV)/bin/pytest -x -q
+
+example: setup
+	$(VENV)/bin/python examples/make_example.py $(EXAMPLE)

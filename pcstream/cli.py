@@ -1,0 +1,198 @@
+"""The ``pcstream`` command: argument parsing, configuration and exit codes only.
+
+Every command takes ``-o/--output``, ``-q``, ``-v``, ``--log-file``, ``--config FILE``
+(TOML: top-level keys for every command, a ``[command]`` table for one; command-line
+options override it) and ``--print-config``. Exit codes: 0 success, 2 bad input or usage,
+1 a failure while processing, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import tomllib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from pcstream import __version__
+from pcstream.errors import InputError, PcstreamError
+
+__all__ = ["main"]
+
+log = logging.getLogger("pcstream")
+
+Handler = Callable[[dict[str, Any]], int]
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose options are recorded with their defaults, for config merging."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, argument_default=argparse.SUPPRESS, **kwargs)
+        self.option_defaults: dict[str, Any] = {}
+
+    def option(self, *flags: str, default: Any = None, **kwargs: Any) -> None:
+        action = self.add_argument(*flags, **kwargs)
+        self.option_defaults[action.dest] = default
+
+
+def _common(parser: _Parser, *, output: bool = True) -> None:
+    if output:
+        parser.option("-o", "--output", help="output file (or directory for batch conversion)")
+    parser.option("-q", "--quiet", action="store_true", default=False, help="no progress bars, warnings only")
+    parser.option("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.option("--log-file", help="also write the log to this file")
+    parser.add_argument("--config", help="TOML file of options (command-line options override it)")
+    parser.add_argument("--print-config", action="store_true", help="print the merged options and exit")
+
+
+def _write_options(parser: _Parser) -> None:
+    parser.option("--chunk-size", type=int, default=1_000_000, help="points per chunk (default 1 000 000)")
+    parser.option("--float32", action="store_true", default=False,
+                  help="store x/y/z as float32 (refused when it loses source precision, unless --offset auto)")
+    parser.option("--offset", choices=["none", "auto"], default="none",
+                  help="'auto' subtracts a recorded origin before storing float coordinates")
+    parser.option("--drop-invalid", action="store_true", default=False,
+                  help="drop NaN/inf points where the format cannot hold them (LAS) instead of refusing")
+    parser.option("--las-version", choices=["1.2", "1.3", "1.4"], help="upgrade LAS output to this version")
+
+
+def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
+    top = argparse.ArgumentParser(prog="pcstream", description=__doc__.splitlines()[0])
+    top.add_argument("--version", action="version", version=f"pcstream {__version__}")
+    sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parsers: dict[str, _Parser] = {}
+
+    info = sub.add_parser("info", help="describe point-cloud files from their headers")
+    info.add_argument("files", nargs="+", help="files to describe")
+    info.option("--json", action="store_true", default=False, help="one JSON object per file (a list)")
+    _common(info, output=False)
+    parsers["info"] = info
+
+    convert = sub.add_parser("convert", help="convert files between formats, streamed")
+    convert.add_argument("inputs", nargs="+", help="input file(s), globs or directories")
+    convert.option("--format", help="output format for batch conversion into a directory (e.g. laz)")
+    convert.option("--memory", default="2GiB", help="memory budget for a batch (default 2GiB)")
+    convert.option("--overwrite", action="store_true", default=False, help="redo outputs already done")
+    _write_options(convert)
+    _common(convert)
+    parsers["convert"] = convert
+    return top, parsers
+
+
+def _load_config(path: str | None, command: str, known: dict[str, Any]) -> dict[str, Any]:
+    if path is None:
+        return {}
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such config file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"{path}: not valid TOML: {error}") from None
+    section = data.get(command, {})
+    merged = {k: v for k, v in data.items() if not isinstance(v, dict)} | section
+    merged = {k.replace("-", "_"): v for k, v in merged.items()}
+    unknown = sorted(set(merged) - set(known))
+    if unknown:
+        raise InputError(f"{path}: unknown option(s) for '{command}': {', '.join(unknown)}")
+    return merged
+
+
+def _configure_logging(config: dict[str, Any]) -> None:
+    level = logging.WARNING if config["quiet"] else (logging.DEBUG if config["verbose"] > 1 else logging.INFO)
+    log.setLevel(logging.DEBUG)
+    log.handlers.clear()
+    log.propagate = False
+    console = logging.StreamHandler(sys.stderr)
+    console.setLevel(level)
+    console.setFormatter(logging.Formatter("pcstream: %(message)s"))
+    log.addHandler(console)
+    if config.get("log_file"):
+        to_file = logging.FileHandler(config["log_file"])
+        to_file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        log.addHandler(to_file)
+
+
+def _cmd_info(config: dict[str, Any]) -> int:
+    from pcstream.info import describe, format_description
+
+    described = [describe(path) for path in config["files"]]
+    if config["json"]:
+        print(json.dumps(described, indent=1))
+    else:
+        print("\n".join(format_description(d) for d in described))
+    return 0
+
+
+def _write_options_from(config: dict[str, Any]) -> Any:
+    from pcstream.io import WriteOptions
+
+    return WriteOptions(float32=config["float32"], offset_auto=config["offset"] == "auto",
+                        drop_invalid=config["drop_invalid"], las_version=config["las_version"])
+
+
+def _cmd_convert(config: dict[str, Any]) -> int:
+    output = config["output"]
+    if output is None:
+        raise InputError("convert: -o/--output is required")
+    options = _write_options_from(config)
+    if config["format"] is None and len(config["inputs"]) == 1 and not Path(config["inputs"][0]).is_dir():
+        from pcstream.convert import convert
+
+        result = convert(config["inputs"][0], output, chunk_size=config["chunk_size"], options=options,
+                         quiet=config["quiet"])
+        dropped = f" ({result.dropped:,} invalid points dropped)" if result.dropped else ""
+        log.info("%s: %s points written%s", result.output, f"{result.count:,}", dropped)
+        return 0
+    from pcstream.batch import MANIFEST_NAME, batch_convert, expand_inputs
+
+    if config["format"] is None:
+        raise InputError("convert: several inputs need --format (e.g. --format laz) and -o DIR")
+    entries = batch_convert(expand_inputs(config["inputs"]), Path(output), fmt=config["format"].lstrip("."),
+                            memory=config["memory"], chunk_size=config["chunk_size"],
+                            overwrite=config["overwrite"], options=options, quiet=config["quiet"])
+    failed = [e for e in entries if e.status == "failed"]
+    for entry in failed:
+        log.error("%s", entry.error)
+    log.info("%d converted, %d skipped, %d failed; manifest: %s",
+             sum(e.status == "ok" for e in entries), sum(e.status == "skipped" for e in entries),
+             len(failed), Path(output) / MANIFEST_NAME)
+    return 1 if failed else 0
+
+
+HANDLERS: dict[str, Handler] = {"info": _cmd_info, "convert": _cmd_convert}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``pcstream`` command line; returns the exit code."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit becomes an OSError, not a kill
+    top, parsers = _build_parser()
+    args = vars(top.parse_args(argv))
+    command = args.pop("command")
+    defaults = parsers[command].option_defaults
+    try:
+        config = defaults | _load_config(args.pop("config", None), command, defaults) | args
+        if config.pop("print_config", False):
+            print(json.dumps(config, indent=1, default=str))
+            return 0
+        _configure_logging(config)
+        return HANDLERS[command](config)
+    except InputError as error:
+        print(f"pcstream: error: {error}", file=sys.stderr)
+        return 2
+    except PcstreamError as error:
+        print(f"pcstream: failed: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        print(f"pcstream: failed: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pcstream: interrupted; no output was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
