@@ -1,5 +1,12 @@
-"""pcstream: out-of-core denoising and upsampling of large point clouds."""
+"""pcstream: out-of-core denoising and upsampling of large point clouds.
+
+The public API: ``open``, ``read``, ``write`` (I/O), ``run`` (the engine), ``denoise``,
+``upsample`` and ``evaluate``. The heavy parts (torch, open3d, dask) load on first use.
+"""
 from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from pcstream.errors import FormatError, InputError, PcstreamError, ProcessingError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions
@@ -8,5 +15,20 @@ from pcstream.io import read, write
 
 __version__ = "0.1.0"
 
-__all__ = ["open", "read", "write", "CloudHeader", "PointChunk", "WriteOptions",
+# name → "module:attribute", imported on first access
+_LAZY = {
+    "run": "pcstream.engine:run",
+    "denoise": "pcstream.denoise:denoise",
+    "upsample": "pcstream.upsample.infer:upsample",
+    "evaluate": "pcstream.evaluate:evaluate",
+}
+
+__all__ = ["open", "read", "write", *_LAZY, "CloudHeader", "PointChunk", "WriteOptions",
            "PcstreamError", "InputError", "FormatError", "ProcessingError", "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module 'pcstream' has no attribute {name!r}")
+    module, attribute = _LAZY[name].split(":")
+    return getattr(importlib.import_module(module), attribute)

@@ -1,0 +1,189 @@
+"""The command line: conventions, exit codes, errors without tracebacks, batch, signals."""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from pcstream import __version__
+from pcstream.cli import main
+
+PCSTREAM = [sys.executable, "-c", "import sys; from pcstream.cli import main; sys.exit(main())"]
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(err: str, *needles: str) -> None:
+    lines = [line for line in err.splitlines() if line.startswith("pcstream: error") or line.startswith("pcstream: failed")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], err
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert __version__ in capsys.readouterr().out
+
+
+def test_usage_error_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["convert"])
+    assert exit_info.value.code == 2
+
+
+@pytest.mark.parametrize("name", ["missing.las", "missing.ply"])
+def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path, name: str) -> None:
+    code, _, err = run_cli(capsys, "info", str(tmp_path / name))
+    assert code == 2
+    assert_one_line_error(err, name, "no such file")
+
+
+def test_directory_as_input(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    (tmp_path / "cloud.las").mkdir()
+    code, _, err = run_cli(capsys, "info", str(tmp_path / "cloud.las"))
+    assert code == 2
+    assert_one_line_error(err, "directory")
+
+
+def test_unknown_extension(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    code, _, err = run_cli(capsys, "convert", str(shared("las", "simple.las")), "-o", str(tmp_path / "out.xyzw"))
+    assert code == 2
+    assert_one_line_error(err, "unknown extension")
+    assert not list(tmp_path.iterdir())
+
+
+def test_output_equal_to_input_is_refused(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    src = tmp_path / "simple.las"
+    shutil.copy(shared("las", "simple.las"), src)
+    before = src.read_bytes()
+    code, _, err = run_cli(capsys, "convert", str(src), "-o", str(src))
+    assert code == 2
+    assert_one_line_error(err, "input")
+    assert src.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["simple.las"]
+
+
+def test_output_directory_missing(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    code, _, err = run_cli(capsys, "convert", str(shared("las", "simple.las")), "-o", str(tmp_path / "no" / "out.laz"))
+    assert code == 2
+    assert_one_line_error(err, "does not exist")
+
+
+def test_convert_and_info(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    out = tmp_path / "simple.laz"
+    code, _, _ = run_cli(capsys, "convert", "-q", str(shared("las", "simple.las")), "-o", str(out), "--chunk-size", "333")
+    assert code == 0
+    assert laspy.read(out).header.point_count == 1065
+    code, stdout, _ = run_cli(capsys, "info", "--json", str(out))
+    assert code == 0
+    (described,) = json.loads(stdout)
+    assert described["count"] == 1065 and described["format"] == "laz"
+
+
+def test_config_file_and_override(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    config = tmp_path / "pcstream.toml"
+    config.write_text("chunk_size = 5000\n[convert]\nmemory = '1GiB'\nfloat32 = true\n")
+    code, stdout, _ = run_cli(capsys, "convert", "a.las", "-o", "b.laz", "--config", str(config),
+                              "--chunk-size", "7", "--print-config")
+    assert code == 0
+    merged = json.loads(stdout)
+    assert (merged["chunk_size"], merged["memory"], merged["float32"]) == (7, "1GiB", True)
+
+
+@pytest.mark.parametrize("text, needle", [("bogus = 1\n", "unknown option"), ("chunk_size = \n", "not valid TOML")])
+def test_bad_config(capsys: pytest.CaptureFixture[str], tmp_path: Path, text: str, needle: str) -> None:
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    code, _, err = run_cli(capsys, "convert", "a.las", "-o", "b.laz", "--config", str(config))
+    assert code == 2
+    assert_one_line_error(err, needle)
+
+
+def test_batch_directory_with_a_corrupt_file(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    src = tmp_path / "in"
+    src.mkdir()
+    for name, copy in [("simple.las", "simple.las"), ("simple.laz", "simple_copy.laz"),
+                       ("vegetation_1_3.las", "vegetation_1_3.las"), ("test1_4.las", "test1_4.las")]:
+        shutil.copy(shared("las", name), src / copy)
+    (src / "corrupt.las").write_bytes(b"LASF" + b"\x00" * 50)
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _, _ = run_cli(capsys, "convert", "-q", str(src), "-o", str(out), "--format", "laz", "--memory", "1GiB")
+    assert code == 1
+    manifest = {Path(r["input"]).name: r for r in json.loads((out / "manifest.json").read_text())["files"]}
+    assert manifest["corrupt.las"]["status"] == "failed" and "corrupt.las" in manifest["corrupt.las"]["error"]
+    assert {n for n, r in manifest.items() if r["status"] == "ok"} == {
+        "simple.las", "simple_copy.laz", "vegetation_1_3.las", "test1_4.las"}
+    assert laspy.read(out / "vegetation_1_3.laz").header.point_count == 10683
+    assert not (out / "corrupt.laz").exists()
+    code, _, _ = run_cli(capsys, "convert", "-q", str(src), "-o", str(out), "--format", "laz")
+    rerun = {Path(r["input"]).name: r["status"] for r in json.loads((out / "manifest.json").read_text())["files"]}
+    assert code == 1
+    assert rerun == {"corrupt.las": "failed", "simple.las": "skipped", "simple_copy.laz": "skipped",
+                     "vegetation_1_3.las": "skipped", "test1_4.las": "skipped"}
+
+
+def test_nan_coordinates_refused_or_dropped(capsys: pytest.CaptureFixture[str], shared, tmp_path: Path) -> None:
+    scan = shared("scans", "table_scene_mug_stereo_textured.pcd")
+    code, _, err = run_cli(capsys, "convert", "-q", str(scan), "-o", str(tmp_path / "mug.las"))
+    assert code == 2
+    assert_one_line_error(err, "NaN")
+    assert not list(tmp_path.iterdir())
+    code, _, _ = run_cli(capsys, "convert", "-q", str(scan), "-o", str(tmp_path / "mug.las"), "--drop-invalid")
+    assert code == 0
+    las = laspy.read(tmp_path / "mug.las")
+    assert 0 < las.header.point_count < 640 * 480
+    assert np.isfinite(las.x).all()
+
+
+def test_disk_full_leaves_nothing(shared, tmp_path: Path) -> None:
+    def limit_file_size() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    out = tmp_path / "autzen.las"
+    proc = subprocess.run(PCSTREAM + ["convert", "-q", str(shared("las", "autzen_trim.laz")), "-o", str(out)],
+                          preexec_fn=limit_file_size, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_ctrl_c_mid_convert_leaves_nothing(shared, tmp_path: Path) -> None:
+    out = tmp_path / "big.ply"
+    src = shared("las", "las_with_several_extra_byte_bloc.laz")
+    proc = subprocess.Popen(PCSTREAM + ["convert", "-q", str(src), "-o", str(out), "--chunk-size", "2000"],
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".*.partial")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_installed_package_is_tested() -> None:
+    """Under `make test`, pytest must exercise the installed wheel, not the checkout."""
+    if os.environ.get("PCSTREAM_EXPECT_INSTALLED") != "1":
+        pytest.skip("only meaningful under scripts/test.sh, which installs the wheel")
+    import pcstream
+
+    assert "site-packages" in pcstream.__file__
