@@ -48,6 +48,13 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
     return _plain(info)
 
 
+def _vlr_line(vlr: Any) -> str:
+    if not isinstance(vlr, dict):
+        return str(vlr)
+    size = f"{vlr['length']} B" if "length" in vlr else ""
+    return f"{vlr.get('user_id', '?')}/{vlr.get('record_id', '?')}  {size:>8}  {vlr.get('description', '')}"
+
+
 def format_description(info: dict[str, Any]) -> str:
     """Human-readable lines for one :func:`describe` result."""
     lines = [f"{info['path']}", f"  format      {info['format']}"]
@@ -65,6 +72,6 @@ def format_description(info: dict[str, Any]) -> str:
     lines.append(f"  crs         {crs}{epsg}")
     for key in ("vlrs", "evlrs"):
         for vlr in info.get(key, []):
-            lines.append(f"  {key[:-1]:<11} {vlr}")
+            lines.append(f"  {key[:-1]:<11} {_vlr_line(vlr)}")
     lines.append("  attributes  " + (", ".join(f"{k}:{v}" for k, v in info["dims"].items()) or "none"))
     return "\n".join(lines)
