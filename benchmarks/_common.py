@@ -1,0 +1,49 @@
+"""Shared by the benchmark scripts: quiet-machine guard, peak RSS of a child, result files."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def require_quiet_machine(force: bool, limit: float = 0.5) -> float:
+    """Refuse to record timings while the machine is loaded (1-minute load average > limit)."""
+    load = os.getloadavg()[0]
+    if load > limit and not force:
+        sys.exit(f"load average {load:.2f} > {limit}: another job is running (training?); "
+                 "stop it or pass --force to record anyway (the results will say so)")
+    return load
+
+
+def run_measured(code: str) -> dict[str, Any]:
+    """Run Python ``code`` in a child; returns its JSON stdout plus ``peak_rss_mib`` (VmHWM)."""
+    wrapper = (code + "\nimport json, sys\n"
+               "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]\n"
+               "RESULT['peak_rss_mib'] = int(hwm) / 1024\nprint(json.dumps(RESULT))\n")
+    out = subprocess.run([sys.executable, "-c", wrapper], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def save(name: str, rows: list[dict[str, Any]], load: float, extra: dict[str, Any] | None = None) -> Path:
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    meta = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "load_average_at_start": load, "python": platform.python_version()}
+    path.write_text(json.dumps({"meta": meta | (extra or {}), "rows": rows}, indent=1))
+    return path
+
+
+def table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    """A Markdown table of ``rows`` with ``columns``."""
+    def cell(value: Any) -> str:
+        return f"{value:,.2f}" if isinstance(value, float) else str(value)
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(row.get(c, "")) for c in columns) + " |" for row in rows]
+    return "\n".join(lines)

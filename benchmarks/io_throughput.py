@@ -1,0 +1,81 @@
+"""Read / write throughput of LAS, LAZ, PLY and Parquet on a >= 5 M-point file from real data.
+
+Builds the input by replicating ../shared/data/las/las_with_several_extra_byte_bloc.laz
+(697 721 points, LAS 1.4 point format 8 with extra bytes) side by side, then times each
+read and write in its own child process (chunks of 1 M points) and records its peak RSS.
+Peak RSS is also measured at a quarter of the size, to show it does not grow with the file.
+
+    python benchmarks/io_throughput.py [--copies 8] [--force]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from _common import require_quiet_machine, run_measured, save, table
+
+from pcstream.testing import replicate
+
+SOURCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "las_with_several_extra_byte_bloc.laz"
+
+READ = """
+import time, pcstream
+t = time.perf_counter(); n = 0
+with pcstream.open({path!r}) as r:
+    for c in r.chunks(1_000_000):
+        n += len(c)
+RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
+"""
+
+# One 1 M-point chunk is held and written repeatedly, so the timing is the writer's alone.
+WRITE = """
+import time, pcstream
+from pcstream.io import open_writer
+with pcstream.open({src!r}) as r:
+    header, total = r.header, r.count
+    chunk = next(r.chunks(1_000_000))
+t = time.perf_counter()
+with open_writer({dst!r}, header) as w:
+    for start in range(0, total, len(chunk)):
+        w.write(chunk.take(slice(0, min(len(chunk), total - start))))
+RESULT = {{"points": w.count, "seconds": time.perf_counter() - t}}
+"""
+
+
+def measure(workdir: Path, copies: int) -> list[dict[str, object]]:
+    base = workdir / f"base_{copies}.las"
+    replicate(SOURCE, base, copies)
+    rows: list[dict[str, object]] = []
+    for fmt in ("las", "laz", "ply", "parquet"):
+        target = workdir / f"out_{copies}.{fmt}"
+        written = run_measured(WRITE.format(src=str(base), dst=str(target)))
+        read = run_measured(READ.format(path=str(target)))
+        for op, result in (("write", written), ("read", read)):
+            rows.append({"format": fmt, "op": op, "points": result["points"],
+                         "Mpts/s": result["points"] / result["seconds"] / 1e6,
+                         "peak RSS MiB": result["peak_rss_mib"], "copies": copies})
+        target.unlink()
+    base.unlink()
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--copies", type=int, default=8, help="replicas of the source (8 → 5.58 M points)")
+    parser.add_argument("--force", action="store_true", help="record even on a loaded machine")
+    args = parser.parse_args()
+    load = require_quiet_machine(args.force)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = measure(Path(tmp), args.copies)
+        small = measure(Path(tmp), max(1, args.copies // 4))
+    reads = [r for r in rows if r["op"] == "read"]
+    for row in reads:
+        twin = next(s for s in small if s["format"] == row["format"] and s["op"] == "read")
+        row["peak RSS MiB at 1/4 size"] = twin["peak RSS MiB"]
+    print(table(rows, ["format", "op", "points", "Mpts/s", "peak RSS MiB", "peak RSS MiB at 1/4 size"]))
+    print(save("io_throughput", rows + small, load))
+
+
+if __name__ == "__main__":
+    main()
