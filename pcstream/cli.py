@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pcstream import __version__
+from pcstream.cli_engine import add_engine_options, run_options_from
 from pcstream.errors import InputError, PcstreamError
 
 __all__ = ["main"]
@@ -80,6 +81,31 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     _write_options(convert)
     _common(convert)
     parsers["convert"] = convert
+
+    run = sub.add_parser("run", help="denoise and upsample a scan out of core (default stages tpdn,punet)")
+    run.add_argument("inputs", nargs="+", help="input file(s), globs or directories: one dataset")
+    add_engine_options(run)
+    _common(run)
+    parsers["run"] = run
+
+    denoise = sub.add_parser("denoise", help="'run' with one denoising stage (TPDn by default)")
+    denoise.add_argument("inputs", nargs="+", help="input file(s), globs or directories: one dataset")
+    denoise.option("--method", choices=["tpdn", "sor", "radius"], default="tpdn", help="denoiser (default tpdn)")
+    add_engine_options(denoise, fixed=frozenset({"stages"}))
+    _common(denoise)
+    parsers["denoise"] = denoise
+
+    upsample = sub.add_parser("upsample", help="'run' with the PU-Net upsampling stage")
+    upsample.add_argument("inputs", nargs="+", help="input file(s), globs or directories: one dataset")
+    amount = upsample.add_mutually_exclusive_group()
+    amount.add_argument("--ratio", type=float, help="output points per input point, any real >= 1 (default 4)")
+    amount.add_argument("--target-count", type=int, help="exactly this many output points")
+    upsample.option_defaults |= {"ratio": None, "target_count": None}
+    upsample.option("--weights", help="model weights (default: the shipped PU-Net x4 checkpoint)")
+    upsample.option("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="where the model runs")
+    add_engine_options(upsample, fixed=frozenset({"stages"}))
+    _common(upsample)
+    parsers["upsample"] = upsample
     return top, parsers
 
 
@@ -163,7 +189,39 @@ def _cmd_convert(config: dict[str, Any]) -> int:
     return 1 if failed else 0
 
 
-HANDLERS: dict[str, Handler] = {"info": _cmd_info, "convert": _cmd_convert}
+def _engine_inputs(config: dict[str, Any]) -> list[Path]:
+    from pcstream.batch import expand_inputs
+
+    if config["output"] is None:
+        raise InputError("-o/--output is required")
+    return expand_inputs(config["inputs"])
+
+
+def _engine(config: dict[str, Any], **fixed: Any) -> int:
+    from pcstream.engine import run
+
+    report = run(_engine_inputs(config), config["output"], options=run_options_from(config, **fixed))
+    if not report.get("dry_run"):
+        log.info("%s: %s points in, %s out", config["output"], f"{report['input_points']:,}",
+                 f"{report['output_points']:,}")
+    return 0
+
+
+def _cmd_run(config: dict[str, Any]) -> int:
+    return _engine(config)
+
+
+def _cmd_denoise(config: dict[str, Any]) -> int:
+    return _engine(config, stages=(config["method"],))
+
+
+def _cmd_upsample(config: dict[str, Any]) -> int:
+    options = {k: config[k] for k in ("ratio", "target_count", "weights", "device") if config[k] is not None}
+    return _engine(config, stages=("punet",), stage_options={"punet": options})
+
+
+HANDLERS: dict[str, Handler] = {"info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
+                                "denoise": _cmd_denoise, "upsample": _cmd_upsample}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -192,6 +250,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pcstream: interrupted; no output was written", file=sys.stderr)
         return 130
+    except Exception as error:  # a bug: one line by default, the traceback with -vv
+        log.debug("internal error", exc_info=True)
+        print(f"pcstream: internal error: {type(error).__name__}: {error} (rerun with -vv for details)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
