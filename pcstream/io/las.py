@@ -1,0 +1,381 @@
+"""LAS / LAZ (1.0–1.4, point formats 0–10, COPC read as LAZ), chunked, lossless.
+
+The reader yields ``xyz = X * scale + offset`` (float64) and every dimension of the point
+format under laspy's name and dtype (bit fields as ``uint8`` sub-fields; a scaled extra-bytes
+dimension as its scaled float64 value). Its header carries the source's LAS header as the
+opaque ``meta["pcstream_las"]`` string (see :mod:`pcstream.io.las_meta`).
+
+The writer reproduces that header when ``like.meta`` has it (same version, point format,
+scale, offset, header fields, VLRs, EVLRs), so raw X/Y/Z and every dimension survive
+LAS → anything → LAS unchanged; otherwise it builds a LAS 1.4 header that keeps the source's
+precision. LAZ is written when the target's extension is ``.laz``.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import struct
+from collections.abc import Iterator
+from typing import BinaryIO
+
+import laspy
+import lazrs
+import numpy as np
+from laspy.vlrs.vlrlist import VLRList
+
+from pcstream._typing import FloatArray
+from pcstream.errors import InputError
+from pcstream.io import base
+from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_extra_dims, choose_quantisation,
+                                  crs_summary, decode_las_meta, describe, encode_las_meta, fix_header,
+                                  merge_extra_bytes_vlrs, new_layout, parse_records, read_template,
+                                  template_layout, typed_records)
+from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
+
+__all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta"]
+
+log = logging.getLogger("pcstream")
+
+_XYZ = ("X", "Y", "Z")
+_COLOURS = ("red", "green", "blue", "nir")
+_WAVEFORM_FORMATS = (4, 5, 9, 10)
+_LAS_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, struct.error, ValueError, IndexError, EOFError)
+_INT32 = np.iinfo(np.int32)
+_LAS_HEADER_MIN = 227
+
+
+class Reader(base.Reader):
+    """Chunked LAS/LAZ reader.
+
+    ``check_bounds`` (default on): refuse a LAZ whose decoded points fall outside the header
+    bounds (corrupt compressed data decodes silently to such points); for uncompressed LAS,
+    where that can only mean stale header bounds, log a warning instead.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, check_bounds: bool = True) -> None:
+        super().__init__(path)
+        self.check_bounds = check_bounds
+        self._file = open(self.path, "rb")
+        try:
+            self._las = self._open()
+            self.header = self._describe()
+        except BaseException:
+            self._file.close()
+            raise
+        self._warned_bounds = False
+
+    def _open(self) -> laspy.LasReader:
+        self._check_layout()
+        try:
+            las = laspy.LasReader(self._file, closefd=False, laz_backend=laspy.LazBackend.LazrsParallel,
+                                  read_evlrs=False)
+        except _LAS_ERRORS as exc:
+            raise self.fail(f"bad LAS header: {exc}") from None
+        header = las.header
+        record = header.point_format.size
+        if header.are_points_compressed and not header.vlrs.get("LasZipVlr"):
+            raise self.fail("compressed point format but no LASzip VLR")
+        if not header.are_points_compressed and header.offset_to_point_data + header.point_count * record > self._size:
+            whole = (self._size - header.offset_to_point_data) // record
+            raise self.fail(f"truncated: the header says {header.point_count} points of {record} bytes, "
+                            f"the file holds {whole}")
+        try:
+            self._template = read_template(self._file, header)
+            self._layout = template_layout(self._template)
+        except ValueError as exc:
+            raise self.fail(str(exc)) from None
+        header.evlrs = typed_records(self._layout.evlrs)
+        merge_extra_bytes_vlrs(header)
+        self._file.seek(header.offset_to_point_data)
+        try:  # opens the decompressor now, so that a bad chunk table fails here
+            las.point_source
+        except _LAS_ERRORS as exc:
+            raise self.fail(f"bad compressed data: {exc}") from None
+        return las
+
+    def _check_layout(self) -> None:
+        """Magic bytes, version, and where the VLRs and the points lie, before laspy reads on."""
+        self._size = self.path.stat().st_size
+        head = self._file.read(_LAS_HEADER_MIN)
+        if head[:4] != b"LASF":
+            raise self.fail(f"not a LAS/LAZ file: it starts with {head[:4]!r}, not b'LASF'")
+        if len(head) < _LAS_HEADER_MIN:
+            raise self.fail(f"only {len(head)} bytes, too short for a LAS header")
+        if head[24] != 1 or head[25] > 4:
+            raise self.fail(f"unsupported LAS version {head[24]}.{head[25]}")
+        if head[104] & 0x3F > 10:  # bits 6-7 flag compression
+            raise self.fail(f"unsupported point format {head[104] & 0x3F}")
+        header_size, start, vlr_count = struct.unpack_from("<HII", head, 94)
+        if not _LAS_HEADER_MIN <= header_size <= start <= self._size:
+            raise self.fail(f"bad LAS header: header size {header_size} and point data start {start} do not fit "
+                            f"a file of {self._size} bytes")
+        self._file.seek(0)
+        try:
+            parse_records(self._file.read(start)[header_size:], vlr_count, extended=False)
+        except ValueError as exc:
+            raise self.fail(f"bad VLRs: {exc}") from None
+        self._file.seek(0)
+
+    def _describe(self) -> CloudHeader:
+        h = self._las.header
+        lo, hi = np.array(h.mins, dtype=np.float64), np.array(h.maxs, dtype=np.float64)
+        crs_wkt = self._crs_wkt(h)
+        meta = describe(h, self._template)
+        if crs_wkt is not None:
+            name, epsg, geographic = crs_summary(crs_wkt)
+            meta.update(crs_name=name, epsg=epsg)
+            if geographic and h.point_count and (np.abs(lo[:2]) > (180, 90)).any() | (np.abs(hi[:2]) > (180, 90)).any():
+                log.warning("%s: the CRS %s is geographic but the x/y bounds are not degrees", self.path, name)
+        empty = _decode(laspy.PackedPointRecord.zeros(0, h.point_format))
+        return CloudHeader(
+            format="laz" if h.are_points_compressed else "las", count=int(h.point_count),
+            dims={k: np.dtype((v.dtype, v.shape[1:])) if v.ndim > 1 else v.dtype for k, v in empty.items()},
+            bounds=(lo, hi), scale=np.array(h.scales, dtype=np.float64), offset=np.array(h.offsets, dtype=np.float64),
+            crs_wkt=crs_wkt, xyz_dtype=np.dtype(np.int32), source=self.path, meta=meta,
+        )
+
+    def _crs_wkt(self, h: laspy.LasHeader) -> str | None:
+        try:  # a CRS record that does not parse must not stop the points from being read
+            crs = h.parse_crs()
+            return None if crs is None else str(crs.to_wkt())
+        except Exception as exc:  # noqa: BLE001 - pyproj and laspy's GeoTIFF parser raise many kinds
+            log.warning("%s: the CRS records do not parse, reading without a CRS: %s", self.path, exc)
+            return None
+
+    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"n: expected a positive number of points, got {n!r}")
+        h = self._las.header
+        if h.point_count == 0:
+            return
+        records = self._las.chunk_iterator(int(n))
+        done = 0
+        while True:
+            try:
+                if done == 0:
+                    self._las.seek(0)
+                record = next(records, None)
+            except _LAS_ERRORS as exc:
+                raise self.fail(f"corrupt or truncated point data after point {done} of {h.point_count}: {exc}") from None
+            if record is None:
+                return
+            self._check_bounds(record, done)
+            scaled = [record.array[a].astype(np.float64) * h.scales[i] + h.offsets[i] for i, a in enumerate(_XYZ)]
+            yield PointChunk(np.column_stack(scaled), _decode(record))
+            done += len(record)
+
+    def _check_bounds(self, record: laspy.PackedPointRecord, done: int) -> None:
+        h = self._las.header
+        if not self.check_bounds or not (np.any(h.mins) or np.any(h.maxs)):
+            return
+        raw = np.column_stack([record.array[a] for a in _XYZ])
+        lo = (np.asarray(h.mins) - h.offsets) / h.scales - 1
+        hi = (np.asarray(h.maxs) - h.offsets) / h.scales + 1
+        outside = int(((raw < lo) | (raw > hi)).any(axis=1).sum())
+        if not outside:
+            return
+        if h.are_points_compressed:
+            raise self.fail(f"{outside} points after point {done} decode outside the header bounds: corrupt "
+                            "compressed data (open with check_bounds=False if the header bounds are just stale)")
+        if not self._warned_bounds:
+            log.warning("%s: points lie outside the header bounds (stale header)", self.path)
+            self._warned_bounds = True
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _decode(record: laspy.PackedPointRecord) -> dict[str, np.ndarray]:
+    """Every non-XYZ dimension of ``record``: sub-fields unpacked, scaled extra bytes scaled."""
+    out = {}
+    for dim in record.point_format.dimensions:
+        if dim.name in _XYZ:
+            continue
+        if dim.kind == laspy.DimensionKind.BitField:
+            out[dim.name] = np.asarray(record[dim.name])
+        elif not dim.is_standard and dim.is_scaled:
+            out[dim.name] = record.array[dim.name] * dim.scales + dim.offsets
+        else:
+            out[dim.name] = np.ascontiguousarray(record.array[dim.name])
+    return out
+
+
+class Writer(base.Writer):
+    """Chunked LAS/LAZ writer. After writing, :attr:`chosen_scale` / :attr:`chosen_offset`
+    hold the quantisation used and :attr:`dropped_invalid` the NaN/inf points dropped."""
+
+    def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
+                 options: base.WriteOptions = base.WriteOptions()) -> None:
+        super().__init__(path, like, options)
+        if options.las_version not in (None, *LAS_VERSIONS):
+            raise InputError(f"{self.path}: las_version must be one of {', '.join(LAS_VERSIONS)}, "
+                             f"got {options.las_version!r}")
+        if set(like.dims) & {"x", "y", "z", *_XYZ}:
+            raise InputError(f"{self.path}: attributes named x/y/z clash with the coordinates")
+        self.compress = self.path.suffix.lower() == ".laz"
+        self._clipped_intensity = 0
+        self._file: BinaryIO | None = None
+        self._las: laspy.LasWriter | None = None
+        bounds = like.bounds if like.bounds is not None and np.isfinite(np.asarray(like.bounds, np.float64)).all() else None
+        # without bounds (or a source scale) the quantisation waits for the first chunk
+        self._pending = "pcstream_las" not in like.meta and like.scale is None and bounds is None
+        if "pcstream_las" in like.meta:
+            self._layout = self._template_layout()
+        else:
+            self._layout = self._new_layout(self._quantisation(*(bounds or (np.zeros(3), np.zeros(3))), round_offset=False))
+        self._set_quantisation(Quantisation(self._layout.header.scales, self._layout.header.offsets))
+
+    def _template_layout(self) -> LasLayout:
+        try:
+            layout = template_layout(decode_las_meta(self.like.meta["pcstream_las"]), version=self.options.las_version)
+            add_extra_dims(layout.header, self.like.dims)
+        except ValueError as exc:
+            raise InputError(f"{self.path}: the LAS header carried from {self.like.source}: {exc}") from None
+        if layout.header.global_encoding.waveform_data_packets_internal and layout.fixes.waveform_evlr is None:
+            log.warning("%s: the source's internal waveform data packets are not copied", self.path)
+        return layout
+
+    def _new_layout(self, quantisation: Quantisation) -> LasLayout:
+        try:
+            return new_layout(self.like.dims, quantisation, version=self.options.las_version or "1.4",
+                              crs_wkt=self.like.crs_wkt)
+        except ValueError as exc:
+            raise InputError(f"{self.path}: {exc}") from None
+
+    def _quantisation(self, lo: FloatArray, hi: FloatArray, *, round_offset: bool) -> Quantisation:
+        if self.like.scale is not None:
+            offset = lo if self.like.offset is None else self.like.offset
+            return Quantisation(np.asarray(self.like.scale, np.float64), np.asarray(offset, np.float64))
+        return choose_quantisation(lo, hi, xyz_dtype=self.like.xyz_dtype, round_offset=round_offset,
+                                   origin=self.like.meta.get("pcstream_origin"))
+
+    def _set_quantisation(self, quantisation: Quantisation) -> None:
+        header = self._layout.header
+        header.scales, header.offsets = np.array(quantisation.scale, np.float64), np.array(quantisation.offset, np.float64)
+        self.chosen_scale: FloatArray = header.scales.copy()
+        self.chosen_offset: FloatArray = header.offsets.copy()
+        if "pcstream_las" not in self.like.meta and not self._pending:
+            log.info("%s: LAS %s point format %d, scale %s, offset %s", self.path, header.version,
+                     header.point_format.id, self.chosen_scale, self.chosen_offset)
+
+    def write(self, chunk: PointChunk) -> None:
+        missing, extra = sorted(set(self.like.dims) - set(chunk.attrs)), sorted(set(chunk.attrs) - set(self.like.dims))
+        if missing or extra:
+            raise InputError(f"{self.path}: chunk attributes do not match the header: missing {missing}, extra {extra}")
+        finite = np.asarray(np.isfinite(chunk.xyz).all(axis=1))
+        invalid = len(chunk) - int(finite.sum())
+        if invalid:
+            if not self.options.drop_invalid:
+                raise InputError(f"{self.path}: {invalid} of {len(chunk)} points in this chunk have NaN or infinite "
+                                 "coordinates, which LAS cannot store (WriteOptions(drop_invalid=True) drops them)")
+            self.dropped_invalid += invalid
+            chunk = chunk.take(finite)
+        if len(chunk) == 0:
+            return
+        if self._pending:
+            self._pending = False
+            self._set_quantisation(self._quantisation(chunk.xyz.min(axis=0), chunk.xyz.max(axis=0), round_offset=True))
+        record = laspy.PackedPointRecord.zeros(len(chunk), self._layout.header.point_format)
+        for axis, values in zip(_XYZ, self._quantise(chunk.xyz).T):
+            record.array[axis] = values
+        for name in self.like.dims:
+            dim = self._layout.header.point_format.dimension_by_name(name)
+            values = self._encode(name, chunk.attrs[name], dim)
+            if dim.kind == laspy.DimensionKind.BitField:
+                record[name] = values
+            else:
+                record.array[name] = values
+        try:
+            self._writer().write_points(record)
+        except laspy.errors.LaspyException as exc:
+            raise InputError(f"{self.path}: {exc}") from None
+        self.count += len(chunk)
+
+    def _quantise(self, xyz: FloatArray) -> np.ndarray:
+        """``xyz: (N, 3) float64`` → ``(N, 3) int32`` raw LAS coordinates, or InputError on overflow."""
+        raw = np.round((xyz - self.chosen_offset) / self.chosen_scale)
+        low, high = raw.min(axis=0), raw.max(axis=0)
+        overflow = np.flatnonzero((low < _INT32.min) | (high > _INT32.max))
+        if overflow.size:
+            axis = overflow[0]
+            raise InputError(f"{self.path}: {'xyz'[axis]} coordinates overflow the LAS int32 range at scale "
+                             f"{self.chosen_scale[axis]:g} and offset {self.chosen_offset[axis]:.10g} "
+                             f"(stored values {low[axis]:.0f}..{high[axis]:.0f})")
+        return raw.astype(np.int32)
+
+    def _encode(self, name: str, values: np.ndarray, dim: laspy.DimensionInfo) -> np.ndarray:
+        """``values`` of attribute ``name`` as the raw values LAS dimension ``dim`` stores."""
+        values = np.asarray(values)
+        target = np.dtype(np.uint8) if dim.dtype is None else dim.dtype.base
+        if not dim.is_standard and dim.is_scaled:
+            values = (values - dim.offsets) / dim.scales
+        elif name in _COLOURS and values.dtype == np.uint8 and target == np.uint16:
+            return values.astype(np.uint16) * np.uint16(257)
+        elif name == "intensity" and values.dtype != np.uint16:
+            rounded = np.rint(np.nan_to_num(values.astype(np.float64)))
+            clipped = np.clip(rounded, 0, 65535)
+            self._clipped_intensity += int(np.count_nonzero(clipped != rounded))
+            return clipped.astype(np.uint16)
+        if target.kind in "ui" and len(values):
+            if values.dtype.kind == "f":
+                if not np.isfinite(values).all():
+                    raise InputError(f"{self.path}: attribute {name!r} has NaN/inf values, LAS {target} cannot hold them")
+                values = np.rint(values)
+            low, high = values.min(), values.max()
+            info = np.iinfo(target)
+            lowest, highest = (0, 2**dim.num_bits - 1) if dim.kind == laspy.DimensionKind.BitField else (info.min, info.max)
+            if low < lowest or high > highest:
+                raise InputError(f"{self.path}: attribute {name!r} has values {low}..{high}, outside the "
+                                 f"range {lowest}..{highest} of its LAS dimension")
+        return values.astype(target)
+
+    def _writer(self) -> laspy.LasWriter:
+        if self._las is None:
+            self._file = open(self.tmp_path, "w+b")
+            backend = laspy.LazBackend.LazrsParallel if self.compress else None
+            self._las = laspy.LasWriter(self._file, self._layout.header, do_compress=self.compress,
+                                        laz_backend=backend, closefd=False)
+        return self._las
+
+    def _finish(self) -> None:
+        writer = self._writer()
+        evlrs = VLRList(self._layout.evlrs)
+        if evlrs:
+            writer.write_evlrs(evlrs)
+        writer.close()
+        assert self._file is not None
+        starts = np.cumsum([writer.header.start_of_first_evlr] + [60 + len(v.record_data) for v in evlrs])
+        self._file.seek(0)
+        block = self._file.read(235)
+        self._file.seek(0)
+        self._file.write(fix_header(block, self._layout.fixes, point_count=writer.header.point_count,
+                                    by_return=[int(c) for c in writer.header.number_of_points_by_return],
+                                    evlr_offsets=[int(s) for s in starts[:-1]]))
+        self._file.close()
+        self._copy_waveforms()
+        if self.dropped_invalid:
+            log.warning("%s: dropped %d points with NaN/inf coordinates", self.path, self.dropped_invalid)
+        if self._clipped_intensity:
+            log.warning("%s: %d intensity values clipped into 0..65535", self.path, self._clipped_intensity)
+
+    def _copy_waveforms(self) -> None:
+        """Waveform point formats point into a ``.wdp`` file beside the LAS: copy the source's."""
+        header = self._layout.header
+        if header.point_format.id not in _WAVEFORM_FORMATS or header.global_encoding.waveform_data_packets_internal:
+            return
+        source = self.like.source
+        sibling = next((p for p in (source.with_suffix(".wdp"), source.with_suffix(".WDP")) if p.is_file()),
+                       None) if source is not None else None
+        target = self.path.with_suffix(".wdp")
+        if sibling is None:
+            log.warning("%s: waveform point format %d but no .wdp file beside the source %s: the wavepacket "
+                        "offsets point into a file that is not there", self.path, header.point_format.id, source)
+        elif sibling.resolve() != target.resolve():
+            partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
+            shutil.copyfile(sibling, partial)
+            os.replace(partial, target)
+
+    def _discard(self) -> None:
+        if self._file is not None:
+            self._file.close()
