@@ -1,0 +1,236 @@
+"""PLY point clouds: the ``vertex`` element of ascii / binary_little_endian / binary_big_endian files.
+
+Reading: every scalar vertex property (char … double and the int8 … float64 aliases) other
+than x/y/z becomes an attribute with its dtype; other elements (faces, …) are skipped.
+Binary vertices are read ``chunk × record`` bytes at a time at the computed data offset;
+ascii vertex lines are parsed in chunks. A ``comment pcstream_dims`` line (written by
+:class:`Writer`) restores dtypes PLY cannot say (bool, 64-bit integers) and groups
+``name_0 … name_{k-1}`` properties into ``(N, k)`` attributes; ``comment pcstream_las``,
+``pcstream_crs`` (base64 WKT) and ``pcstream_origin`` carry the LAS header, the CRS and an
+``offset_auto`` origin.
+
+Writing: binary little endian, x/y/z as double (float with ``float32``), each attribute as a
+property of its dtype (bool → uchar, 64-bit integers → double, refused beyond 2**53,
+float16 → float), the vertex count patched into a fixed-width field when the writer closes.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from typing import BinaryIO, NamedTuple
+
+import numpy as np
+
+from pcstream.errors import InputError
+from pcstream.io import base
+from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
+from pcstream.io.precision import (XyzEncoder, attribute_layout, checked_attributes, decode_text, describe_dims,
+                                   encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
+from pcstream.io.text import count_data_lines, iter_rows
+
+__all__ = ["Reader", "Writer", "PLY_TYPES"]
+
+PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
+             "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
+             "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}
+_ENDIAN = {"ascii": "<", "binary_little_endian": "<", "binary_big_endian": ">"}
+_WRITE_TYPES = {  # numpy kind + itemsize → PLY type (64-bit integers: exact up to 2**53, checked)
+    "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
+    "f8": "double", "b1": "uchar", "f2": "float", "i8": "double", "u8": "double"}
+_COUNT_WIDTH = 20
+_EXACT_DOUBLE = 2 ** 53
+
+
+class Element(NamedTuple):
+    """One header element: name, instance count, scalar property dtype (None if it has lists)."""
+
+    name: str
+    rows: int
+    dtype: np.dtype | None
+
+
+class Reader(base.Reader):
+    """Chunked reader of a PLY file's vertices."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        super().__init__(path)
+        with open(self.path, "rb") as f:
+            fmt, elements, comments = self._parse_header(f)
+            self._offset = f.tell()
+        self.ascii = fmt == "ascii"
+        names = [e.name for e in elements]
+        if "vertex" not in names:
+            raise self.fail(f"no vertex element (elements: {names or 'none'})")
+        index = names.index("vertex")
+        vertex = elements[index]
+        if vertex.dtype is None:
+            raise self.fail("the vertex element has a list property; only scalar vertex properties are supported")
+        missing = [c for c in "xyz" if c not in (vertex.dtype.names or ())]
+        if missing:
+            raise self.fail(f"vertex element has no {'/'.join(missing)} property")
+        self._dtype = vertex.dtype
+        self._skip = self._check_size(elements[:index], vertex)
+        self.header = self._header(vertex, comments)
+
+    def _parse_header(self, f: BinaryIO) -> tuple[str, list[Element], dict[str, str]]:
+        if f.readline(8).rstrip(b"\r\n") != b"ply":
+            raise self.fail("not a PLY file (bad magic, expected 'ply')")
+        fmt, comments = None, {}
+        elements: list[tuple[str, int, list[tuple[str, str]] | None]] = []
+        for number, raw in enumerate(f, start=2):
+            words = raw.decode("latin-1").split()
+            if not words or words[0] == "obj_info":
+                continue
+            if words[0] == "end_header":
+                self._first_line = number + 1
+                break
+            if words[0] == "comment":
+                if len(words) >= 2 and words[1].startswith("pcstream_"):
+                    comments[words[1]] = " ".join(words[2:])
+            elif words[0] == "format" and len(words) == 3 and words[1] in _ENDIAN and fmt is None:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property" and elements and len(words) == 3 and words[1] in PLY_TYPES:
+                props = elements[-1][2]
+                if props is not None:
+                    props.append((words[2], PLY_TYPES[words[1]]))
+            elif words[0] == "property" and elements and len(words) == 5 and words[1] == "list":
+                elements[-1] = (elements[-1][0], elements[-1][1], None)
+            else:
+                raise self.fail(f"bad header line {number}: {raw.decode('latin-1').strip()!r}")
+        else:
+            raise self.fail("bad header: no end_header line")
+        if fmt is None:
+            raise self.fail("bad header: no valid 'format' line")
+        return fmt, [self._element(fmt, *e) for e in elements], comments
+
+    def _element(self, fmt: str, name: str, count: int, props: list[tuple[str, str]] | None) -> Element:
+        if props is None:
+            return Element(name, count, None)
+        if len({p for p, _ in props}) != len(props):
+            raise self.fail(f"element {name!r} has duplicate property names")
+        return Element(name, count, np.dtype([(p, _ENDIAN[fmt] + t) for p, t in props]))
+
+    def _check_size(self, before: list[Element], vertex: Element) -> int:
+        """Rows (ascii) or bytes (binary) before the vertices; FormatError if the file is short."""
+        if self.ascii:
+            skip = sum(e.rows for e in before)
+            available = count_data_lines(self.path, self._offset)
+            if available < skip + vertex.rows:
+                after = f" after {skip} rows of other elements" if skip else ""
+                raise self.fail(f"truncated: header declares {vertex.rows} vertices{after} but only {available} "
+                                "data lines follow the header")
+            return skip
+        if any(e.dtype is None for e in before):
+            raise self.fail("an element with list properties precedes the vertices; cannot locate them")
+        skip = sum(e.rows * e.dtype.itemsize for e in before if e.dtype is not None)
+        needed = skip + vertex.rows * self._dtype.itemsize
+        available = self.path.stat().st_size - self._offset
+        if needed > available:
+            raise self.fail(f"truncated: header declares {vertex.rows} vertices ({needed} bytes of data) "
+                            f"but only {available} bytes follow the header")
+        return skip
+
+    def _header(self, vertex: Element, comments: dict[str, str]) -> CloudHeader:
+        stored = {p: self._dtype[p].newbyteorder("=") for p in self._dtype.names or () if p not in ("x", "y", "z")}
+        meta: dict[str, object] = {k: v for k, v in comments.items() if k == "pcstream_las"}
+        try:
+            declared = parse_dims(comments["pcstream_dims"]) if "pcstream_dims" in comments else None
+            dims = attribute_layout(stored, declared)
+            crs = decode_text(comments["pcstream_crs"]) if "pcstream_crs" in comments else None
+            if "pcstream_origin" in comments:
+                meta["pcstream_origin"] = parse_origin(comments["pcstream_origin"])
+        except ValueError as exc:
+            raise self.fail(f"bad header comment: {exc}") from None
+        xyz_dtype = np.result_type(*(self._dtype[c] for c in "xyz")).newbyteorder("=")
+        return CloudHeader(format="ply", count=vertex.rows, dims=dims, crs_wkt=crs, xyz_dtype=xyz_dtype,
+                           source=self.path, meta=meta)
+
+    def _records(self, n: int) -> Iterator[np.ndarray]:
+        with open(self.path, "rb") as f:
+            f.seek(self._offset)
+            if self.ascii:
+                yield from iter_rows(f, self._dtype, n, delimiter=None, first_line=self._first_line,
+                                     limit=self.header.count, skip=self._skip, fail=self.fail)
+                return
+            f.seek(self._skip, os.SEEK_CUR)
+            for start in range(0, self.header.count, n):
+                rows = min(n, self.header.count - start)
+                buf = f.read(rows * self._dtype.itemsize)
+                if len(buf) < rows * self._dtype.itemsize:
+                    raise self.fail(f"truncated: vertex data ends after {start + len(buf) // self._dtype.itemsize} "
+                                    f"of {self.header.count} vertices")
+                yield np.frombuffer(buf, dtype=self._dtype)
+
+    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+        origin = self.header.meta.get("pcstream_origin")
+        for rec in self._records(n):
+            xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
+            yield PointChunk(xyz if origin is None else xyz + origin, group_columns(rec, self.header.dims))
+
+
+def _stored_type(dtype: np.dtype) -> str | None:
+    """The PLY property type storing ``dtype`` (widened where PLY lacks it), or None."""
+    return _WRITE_TYPES.get(f"{dtype.kind}{dtype.itemsize}")
+
+
+class Writer(base.Writer):
+    """Streaming binary little-endian PLY writer (vertices only)."""
+
+    def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
+                 options: base.WriteOptions = base.WriteOptions()) -> None:
+        super().__init__(path, like, options)
+        columns = flat_columns(like.dims)
+        unsupported = {k: str(dt) for k, dt in like.dims.items() if _stored_type(np.dtype(dt).base) is None}
+        if unsupported:
+            raise InputError(f"{self.path}: PLY cannot store attributes of these dtypes: {unsupported}")
+        names = ["x", "y", "z"] + [c for c, _ in columns]
+        if len(set(names)) != len(names) or not all(c.isascii() and c.isprintable() and " " not in c for c in names):
+            raise InputError(f"{self.path}: property names must be unique printable ASCII without spaces: {names}")
+        self.encoder = XyzEncoder.create(like, options, str(self.path))
+        types = ["float" if options.float32 else "double"] * 3 + [str(_stored_type(dt)) for _, dt in columns]
+        self._dtype = np.dtype([(c, np.dtype(PLY_TYPES[t]).newbyteorder("<")) for c, t in zip(names, types)])
+        head = bytearray(b"ply\nformat binary_little_endian 1.0\ncomment written by pcstream\n")
+        lines = [f"comment pcstream_las {like.meta['pcstream_las']}"] if "pcstream_las" in like.meta else []
+        lines += [f"comment pcstream_crs {encode_text(like.crs_wkt)}"] if like.crs_wkt else []
+        lines += [f"comment pcstream_dims {describe_dims(like.dims)}"] if like.dims else []
+        head += "".join(line + "\n" for line in lines).encode("ascii")
+        self._origin_at = None
+        if options.offset_auto:
+            head += b"comment pcstream_origin "
+            self._origin_at = len(head)
+            head += format_origin(None).encode("ascii") + b"\n"
+        head += b"element vertex "
+        self._count_at = len(head)
+        head += "".join([" " * _COUNT_WIDTH] + [f"\nproperty {t} {c}" for c, t in zip(names, types)]).encode("ascii")
+        self._file = open(self.tmp_path, "wb")
+        self._file.write(head + b"\nend_header\n")
+
+    def write(self, chunk: PointChunk) -> None:
+        attrs = checked_attributes(chunk, self.like.dims)
+        records = np.empty(len(chunk), dtype=self._dtype)
+        xyz = self.encoder.encode(chunk.xyz)
+        for i, c in enumerate("xyz"):
+            records[c] = xyz[:, i]
+        for name, values in attrs.items():
+            if values.dtype.kind in "iu" and values.dtype.itemsize == 8 and (
+                    np.any(values > _EXACT_DOUBLE) or np.any(values < -_EXACT_DOUBLE)):
+                raise InputError(f"{self.path}: attribute {name!r} has values beyond 2**53, which PLY "
+                                 "(no 64-bit integers) cannot store exactly")
+            flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
+            for i, (column, _) in enumerate(flat_columns({name: self.like.dims[name]})):
+                records[column] = flat[:, i]
+        self._file.write(records.tobytes())
+        self.count += len(chunk)
+
+    def _finish(self) -> None:
+        self._file.seek(self._count_at)
+        self._file.write(str(self.count).encode("ascii"))
+        if self._origin_at is not None:
+            self._file.seek(self._origin_at)
+            self._file.write(format_origin(self.encoder.origin).encode("ascii"))
+        self._file.close()
+
+    def _discard(self) -> None:
+        self._file.close()
