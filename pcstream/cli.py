@@ -106,6 +106,25 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     add_engine_options(upsample, fixed=frozenset({"stages"}))
     _common(upsample)
     parsers["upsample"] = upsample
+
+    evaluate = sub.add_parser("eval", help="score a point cloud against ground-truth points and/or a mesh")
+    evaluate.add_argument("prediction", help="the predicted cloud (any readable format)")
+    evaluate.option("--gt-mesh", help="ground-truth mesh (PLY/OFF/OBJ/STL) for point-to-face distances")
+    evaluate.option("--gt-points", help="ground-truth points (any readable format) for CD/HD/EMD")
+    evaluate.option("--json", action="store_true", default=False, help="print one JSON object")
+    evaluate.option("--resample", type=int, help="reduce the prediction to N points by FPS first")
+    evaluate.option("--per-point", help="write the prediction with each point's distance to the ground truth")
+    _common(evaluate, output=False)
+    parsers["eval"] = evaluate
+
+    train = sub.add_parser("train", help="train the PU-Net upsampler (resumable; see configs/train_punet.toml)")
+    train.add_argument("--config", required=True, help="training configuration (TOML)")
+    train.option("--export", action="store_true", default=False,
+                 help="export the latest checkpoint as package weights and exit")
+    train.option("-q", "--quiet", action="store_true", default=False, help="warnings only")
+    train.option("-v", "--verbose", action="count", default=0, help="more log output")
+    train.option("--log-file", help="also write the log to this file")
+    parsers["train"] = train
     return top, parsers
 
 
@@ -220,7 +239,46 @@ def _cmd_upsample(config: dict[str, Any]) -> int:
     return _engine(config, stages=("punet",), stage_options={"punet": options})
 
 
-HANDLERS: dict[str, Handler] = {"info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
+def _cmd_eval(config: dict[str, Any]) -> int:
+    from pcstream.evaluate import evaluate, format_table, per_point_distances
+
+    if config["gt_mesh"] is None and config["gt_points"] is None:
+        raise InputError("eval: give --gt-mesh and/or --gt-points")
+    try:
+        result = evaluate(config["prediction"], config["gt_points"], config["gt_mesh"], resample=config["resample"])
+        if config["per_point"]:
+            _write_per_point(config, per_point_distances(config["prediction"], config["gt_points"], config["gt_mesh"]))
+    except ValueError as error:
+        if isinstance(error, PcstreamError):
+            raise
+        raise InputError(f"eval: {error}") from None
+    print(json.dumps(result) if config["json"] else format_table(result))
+    return 0
+
+
+def _write_per_point(config: dict[str, Any], distances: Any) -> None:
+    """The prediction with a float64 ``gt_distance`` attribute, in the format of ``--per-point``."""
+    import dataclasses
+
+    import numpy as np
+
+    from pcstream.io import read, write
+
+    points, header = read(config["prediction"])
+    points.attrs["gt_distance"] = np.asarray(distances, dtype=np.float64)
+    like = dataclasses.replace(header, dims={**header.dims, "gt_distance": np.dtype(np.float64)},
+                               meta={k: v for k, v in header.meta.items() if k != "pcstream_las"})
+    write(config["per_point"], points, like=like)
+
+
+def _cmd_train(config: dict[str, Any]) -> int:
+    from pcstream.upsample.train import train_main
+
+    train_main(config["config"], export_only=config["export"])
+    return 0
+
+
+HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
                                 "denoise": _cmd_denoise, "upsample": _cmd_upsample}
 
 
@@ -232,7 +290,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = args.pop("command")
     defaults = parsers[command].option_defaults
     try:
-        config = defaults | _load_config(args.pop("config", None), command, defaults) | args
+        config_file = args.get("config") if command == "train" else args.pop("config", None)
+        config = defaults | _load_config(config_file if command != "train" else None, command, defaults) | args
         if config.pop("print_config", False):
             print(json.dumps(config, indent=1, default=str))
             return 0
