@@ -1,0 +1,170 @@
+"""The out-of-core engine: ``run(src, dst)`` processes a scan of any size under a memory budget.
+
+survey (headers, spacing) → plan (memory model, tile grid from a counting pass) → tile store
+(one streaming pass) → per-tile tasks on Dask (global statistics first, then the stages)
+→ stitcher → report. A rerun with the same tile store resumes: done tiles are skipped.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pcstream.engine.options import RunOptions
+from pcstream.engine.plan import Plan, Survey, make_plan, survey
+from pcstream.engine.report import build_report, write_report
+from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
+from pcstream.engine.schedule import Executor, executor, remote_shape
+from pcstream.engine.stitch import StitchCounts, stitch
+from pcstream.engine.tasks import TaskConfig, partial_task, run_task
+from pcstream.errors import InputError, ProcessingError
+from pcstream.io.base import WriteOptions
+from pcstream.io.formats import format_of, open_reader
+from pcstream.io.points import CloudHeader
+from pcstream.progress import progress_bar
+from pcstream.stages import Stage, get_stage
+from pcstream.tiling.store import TileStore, create_store, read_marker, write_points
+
+__all__ = ["run", "RunOptions", "Plan"]
+
+LAS_LEGACY_MAX = 2**32 - 1
+GENERATED_RATIO = 4  # output points per input point assumed for a generating stage (PU-Net x4)
+
+
+def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
+    """Refuse, before any work, a request the inputs or the output format cannot meet."""
+    dims = sv.dims
+    needs = {"classify": "classification", "withhold": "withheld"}.get(opts.noise_action)
+    if needs and needs not in dims:
+        raise InputError(f"{sv.paths[0]}: noise_action={opts.noise_action!r} needs a {needs!r} attribute")
+    if opts.classes is not None and "classification" not in dims:
+        raise InputError(f"{sv.paths[0]}: classes given but the input has no 'classification' attribute")
+    point_format = sv.headers[0].meta.get("point_format")
+    if opts.high_noise and (point_format is None or int(getattr(point_format, "id", point_format)) < 6):
+        raise InputError(f"{sv.paths[0]}: high_noise (class 18) needs LAS point format 6-10")
+    if not opts.split_by_source:
+        format_of(dst)
+    elif len({Path(p).name for p in sv.paths}) < len(sv.paths):
+        raise InputError(f"{dst}: split_by_source writes each input under its own name, but two inputs share a name")
+    expected = sv.count * GENERATED_RATIO ** sum(s.generates for s in stages)
+    version = opts.las_version or str(sv.headers[0].meta.get("version", "1.4"))
+    if sv.headers[0].format in ("las", "laz") and expected > LAS_LEGACY_MAX and version < "1.4":
+        raise InputError(f"{dst}: about {expected:,} output points exceed LAS {version}'s limit of "
+                         f"{LAS_LEGACY_MAX:,}; use las_version='1.4' (--las-version 1.4)")
+
+
+def _header_attrs(header: CloudHeader) -> dict[str, Any]:
+    """The JSON-able part of ``header`` (the LAS header travels as its ``pcstream_las`` string)."""
+    def plain(v: Any) -> Any:
+        return np.asarray(v).tolist() if isinstance(v, (np.ndarray, tuple)) else v
+
+    meta = {k: v for k, v in header.meta.items() if isinstance(v, (str, int, float, bool, list))}
+    return {"format": header.format, "count": header.count, "dims": {k: str(np.dtype(v)) for k, v in header.dims.items()},
+            "bounds": None if header.bounds is None else [plain(b) for b in header.bounds],
+            "scale": plain(header.scale), "offset": plain(header.offset), "crs_wkt": header.crs_wkt, "meta": meta}
+
+
+def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None:
+    sv = plan.survey
+    create_store(store, grid=plan.grid, dims=sv.dims,
+                 attrs={"fingerprint": fp, "sources": list(sv.paths), "spacing": plan.spacing,
+                        "headers": [_header_attrs(h) for h in sv.headers]})
+
+    def sources() -> Any:  # each reader stays open while its chunks are consumed
+        for number, path in enumerate(sv.paths):
+            with open_reader(path) as reader:
+                yield number, reader.chunks(plan.chunk_points)
+
+    with progress_bar("tiling", sv.count, quiet=opts.quiet) as bar:
+        owned = write_points(store, sources(), bucket_of_tile=plan.bucket_of_tile, on_points=bar.advance)
+    if (owned != plan.counts).any():
+        raise ProcessingError(f"{sv.paths[0]}: tiling owned {int(owned.sum()):,} points, the counting pass "
+                              f"{int(plan.counts.sum()):,}: did an input change during the run?")
+
+
+def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str, opts: RunOptions) -> tuple[list[dict], int]:
+    """Global-statistic passes then the final pass over the tasks not yet done; task infos."""
+    stages = [get_stage(name) for name in cfg.stages]
+    tasks = list(plan.tasks)
+    keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
+    pending = [t for t in tasks if not _done(cfg, t)]
+    for index, stage in enumerate(stages):
+        if stage.global_stat is None or not pending:
+            continue
+        partials = dict(ex.map(partial_task, tasks, cfg, index, keys=[f"{k}-stat{index}" for k in keys]))
+        merged = partials[tasks[0]]
+        for task in tasks[1:]:
+            merged = stage.global_stat.merge(merged, partials[task])
+        cfg = cfg.with_stat(index, merged)
+    infos = []
+    with progress_bar("tiles", len(tasks), quiet=opts.quiet, unit="tiles") as bar:
+        for _, info in ex.map(run_task, tasks, cfg, keys=keys):
+            infos.append(info)
+            bar.advance(1)
+    return infos, len(tasks) - len(pending)
+
+
+def _done(cfg: TaskConfig, task: Any) -> bool:
+    return read_marker(Path(cfg.store), task.tile, task.part) is not None
+
+
+def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | os.PathLike[str], *,
+        options: RunOptions | None = None, **overrides: Any) -> dict[str, Any]:
+    """Process ``src`` (one file or several forming one dataset) into ``dst``; the report.
+
+    ``options`` (default :class:`RunOptions()`) with ``overrides`` applied by name.
+    """
+    opts = (options or RunOptions()).with_overrides(**overrides)
+    paths = [str(src)] if isinstance(src, (str, os.PathLike)) else [str(p) for p in src]
+    if not paths:
+        raise InputError("src: expected at least one input file")
+    dst = Path(dst)
+    clock = {"start": time.perf_counter()}
+    stages = [get_stage(name) for name in opts.stages]
+    store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
+    cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
+    sv = survey(paths)
+    _check_request(sv, stages, opts, dst)
+    plan = make_plan(sv, stages, opts, cluster=cluster)
+    if opts.dry_run:
+        print(plan.describe())
+        return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
+    fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
+    if not open_for_resume(store, fp, restart=opts.restart):
+        _tile(store, plan, fp, opts)
+    clock["tiling"] = time.perf_counter()
+    cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
+                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes)
+    with executor(opts.scheduler, workers=plan.workers, threads=plan.threads, memory_limit=plan.memory_limit,
+                  retries=opts.retries, store=store) as ex:
+        infos, resumed = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
+        peaks = ex.peaks()
+    clock["processing"] = time.perf_counter()
+    counts = _stitch(store, plan, infos, dst, opts)
+    clock["stitching"] = time.perf_counter()
+    peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
+    attempts = sum(1 for _ in store.glob("results/tile-*/part-*-attempt-*.npy"))
+    report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,
+                          peaks=peaks, plan_text=plan.describe(), spacing=plan.spacing, halo=plan.halo, tasks=len(plan.tasks),
+                          resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
+                          seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
+                          config=opts.as_dict())
+    if opts.report:
+        write_report(opts.report, report)
+    if not opts.keep_tiles:
+        shutil.rmtree(store)
+    return report
+
+
+def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions) -> StitchCounts:
+    """Stream the tasks' results into the output; seam tolerance from the output spacing."""
+    out_count = sum(info["points"] for info in infos)
+    tolerance = opts.dedup_tolerance * plan.spacing * (plan.survey.count / max(out_count, 1)) ** 0.5
+    with progress_bar("stitching", len(plan.tasks), quiet=opts.quiet, unit="tiles") as bar:
+        return stitch(TileStore.open(store), plan.tasks, dst, plan.survey.headers, sources=plan.survey.paths,
+                      split_by_source=opts.split_by_source, options=WriteOptions(las_version=opts.las_version),
+                      tolerance=tolerance, on_task=lambda n: bar.advance(1))

@@ -1,0 +1,152 @@
+"""Every option of ``pcstream run``, declared once.
+
+Each field's metadata holds its help text, its CLI flag and whether it enters the resume
+fingerprint (options that change the tiles or the results do; where the output goes,
+progress and reporting do not). The CLI and TOML keys are generated from this declaration.
+"""
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from dask.utils import parse_bytes
+
+from pcstream.errors import InputError
+from pcstream.stages import stage_names
+
+__all__ = ["RunOptions", "NOISE_ACTIONS", "option_fields"]
+
+NOISE_ACTIONS = ("remove", "classify", "withhold")
+
+
+def _opt(default: Any, help: str, flag: str, *, fingerprint: bool, factory: bool = False) -> Any:
+    meta = {"help": help, "flag": flag, "fingerprint": fingerprint}
+    if factory:
+        return field(default_factory=default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options of one engine run (see each field's ``metadata["help"]``)."""
+
+    stages: tuple[str, ...] = _opt(("tpdn", "punet"), "stages to run in order, e.g. tpdn,punet", "--stages",
+                                   fingerprint=True)
+    stage_options: Mapping[str, Mapping[str, Any]] = _opt(
+        dict, "per-stage options: {stage: {option: value}} (TOML table [run.stage_options.<stage>])",
+        "--stage-option", fingerprint=True, factory=True)
+    memory: str | int = _opt("4GiB", "memory budget for the whole job (client, scheduler and workers), "
+                             "bytes or e.g. 4GiB", "--memory", fingerprint=True)
+    workers: int | None = _opt(None, "worker processes (default: planned from --memory and the cores)",
+                               "--workers", fingerprint=True)
+    threads: int | None = _opt(None, "threads per worker (default: planned)", "--threads", fingerprint=True)
+    tile_points: int | None = _opt(None, "target points per tile (default: planned from --memory)",
+                                   "--tile-points", fingerprint=True)
+    chunk_points: int = _opt(1_000_000, "points per read chunk while tiling", "--chunk-points",
+                             fingerprint=False)
+    scheduler: str = _opt("local", "'local' (a LocalCluster), 'sync' (in-process, for tests and debugging) "
+                          "or tcp://HOST:PORT of a running Dask scheduler", "--scheduler", fingerprint=False)
+    tile_store: str | None = _opt(None, "tile store directory (default: .<output>.tiles beside the output, "
+                                  "removed on success)", "--tile-store", fingerprint=False)
+    keep_tiles: bool = _opt(False, "keep the tile store after a successful run", "--keep-tiles",
+                            fingerprint=False)
+    restart: bool = _opt(False, "discard an existing tile store instead of resuming it", "--restart",
+                         fingerprint=False)
+    noise_action: str = _opt("remove", "what to do with noise: remove, classify (ASPRS class 7) or "
+                             "withhold (set the withheld flag)", "--noise-action", fingerprint=True)
+    high_noise: bool = _opt(False, "classify noise as class 18 (high noise; LAS point formats 6-10)",
+                            "--high-noise", fingerprint=True)
+    classes: tuple[int, ...] | None = _opt(None, "process only points of these classes (others pass through)",
+                                           "--classes", fingerprint=True)
+    split_by_source: bool = _opt(False, "write one output per input (OUT is a directory)",
+                                 "--split-by-source", fingerprint=False)
+    las_version: str | None = _opt(None, "LAS version of the output, e.g. 1.4", "--las-version",
+                                   fingerprint=False)
+    dedup_tolerance: float = _opt(0.25, "generated points closer than this fraction of the output spacing "
+                                  "across a tile seam are merged", "--dedup-tolerance", fingerprint=True)
+    retries: int = _opt(1, "times a failed tile task is retried", "--retries", fingerprint=False)
+    report: str | None = _opt(None, "write a JSON report to this path", "--report", fingerprint=False)
+    quiet: bool = _opt(False, "no progress bars", "--quiet", fingerprint=False)
+    dry_run: bool = _opt(False, "print the plan and exit without processing", "--dry-run", fingerprint=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stages", tuple(self.stages))
+        if self.classes is not None:
+            object.__setattr__(self, "classes", tuple(int(c) for c in self.classes))
+        self.validate()
+
+    @property
+    def memory_bytes(self) -> int:
+        return parse_bytes(self.memory) if isinstance(self.memory, str) else int(self.memory)
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming the first bad option."""
+        if not self.stages:
+            raise InputError("stages: expected at least one stage name")
+        unknown_stages = [name for name in self.stages if name not in stage_names()]
+        if unknown_stages:
+            raise InputError(f"stages: unknown {unknown_stages}; known stages: {', '.join(stage_names())}")
+        unknown = set(self.stage_options) - set(self.stages)
+        if unknown:
+            raise InputError(f"stage_options: options given for stages not run: {sorted(unknown)}")
+        try:
+            budget = self.memory_bytes
+        except ValueError as exc:
+            raise InputError(f"memory: expected bytes or e.g. '4GiB', got {self.memory!r}") from exc
+        if budget <= 0:
+            raise InputError(f"memory: expected a positive budget, got {self.memory!r}")
+        for name in ("workers", "threads", "tile_points"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise InputError(f"{name}: expected a positive integer, got {value!r}")
+        if not isinstance(self.chunk_points, int) or self.chunk_points < 1:
+            raise InputError(f"chunk_points: expected a positive integer, got {self.chunk_points!r}")
+        if self.scheduler not in ("local", "sync") and not re.fullmatch(r"tcp://[^:/]+:\d+", self.scheduler):
+            raise InputError(f"scheduler: expected 'local', 'sync' or tcp://HOST:PORT, got {self.scheduler!r}")
+        if self.noise_action not in NOISE_ACTIONS:
+            raise InputError(f"noise_action: expected one of {', '.join(NOISE_ACTIONS)}, got {self.noise_action!r}")
+        if self.classes is not None and any(not 0 <= c <= 255 for c in self.classes):
+            raise InputError(f"classes: expected ASPRS class numbers 0-255, got {self.classes}")
+        if not 0 <= self.dedup_tolerance < 1:
+            raise InputError(f"dedup_tolerance: expected a fraction in [0, 1), got {self.dedup_tolerance}")
+        if not isinstance(self.retries, int) or self.retries < 0:
+            raise InputError(f"retries: expected a non-negative integer, got {self.retries!r}")
+
+    def with_overrides(self, **overrides: Any) -> "RunOptions":
+        """A copy with ``overrides`` applied; unknown names are an :class:`InputError`."""
+        known = {f.name for f in fields(self)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise InputError(f"unknown run option(s): {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        return replace(self, **overrides)
+
+    def fingerprinted(self) -> dict[str, Any]:
+        """The options that enter the resume fingerprint, as JSON-able values."""
+        out = {}
+        for f in fields(self):
+            if f.metadata["fingerprint"]:
+                value = getattr(self, f.name)
+                out[f.name] = _jsonable(value)
+        out["cpu_count"] = os.cpu_count()  # the plan depends on the cores when workers are not given
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: _jsonable(getattr(self, f.name)) for f in fields(self)}
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in sorted(value.items())}
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
+
+
+def option_fields() -> list[Any]:
+    """The dataclass fields of :class:`RunOptions` (name, default, metadata), for the CLI."""
+    return list(fields(RunOptions))

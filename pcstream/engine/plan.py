@@ -1,0 +1,395 @@
+"""User input → a frozen, printable :class:`Plan`: tile grid, tasks, workers, memory.
+
+The memory model, for a budget B covering the whole job (summed peak RSS)::
+
+    B * SAFETY >= client + client work + W * (worker + T * task)
+
+client: the interpreter with distributed/zarr/scipy plus the in-process scheduler,
+nannies and the forkserver; worker: a worker process with the stages' imports (torch,
+open3d); client work: the largest of one read chunk with its halo copies (tiling), one
+sort bucket and one tile output (stitching); task: the rows of one tile (core + halo)
+times the bytes one row costs in a task (its stored columns, copies, the stages'
+``bytes_per_point``). The fixed costs were measured on this project's machine (VmHWM):
+interpreter + numpy/scipy/zarr/pcstream 75 MiB, + distributed 95 MiB; a LocalCluster
+worker with pcstream imported 97 MiB; the client after starting two workers 60 MiB
+(+ 13 MiB forkserver); importing torch adds 178 MiB, open3d 62 MiB (kept with margin).
+benchmarks/engine_scaling.py checks the estimate against the summed VmHWM: at 3.5 M points
+and 1 GiB the first model said 526 MiB where 748 MiB were measured, so the per-row costs
+below were measured phase by phase and the fixed costs raised to 150 / 120 MiB.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcstream.errors import InputError
+from pcstream.io.formats import open_reader
+from pcstream.io.points import CloudHeader
+from pcstream.stages import Stage
+from pcstream.tiling.grid import TileGrid, coarse_counts, grid_for, halo_widths, tile_counts
+
+__all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
+
+MIB = 2**20
+SAFETY = 0.85
+CLIENT_MIB = 150  # interpreter + distributed + pcstream, scheduler and nannies in-process, forkserver
+WORKER_MIB = 120  # one worker process with pcstream imported
+IMPORT_MIB = {"torch": 200, "open3d": 80}
+MIN_TILE_POINTS = 2_048
+SPACING_SAMPLE = 10_000
+SPACING_BLOCK = 200_000
+READ_OVERHEAD_BYTES = 64  # the reader's own buffers per chunk point (laspy raw records, decoding)
+# Client bytes per row, measured (VmHWM) on replicated autzen_trim (63-byte rows): a read chunk
+# while tiling costs ~6 rows per point (decoded arrays, grid frame and cells, records, the
+# per-bucket copies), a sort bucket 2 (read, argsort, one sorted Zarr chunk), a tile's
+# output while stitching 3.
+# A task holds ~4 (its rows as read, Zarr's read buffer, the kept core, the result records).
+CHUNK_ROWS, BUCKET_ROWS, STITCH_ROWS, TASK_ROWS = 6, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class Survey:
+    """What the inputs' headers (and first block) tell: count, bounds, a first spacing guess.
+
+    ``spacing`` here comes from the first file's first block, so it depends on how the
+    dataset is cut into files; the plan replaces it by a sample that does not (see
+    :func:`make_plan`) and uses this one only to size tiles.
+    """
+
+    paths: tuple[str, ...]
+    headers: tuple[CloudHeader, ...]
+    count: int
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    spacing: float
+
+    @property
+    def dims(self) -> dict[str, np.dtype]:
+        return self.headers[0].dims
+
+    @property
+    def row_bytes(self) -> int:
+        """Bytes of one stored row: xyz, every attribute, halo flag, source, index."""
+        return 24 + sum(np.dtype(dt).itemsize for dt in self.dims.values()) + 11
+
+
+class TaskSpec(NamedTuple):
+    """One task: ``tile``, split by index into ``parts`` tasks (usually 1), of which this is ``part``."""
+
+    tile: int
+    part: int
+    parts: int
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything the scheduler executes; ``describe()`` is the ``--dry-run`` text."""
+
+    survey: Survey
+    grid: TileGrid
+    counts: np.ndarray = field(repr=False)  # (T,) int64 owned points per tile
+    tasks: tuple[TaskSpec, ...]
+    bucket_of_tile: np.ndarray = field(repr=False)
+    spacing: float
+    halo: float
+    workers: int
+    threads: int
+    task_threads: int
+    chunk_points: int
+    task_bytes_per_row: float
+    worker_fixed: int
+    client_bytes: int
+    memory_limit: int  # per worker process, bytes
+    budget: int
+
+    @property
+    def est_rows(self) -> int:
+        """Upper estimate of rows (core + halo copies) of the largest task."""
+        return int(self.counts.max() * (1 + self.halo_fraction)) if len(self.counts) else 0
+
+    @property
+    def halo_fraction(self) -> float:
+        size = np.asarray(self.grid.size)
+        halo = np.asarray(self.grid.halo)
+        dims = 3 if self.grid.shape[2] > 1 else 2
+        return float(np.prod((size[:dims] + 2 * halo[:dims]) / size[:dims]) - 1)
+
+    @property
+    def est_worker(self) -> int:
+        """Estimated peak of one worker process: fixed cost + its threads' largest tasks."""
+        return int(self.worker_fixed + self.threads * self.est_rows * self.task_bytes_per_row)
+
+    @property
+    def est_total(self) -> int:
+        return self.client_bytes + self.workers * self.est_worker
+
+    @property
+    def est_disk(self) -> int:
+        """Temporary disk: the spill runs and the store (uncompressed upper bound)."""
+        return int(2 * self.survey.count * (1 + self.halo_fraction) * self.survey.row_bytes)
+
+    def describe(self) -> str:
+        """The plan as text (what ``--dry-run`` prints)."""
+        nonempty = self.counts[self.counts > 0]
+        dims = "3-D" if self.grid.shape[2] > 1 else "2-D"
+        lines = [
+            f"inputs: {len(self.survey.paths)} file(s), {self.survey.count:,} points",
+            f"spacing (mean 1-NN of a sample): {self.spacing:.6g}; halo: {self.halo:.6g}",
+            f"tiles: {dims} grid {'x'.join(map(str, self.grid.shape))}, {len(nonempty)} non-empty, "
+            f"{len(self.tasks)} tasks",
+            f"points per tile: min {int(nonempty.min()) if len(nonempty) else 0:,}, "
+            f"median {int(np.median(nonempty)) if len(nonempty) else 0:,}, max {int(self.counts.max()):,} "
+            f"(+{self.halo_fraction:.0%} halo)",
+            f"workers: {self.workers} process(es) x {self.threads} thread(s), {self.task_threads} "
+            f"compute thread(s) per task",
+            f"memory per worker: estimated {self.est_worker / MIB:,.0f} MiB (fixed {self.worker_fixed / MIB:,.0f}"
+            f" MiB), limit {self.memory_limit / MIB:,.0f} MiB; client: {self.client_bytes / MIB:,.0f} MiB",
+            f"memory total: estimated {self.est_total / MIB:,.0f} MiB of a {self.budget / MIB:,.0f} MiB budget",
+            f"temporary disk: up to {self.est_disk / MIB:,.0f} MiB",
+        ]
+        return "\n".join(lines)
+
+
+def survey(paths: list[str]) -> Survey:
+    """Open ``paths`` (one dataset), check they can be tiled together, find bounds and spacing.
+
+    Bounds come from the headers, or from a counting pass when a format has none.
+    """
+    headers = []
+    for path in paths:
+        with open_reader(path) as reader:
+            headers.append(reader.header)
+    first = headers[0]
+    for path, header in zip(paths[1:], headers[1:]):
+        _check_compatible(paths[0], first, path, header)
+    lo, hi = _bounds(paths, headers)
+    return Survey(tuple(paths), tuple(headers), sum(h.count for h in headers), lo, hi,
+                  _spacing(paths[0], lo, hi, sum(h.count for h in headers)))
+
+
+def _check_compatible(path0: str, h0: CloudHeader, path: str, h: CloudHeader) -> None:
+    same_scale = (h0.scale is None and h.scale is None) or (
+        h0.scale is not None and h.scale is not None and np.array_equal(h0.scale, h.scale))
+    problems = [what for what, ok in (("format", h0.format.replace("laz", "las") == h.format.replace("laz", "las")),
+                                      ("CRS", h0.crs_wkt == h.crs_wkt), ("scale", same_scale),
+                                      ("attributes", dict(h0.dims) == dict(h.dims))) if not ok]
+    if problems:
+        raise InputError(f"{path}: cannot be tiled with {path0} as one dataset: different {', '.join(problems)}")
+
+
+def _bounds(paths: list[str], headers: list[CloudHeader]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    los, his = [], []
+    for path, header in zip(paths, headers):
+        if header.bounds is not None:
+            los.append(np.asarray(header.bounds[0]))
+            his.append(np.asarray(header.bounds[1]))
+            continue
+        with open_reader(path) as reader:
+            for chunk in reader.chunks(SPACING_BLOCK):
+                if len(chunk):
+                    los.append(chunk.xyz.min(axis=0))
+                    his.append(chunk.xyz.max(axis=0))
+    if not los:
+        raise InputError(f"{paths[0]}: the input holds no points")
+    return tuple(np.min(los, axis=0).tolist()), tuple(np.max(his, axis=0).tolist())
+
+
+def _spacing(path: str, lo: tuple[float, ...], hi: tuple[float, ...], count: int) -> float:
+    """Mean distance to the nearest other point, for a seeded sample of the first block."""
+    with open_reader(path) as reader:
+        block = next(iter(reader.chunks(SPACING_BLOCK)), None)
+    if block is None or len(block) < 2:
+        extent = np.maximum(np.subtract(hi, lo)[:2], 1e-12)
+        return float(math.sqrt(np.prod(extent) / max(count, 1)))
+    rng = np.random.default_rng(0)
+    sample = block.xyz[rng.choice(len(block), min(SPACING_SAMPLE, len(block)), replace=False)]
+    dist, _ = cKDTree(block.xyz).query(sample, k=2)
+    spacing = float(dist[:, 1].mean())
+    return spacing if spacing > 0 else float(np.subtract(hi, lo).max() / max(count, 1) or 1.0)
+
+
+def _halo_fraction(points: float, halo: float, density: float) -> float:
+    """Halo rows per core row of a square 2-D tile of ``points`` at ``density`` per unit area."""
+    side = math.sqrt(max(points, 1.0) / density)
+    return ((side + 2 * halo) / side) ** 2 - 1
+
+
+def _core_points(rows: float, halo: float, density: float) -> float:
+    """The core size whose core + halo rows are ``rows`` (fixed-point iteration)."""
+    core = rows
+    for _ in range(30):
+        core = rows / (1 + _halo_fraction(core, halo, density))
+    return core
+
+
+def _configs(cores: int, workers: int | None, threads: int | None) -> list[tuple[int, int]]:
+    """(processes, threads) candidates, most concurrent first, fewer processes on ties."""
+    out = []
+    for w in ([workers] if workers else range(1, cores + 1)):
+        for t in ([threads] if threads else range(1, cores + 1)):
+            if workers or threads or w * t <= cores:
+                out.append((w, t))
+    return sorted(out, key=lambda wt: (-wt[0] * wt[1], wt[0]))
+
+
+def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | None = None,
+              cluster: tuple[int, int] | None = None) -> Plan:
+    """Plan a run of ``stages`` over the surveyed inputs under ``options.memory``.
+
+    Tile sizes come from the survey's first spacing guess; the halo from the spacing of a
+    centre sample taken in the counting pass (independent of how the data is cut in files).
+
+    cluster: (workers, threads) of a remote cluster (its processes are not ours to size).
+    Reads the inputs once to count points per fine grid cell. Raises :class:`InputError`
+    when the budget cannot hold one minimal tile.
+    """
+    cores = cores or os.cpu_count() or 1
+    budget = options.memory_bytes
+    halo = float(sum(stage.halo(sv.spacing) for stage in stages))  # a first guess, for sizing tiles
+    area = max(float(np.prod(np.subtract(sv.hi, sv.lo)[:2])), sv.spacing**2)
+    density = max(sv.count, 1) / area
+    imports = sum(IMPORT_MIB.get(m, 0) for m in {m for s in stages for m in s.imports}) * MIB
+    task_bpp = TASK_ROWS * sv.row_bytes + max((s.bytes_per_point for s in stages), default=0.0)
+    sync = options.scheduler == "sync"
+    worker_fixed = WORKER_MIB * MIB + imports
+    client_fixed = CLIENT_MIB * MIB + (imports if sync else 0)
+    chunk_cost = CHUNK_ROWS * sv.row_bytes * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density)) + READ_OVERHEAD_BYTES
+    free = budget * SAFETY - client_fixed
+    chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
+    client_work = int(chunk_points * chunk_cost)
+    if cluster:
+        candidates = [cluster]
+    elif sync:
+        candidates = [(1, 1)]
+    else:
+        candidates = _configs(cores, options.workers, options.threads)
+    best = None
+    min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
+    for w, t in candidates:
+        per_task = (free - client_work - (0 if sync or cluster else w * worker_fixed)) / (w * t)
+        rows_max = per_task / task_bpp
+        if rows_max >= min_rows:
+            best = (w, t, rows_max)
+            break
+    if best is None:
+        need = (client_fixed + client_work + (0 if sync else worker_fixed) + min_rows * task_bpp) / SAFETY
+        raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
+                         f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
+                         f"needs at least {need / MIB:,.0f} MiB")
+    workers, threads, rows_max = best
+    core_max = _core_points(rows_max, halo, density)
+    if options.tile_points is not None:
+        if options.tile_points > core_max:
+            raise InputError(f"tile_points: {options.tile_points:,} points per tile do not fit --memory "
+                             f"{options.memory} (at most {int(core_max):,} here)")
+        target = float(options.tile_points)
+    else:
+        target = min(core_max, max(MIN_TILE_POINTS * 4.0, sv.count / (4.0 * workers * threads)))
+    grid, counts, spacing = _fit_grid(sv, stages, target, rows_max, chunk_points)
+    halo = float(sum(stage.halo(spacing) for stage in stages))
+    tasks = _tasks(grid, counts, rows_max)
+    out_rows = int(counts.max() * (1 + _box_halo_fraction(grid)))
+    bucket_rows = max(client_work // (BUCKET_ROWS * sv.row_bytes), 1)
+    client_work = max(client_work, max(bucket_rows, out_rows) * BUCKET_ROWS * sv.row_bytes,
+                      out_rows * STITCH_ROWS * sv.row_bytes)
+    task_bytes = out_rows * task_bpp
+    # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
+    client_bytes = int(client_fixed + client_work + (task_bytes if sync else 0))
+    worker_bytes = int(worker_fixed + threads * rows_max * task_bpp)
+    return Plan(sv, grid, counts, tasks, _buckets(counts, bucket_rows), spacing, halo,
+                0 if sync else workers, threads, max(1, cores // (workers * threads)), chunk_points, task_bpp,
+                worker_fixed, client_bytes, 0 if sync else worker_bytes, budget)
+
+
+def _fit_grid(sv: Survey, stages: list[Stage], target: float, rows_max: float,
+              chunk_points: int) -> tuple[TileGrid, np.ndarray, float]:
+    """The coarsest of the target grid refined 1, 2 or 4 times whose tiles fit ``rows_max``,
+    its owned counts and the dataset's spacing, from one pass over the inputs."""
+    h0 = sv.headers[0]
+    fine = grid_for(np.asarray(sv.lo), np.asarray(sv.hi), count=sv.count, tile_points=max(int(target), 1),
+                    halo=0.0, scale=h0.scale, offset=h0.offset, refine=4)
+    counts = np.zeros(fine.count, np.int64)
+    sample = _CentreSample(sv)
+    for path in sv.paths:
+        with open_reader(path) as reader:
+            for chunk in reader.chunks(chunk_points):
+                counts += tile_counts(fine, fine.owner(chunk.xyz))
+                sample.add(chunk.xyz)
+    spacing = sample.spacing() or sv.spacing
+    halo = float(sum(stage.halo(spacing) for stage in stages))
+    fine = dataclasses.replace(fine, halo=halo_widths(halo, h0.scale))
+    for factor in (4, 2, 1):
+        grid = fine.coarsen(factor) if factor > 1 else fine
+        coarse = coarse_counts(fine, counts, factor) if factor > 1 else counts
+        if coarse.max() * (1 + _box_halo_fraction(grid)) <= rows_max:
+            return grid, coarse, spacing
+    return fine, counts, spacing
+
+
+class _CentreSample:
+    """The points in a box at the centre of the bounds holding about SPACING_BLOCK points.
+
+    Which points fall in the box does not depend on how the dataset is cut into files or
+    ordered, so neither does the spacing measured on them.
+    """
+
+    def __init__(self, sv: Survey) -> None:
+        lo, hi = np.asarray(sv.lo), np.asarray(sv.hi)
+        self.centre = (lo + hi) / 2
+        area = max(float(np.prod(hi[:2] - lo[:2])), 1e-300)
+        self.half = 0.5 * math.sqrt(area * min(1.0, SPACING_BLOCK / max(sv.count, 1)))
+        self.points = np.empty((0, 3))
+
+    def _inside(self, xyz: np.ndarray, half: float) -> np.ndarray:
+        return (np.abs(xyz[:, :2] - self.centre[:2]) <= half).all(axis=1)
+
+    def add(self, xyz: np.ndarray) -> None:
+        self.points = np.concatenate([self.points, xyz[self._inside(xyz, self.half)]])
+        while len(self.points) > 4 * SPACING_BLOCK:  # a dense centre: shrink the box
+            self.half /= 2
+            self.points = self.points[self._inside(self.points, self.half)]
+
+    def spacing(self) -> float | None:
+        """Mean distance to the nearest other point of a seeded sample of the box's inner half."""
+        pts = self.points[np.lexsort(self.points.T[::-1])]
+        queries = pts[self._inside(pts, self.half / 2)]
+        if len(pts) < 2 or len(queries) == 0:
+            return None
+        queries = queries[np.random.default_rng(0).permutation(len(queries))[:SPACING_SAMPLE]]
+        dist, _ = cKDTree(pts).query(queries, k=2)
+        spacing = float(dist[:, 1].mean())
+        return spacing if spacing > 0 else None
+
+
+def _box_halo_fraction(grid: TileGrid) -> float:
+    size, halo = np.asarray(grid.size), np.asarray(grid.halo)
+    dims = 3 if grid.shape[2] > 1 else 2
+    return float(np.prod((size[:dims] + 2 * halo[:dims]) / size[:dims]) - 1)
+
+
+def _tasks(grid: TileGrid, counts: np.ndarray, rows_max: float) -> tuple[TaskSpec, ...]:
+    """One task per non-empty tile; a tile still too dense is split by index into parts."""
+    frac = _box_halo_fraction(grid)
+    out: list[TaskSpec] = []
+    for tile in np.flatnonzero(counts):
+        parts = max(1, math.ceil(counts[tile] * (1 + frac) / rows_max))
+        out.extend(TaskSpec(int(tile), p, parts) for p in range(parts))
+    return tuple(out)
+
+
+def _buckets(counts: np.ndarray, bucket_rows: int) -> np.ndarray:
+    """(T,) int64 bucket of each tile: runs of consecutive tiles of at most ``bucket_rows`` owned
+    points (a bigger tile gets a bucket of its own)."""
+    out = np.empty(len(counts), np.int64)
+    bucket, held = 0, 0
+    for tile, n in enumerate(counts.tolist()):
+        if held and held + n > bucket_rows:
+            bucket, held = bucket + 1, 0
+        out[tile], held = bucket, held + n
+    return out

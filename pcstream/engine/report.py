@@ -1,0 +1,48 @@
+"""The run report: counts, per-stage time and effect, peak memory, tiles, retries, config."""
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["build_report", "write_report", "stage_totals"]
+
+
+def stage_totals(infos: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per-stage sums over task infos: seconds, input points, removed, generated."""
+    totals: dict[str, dict[str, float]] = {}
+    for info in infos:
+        for entry in info.get("stages", []):
+            t = totals.setdefault(entry["stage"], {"seconds": 0.0, "input": 0, "removed": 0, "generated": 0})
+            for key in t:
+                t[key] += entry[key]
+    return totals
+
+
+def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, infos: list[dict[str, Any]],
+                 peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
+                 deduplicated: int, seconds: dict[str, float], config: dict[str, Any]) -> dict[str, Any]:
+    """The report as a JSON-able dict (see :func:`write_report`)."""
+    task_peaks = [info.get("vmhwm", 0) for info in infos]
+    return {
+        "inputs": inputs,
+        "input_points": input_count,
+        "outputs": outputs,
+        "output_points": sum(outputs.values()),
+        "stages": stage_totals(infos),
+        "deduplicated_generated": deduplicated,
+        "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries},
+        "spacing": spacing,
+        "halo": halo,
+        "seconds": seconds,
+        "peak_rss_bytes": {"processes": peaks, "total": sum(peaks.values()),
+                           "max_task_process": max(task_peaks, default=0)},
+        "plan": plan_text,
+        "config": config,
+    }
+
+
+def write_report(path: str | Path, report: dict[str, Any]) -> None:
+    """Write ``report`` as indented JSON to ``path``."""
+    Path(path).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")

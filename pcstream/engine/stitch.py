@@ -1,0 +1,103 @@
+"""The stitcher: tile results streamed in tile order into one writer (or one per input).
+
+Input points are never removed here: each was kept by exactly one task. Generated points
+are judged once more at the seams: a generated point within ``tolerance`` of its core
+box's face and within ``tolerance`` of a generated point already written by a neighbour
+tile is the same surface point produced twice, and is dropped. Only the seam bands of
+tiles that still have unwritten neighbours are held, never the whole cloud.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcstream.engine.plan import TaskSpec
+from pcstream.io.base import WriteOptions, Writer
+from pcstream.io.formats import open_writer
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.tiling.grid import TileGrid
+from pcstream.tiling.store import TileData, TileStore, read_result
+
+__all__ = ["StitchCounts", "stitch", "seam_duplicates"]
+
+
+class StitchCounts(NamedTuple):
+    """Points written per output file, and generated points dropped as seam duplicates."""
+
+    written: dict[str, int]
+    deduplicated: int
+
+
+def seam_duplicates(grid: TileGrid, tile: int, xyz: np.ndarray, generated: np.ndarray,
+                    bands: dict[int, np.ndarray], tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which of this tile's points are seam duplicates, and this tile's seam band.
+
+    xyz: (N, 3) float64 global; generated: (N,) bool. bands: tile → (B, 3) generated points
+    near that tile's faces, for the tiles already written. Returns (N,) bool drop mask and
+    the (B', 3) band of the points kept.
+    """
+    drop = np.zeros(len(xyz), bool)
+    if tolerance <= 0 or not generated.any():
+        return drop, np.empty((0, 3))
+    lo, hi = grid.core_box(tile)
+    near = generated & ((xyz - lo < tolerance) | (hi - xyz < tolerance)).any(axis=1)
+    rows = np.flatnonzero(near)
+    previous = [bands[t] for t in grid.neighbours(tile) if t in bands and len(bands[t])]
+    if previous and len(rows):
+        dist, _ = cKDTree(np.concatenate(previous)).query(xyz[rows], k=1)
+        drop[rows[dist <= tolerance]] = True
+    return drop, xyz[near & ~drop]
+
+
+def _writers(dst: Path, headers: Sequence[CloudHeader], sources: Sequence[str], split: bool,
+             options: WriteOptions) -> list[Writer]:
+    if not split:
+        return [open_writer(dst, headers[0], options)]
+    dst.mkdir(parents=True, exist_ok=True)
+    return [open_writer(dst / Path(src).name, header, options) for src, header in zip(sources, headers)]
+
+
+def stitch(store: TileStore, tasks: Sequence[TaskSpec], dst: Path, headers: Sequence[CloudHeader], *,
+           sources: Sequence[str], split_by_source: bool, options: WriteOptions, tolerance: float,
+           on_task: Callable[[int], None] = lambda n: None) -> StitchCounts:
+    """Write every task's result, in task order, to ``dst`` (atomic: all files or none)."""
+    writers = _writers(dst, headers, sources, split_by_source, options)
+    bands: dict[int, np.ndarray] = {}
+    deduplicated = 0
+    try:
+        for spec in tasks:
+            data = read_result(store, spec.tile, spec.part)
+            drop, band = seam_duplicates(store.grid, spec.tile, data.xyz, data.source_index < 0, bands, tolerance)
+            bands[spec.tile] = np.concatenate([bands.get(spec.tile, np.empty((0, 3))), band])
+            _evict(store.grid, spec.tile, bands)
+            deduplicated += int(drop.sum())
+            _write(writers, data.take(~drop), split_by_source)
+            on_task(len(data.xyz))
+        for writer in writers:
+            writer.close()
+    except BaseException:
+        for writer in writers:
+            writer.abort()
+        raise
+    return StitchCounts({str(w.path): w.count for w in writers}, deduplicated)
+
+
+def _evict(grid: TileGrid, tile: int, bands: dict[int, np.ndarray]) -> None:
+    """Forget bands no later tile can reach (tiles are written in increasing id order)."""
+    lowest = min([t for t in grid.neighbours(tile) if t < tile], default=tile)
+    for t in [t for t in bands if t < lowest]:
+        del bands[t]
+
+
+def _write(writers: list[Writer], data: TileData, split: bool) -> None:
+    if not split:
+        writers[0].write(PointChunk(data.xyz, data.attrs))
+        return
+    for source, writer in enumerate(writers):
+        sel = data.source == source
+        if sel.any():
+            writer.write(PointChunk(data.xyz[sel], {k: v[sel] for k, v in data.attrs.items()}))

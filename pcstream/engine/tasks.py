@@ -1,0 +1,225 @@
+"""One tile task: load core + halo, shift to the tile origin, run the stages, keep the core.
+
+The same :func:`apply_stages` serves every pass: a partial pass runs the stages before a
+stage with a global statistic and returns that stage's partial; the final pass runs all
+stages and writes the tile's core under a fresh attempt key, marker last.
+
+Applying a :class:`StageResult` to the tile's points: points already noise (class 7/18) or
+withheld, and points outside ``classes``, are not given to the stage and pass through
+unchanged. ``keep`` False removes a point, or classifies it (7, or 18 with ``high_noise``),
+or sets its withheld flag, by ``noise_action``. Generated points take every attribute from
+their nearest input point, get the ``synthetic`` flag, and belong to this tile when its
+core owns their coordinates.
+"""
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcstream.engine.plan import TaskSpec
+from pcstream.errors import PcstreamError, ProcessingError
+from pcstream.stages import Stage, StageContext, StageResult, get_stage
+from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
+
+__all__ = ["TaskConfig", "apply_stages", "run_task", "partial_task", "vm_hwm"]
+
+NOISE_CLASSES = (7, 18)
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """What every task of a run needs (small and picklable)."""
+
+    store: str
+    stages: tuple[str, ...]
+    stage_options: dict[str, dict[str, Any]]
+    spacing: float
+    threads: int = 1
+    noise_action: str = "remove"
+    high_noise: bool = False
+    classes: tuple[int, ...] | None = None
+    stats: tuple[Any, ...] = field(default=())  # merged global statistic per stage (None if none)
+
+    def with_stat(self, index: int, stat: Any) -> "TaskConfig":
+        stats = list(self.stats) + [None] * (len(self.stages) - len(self.stats))
+        stats[index] = stat
+        return replace(self, stats=tuple(stats))
+
+
+@dataclass
+class _Points:
+    """The working set of a task: global and tile-local xyz, attributes, core and ids."""
+
+    gxyz: np.ndarray
+    local: np.ndarray
+    attrs: dict[str, np.ndarray]
+    core: np.ndarray
+    source: np.ndarray
+    index: np.ndarray
+
+    def take(self, sel: np.ndarray) -> "_Points":
+        return _Points(self.gxyz[sel], self.local[sel], {k: v[sel] for k, v in self.attrs.items()},
+                       self.core[sel], self.source[sel], self.index[sel])
+
+    def append(self, other: "_Points") -> "_Points":
+        return _Points(np.concatenate([self.gxyz, other.gxyz]), np.concatenate([self.local, other.local]),
+                       {k: np.concatenate([v, other.attrs[k]]) for k, v in self.attrs.items()},
+                       np.concatenate([self.core, other.core]), np.concatenate([self.source, other.source]),
+                       np.concatenate([self.index, other.index]))
+
+
+def vm_hwm() -> int:
+    """Peak resident memory of this process in bytes (Linux VmHWM; 0 where unavailable)."""
+    try:
+        status = Path("/proc/self/status").read_text()
+    except OSError:
+        return 0
+    match = re.search(r"VmHWM:\s+(\d+) kB", status)
+    return int(match.group(1)) * 1024 if match else 0
+
+
+def _eligible(points: _Points, classes: tuple[int, ...] | None) -> np.ndarray:
+    """(N,) bool: points a stage may judge (not already noise or withheld, in ``classes``)."""
+    ok = np.ones(len(points.gxyz), bool)
+    cls = points.attrs.get("classification")
+    if cls is not None:
+        ok &= ~np.isin(cls, NOISE_CLASSES)
+        if classes is not None:
+            ok &= np.isin(cls, classes)
+    withheld = points.attrs.get("withheld")
+    if withheld is not None:
+        ok &= withheld == 0
+    return ok
+
+
+def _mark_noise(points: _Points, noise: np.ndarray, cfg: TaskConfig) -> _Points:
+    """Apply ``noise_action`` to the points where ``noise: (N,) bool``."""
+    if cfg.noise_action == "remove":
+        return points.take(~noise)
+    name, value = ("classification", 18 if cfg.high_noise else 7) if cfg.noise_action == "classify" \
+        else ("withheld", 1)
+    points.attrs[name] = points.attrs[name].copy()
+    points.attrs[name][noise] = value
+    return points
+
+
+def _generated(points: _Points, elig: np.ndarray, new: np.ndarray, origin: np.ndarray,
+               owns: Any) -> _Points:
+    """Points for ``new: (M, 3)`` tile-local generated coordinates, attributes from the nearest
+    eligible input point; ``owns(global_xyz, nearest_is_core) -> (M,) bool`` decides the core."""
+    rows = np.flatnonzero(elig)
+    _, nearest = cKDTree(points.local[rows]).query(new, k=1)
+    src = rows[np.asarray(nearest, dtype=np.int64)]
+    attrs = {k: v[src].copy() for k, v in points.attrs.items()}
+    if "synthetic" in attrs:
+        attrs["synthetic"][:] = 1
+    gxyz = new + origin
+    return _Points(gxyz, new, attrs, owns(gxyz, points.core[src]), points.source[src], np.full(len(new), -1, np.int64))
+
+
+def _guarded(name: str, where: str, fn: Any, *args: Any) -> Any:
+    """``fn(*args)``; a failure that is not already a pcstream error names the stage and tile."""
+    try:
+        return fn(*args)
+    except PcstreamError:
+        raise
+    except Exception as exc:
+        raise ProcessingError(f"{name}: failed on {where}: {type(exc).__name__}: {exc}") from exc
+
+
+def _call(stage: Stage, xyz: np.ndarray, attrs: dict[str, np.ndarray], ctx: StageContext, where: str) -> StageResult:
+    """``stage.run`` with its result's shapes checked."""
+    result: StageResult = _guarded(stage.name, where, stage.run, xyz, attrs, ctx)
+    if result.keep is not None and np.shape(result.keep) != (len(xyz),):
+        raise ProcessingError(f"{stage.name}: keep has shape {np.shape(result.keep)} for {len(xyz)} points ({where})")
+    if result.generated is not None and (np.ndim(result.generated) != 2 or np.shape(result.generated)[1] != 3):
+        raise ProcessingError(f"{stage.name}: generated has shape {np.shape(result.generated)}, "
+                              f"expected (M, 3) ({where})")
+    return result
+
+
+def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: np.ndarray, owns: Any,
+                 log: list[dict[str, Any]], where: str) -> _Points:
+    """Run ``stages`` in order on ``points``; appends one record per stage to ``log``."""
+    for i, stage in enumerate(stages):
+        elig = _eligible(points, cfg.classes)
+        stat = cfg.stats[i] if i < len(cfg.stats) else None
+        ctx = StageContext(core=points.core[elig], spacing=cfg.spacing, stat=stat,
+                           options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
+        start = time.perf_counter()
+        result = _call(stage, points.local[elig], {k: v[elig] for k, v in points.attrs.items()}, ctx, where)
+        entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0}
+        gen = None
+        if result.generated is not None and len(result.generated) and elig.any():
+            gen = _generated(points, elig, np.asarray(result.generated, np.float64), origin, owns)
+            entry["generated"] = int(gen.core.sum())
+        if result.keep is not None:
+            noise = np.zeros(len(points.gxyz), bool)
+            noise[elig] = ~np.asarray(result.keep, bool)
+            entry["removed"] = int((noise & points.core).sum())
+            points = _mark_noise(points, noise, cfg)
+        if gen is not None:
+            points = points.append(gen)
+        entry["seconds"] = time.perf_counter() - start
+        log.append(entry)
+    return points
+
+
+def _load(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.ndarray, Any]:
+    """The tile's rows as a working set, its origin, and the core rule for generated points."""
+    store = TileStore.open(cfg.store)
+    data = store.load(spec.tile)
+    core = ~data.halo
+    if spec.parts > 1:
+        rank = np.cumsum(core) - 1
+        n = int(core.sum())
+        core &= (rank >= spec.part * n // spec.parts) & (rank < (spec.part + 1) * n // spec.parts)
+    origin = store.grid.core_box(spec.tile)[0]
+    points = _Points(data.xyz, data.xyz - origin, data.attrs, core, data.source, data.source_index)
+
+    def owns(gxyz: np.ndarray, nearest_is_core: np.ndarray) -> np.ndarray:
+        # a tile split by index shares its box among parts: a part keeps what its own points made
+        mine = store.grid.owner(gxyz) == spec.tile
+        return mine & nearest_is_core if spec.parts > 1 else mine
+
+    return store, points, origin, owns
+
+
+def _where(spec: TaskSpec) -> str:
+    return f"tile {spec.tile}" + (f" part {spec.part + 1}/{spec.parts}" if spec.parts > 1 else "")
+
+
+def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
+    """The partial global statistic of stage ``stage_index`` on this task's core points."""
+    _, points, origin, owns = _load(cfg, spec)
+    stages = [get_stage(name) for name in cfg.stages]
+    points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], _where(spec))
+    elig = _eligible(points, cfg.classes)
+    stage = stages[stage_index]
+    assert stage.global_stat is not None
+    ctx = StageContext(core=points.core[elig], spacing=cfg.spacing,
+                       options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
+    return _guarded(stage.name, _where(spec), stage.global_stat.partial, points.local[elig],
+                    {k: v[elig] for k, v in points.attrs.items()}, ctx)
+
+
+def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
+    """Process one task and write its result (skipped when its marker exists); its info."""
+    done = read_marker(Path(cfg.store), spec.tile, spec.part)
+    if done is not None:
+        return {**done, "skipped": True}
+    store, points, origin, owns = _load(cfg, spec)
+    log: list[dict[str, Any]] = []
+    n_core = int(points.core.sum())
+    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, _where(spec))
+    kept = points.take(points.core)
+    out = TileData(kept.gxyz, kept.attrs, np.zeros(len(kept.gxyz), bool), kept.source, kept.index)
+    info = {"tile": spec.tile, "part": spec.part, "input": n_core, "stages": log, "vmhwm": vm_hwm()}
+    write_result(store.path, spec.tile, spec.part, out, info)
+    return {**info, "points": len(kept.gxyz), "skipped": False}

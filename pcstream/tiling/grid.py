@@ -1,0 +1,238 @@
+"""The tile grid: half-open core boxes, one owner per point, halo memberships.
+
+A :class:`TileGrid` is a regular grid of ``shape = (nx, ny, nz)`` tiles (``nz = 1`` for a
+2-D grid in XY). Tile ``t = (ix * ny + iy) * nz + iz`` owns the half-open box
+``[origin + i * size, origin + (i + 1) * size)`` on every axis; the first and last tile of
+an axis extend to infinity, so points on the global maximum face and points outside the
+planned bounds are clamped into edge tiles and every point has exactly one owner.
+
+When the source is LAS-like (``scale``/``offset`` given) every comparison is made on the
+raw integers ``round((x - offset) / scale)`` against integer tile edges, so ownership never
+depends on floating-point rounding and generated points are judged on the integers the
+writer will store.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from pcstream._typing import FloatArray, IntArray, as_points
+
+__all__ = ["TileGrid", "HaloCopies", "grid_for", "halo_widths", "tile_counts", "coarse_counts"]
+
+
+class HaloCopies(NamedTuple):
+    """Halo memberships of a batch of points: ``point[i]`` lies in the halo of ``tile[i]``.
+
+    point: (H,) int64 index into the batch; tile: (H,) int64 tile id (never the owner).
+    """
+
+    point: IntArray
+    tile: IntArray
+
+
+@dataclass(frozen=True)
+class TileGrid:
+    """A regular tile grid in the comparison frame (raw integers when ``scale`` is set).
+
+    origin, size: (3,) grid corner and tile edge lengths, in raw units when ``scale`` is
+    set (integers) else in coordinate units. shape: tiles per axis. halo: (3,) halo width
+    per axis in the same units. scale, offset: (3,) LAS quantisation or None.
+    """
+
+    origin: tuple[float, float, float]
+    size: tuple[float, float, float]
+    shape: tuple[int, int, int]
+    halo: tuple[float, float, float]
+    scale: tuple[float, float, float] | None = None
+    offset: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if any(n < 1 for n in self.shape):
+            raise ValueError(f"shape: expected at least one tile per axis, got {self.shape}")
+        if any(not s > 0 for s in self.size):
+            raise ValueError(f"size: expected positive tile edges, got {self.size}")
+        if any(h < 0 for h in self.halo):
+            raise ValueError(f"halo: expected non-negative widths, got {self.halo}")
+
+    @property
+    def count(self) -> int:
+        return int(np.prod(self.shape))
+
+    def as_dict(self) -> dict[str, list[float] | None]:
+        """JSON-able fields (``TileGrid(**{k: tuple(v)...})`` rebuilds the grid)."""
+        return {k: list(v) if v is not None else None for k, v in self.__dict__.items()}
+
+    def frame(self, xyz: FloatArray) -> np.ndarray:
+        """(N, 3) coordinates in the comparison frame: int64 raw integers or float64."""
+        xyz = as_points("xyz", xyz)
+        if self.scale is None:
+            return xyz
+        return np.round((xyz - np.asarray(self.offset)) / np.asarray(self.scale)).astype(np.int64)
+
+    def _cells(self, q: np.ndarray, shift: np.ndarray | float = 0.0) -> IntArray:
+        """Clamped per-axis tile index of ``q + shift``, (N, 3) int64."""
+        origin, size = np.asarray(self.origin), np.asarray(self.size)
+        if self.scale is None:
+            cells = np.floor((q + shift - origin) / size).astype(np.int64)
+        else:
+            cells = (q + np.asarray(shift, dtype=np.int64) - origin.astype(np.int64)) // size.astype(np.int64)
+        return np.clip(cells, 0, np.asarray(self.shape) - 1)
+
+    def _ids(self, cells: IntArray) -> IntArray:
+        _, ny, nz = self.shape
+        return (cells[:, 0] * ny + cells[:, 1]) * nz + cells[:, 2]
+
+    def owner(self, xyz: FloatArray) -> IntArray:
+        """(N,) int64 id of the tile whose core owns each point of ``xyz: (N, 3) float64``."""
+        return self._ids(self._cells(self.frame(xyz)))
+
+    def halo_copies(self, xyz: FloatArray) -> HaloCopies:
+        """Every (point, tile) pair where the point lies in the tile's halo but not its core.
+
+        A point is in tile t's halo when, on every axis, it lies within ``halo`` of t's core
+        interval (a box test, a superset of the Euclidean neighbourhood).
+        """
+        return self.assign(xyz)[1]
+
+    def assign(self, xyz: FloatArray) -> tuple[IntArray, HaloCopies]:
+        """:meth:`owner` and :meth:`halo_copies` of ``xyz`` at once (one pass over the frame)."""
+        q = self.frame(xyz)
+        cells = self._cells(q)
+        own = self._ids(cells)
+        if not any(self.halo):
+            return own, HaloCopies(np.empty(0, np.int64), np.empty(0, np.int64))
+        halo = np.asarray(self.halo)
+        if self.scale is not None:
+            halo = halo.astype(np.int64)
+        lo, hi = self._cells(q, -halo), self._cells(q, halo)
+        near = np.flatnonzero((lo != hi).any(axis=1))  # points whose halo box reaches another tile
+        lo, hi, own_near = lo[near], hi[near], own[near]
+        points, tiles = [np.empty(0, np.int64)], [np.empty(0, np.int64)]
+        span = (hi - lo).max(axis=0) if len(near) else np.zeros(3, np.int64)
+        for d in np.ndindex(*(span + 1)):
+            cand = lo + np.asarray(d)
+            ids = self._ids(cand)
+            ok = (cand <= hi).all(axis=1) & (ids != own_near)
+            points.append(near[ok])
+            tiles.append(ids[ok])
+        point, tile = np.concatenate(points), np.concatenate(tiles)
+        order = np.lexsort((tile, point))
+        return own, HaloCopies(point[order], tile[order])
+
+    def coarsen(self, factor: int) -> "TileGrid":
+        """The grid whose tiles are ``factor`` tiles of this one per axis (same origin)."""
+        dims = 3 if self.shape[2] > 1 else 2
+        size = tuple(s * factor if a < dims else s for a, s in enumerate(self.size))
+        shape = tuple(-(-n // factor) for n in self.shape)
+        return TileGrid(self.origin, _vec(size), _ivec(shape), self.halo, self.scale, self.offset)
+
+    def cell_of(self, tile: int) -> tuple[int, int, int]:
+        """(ix, iy, iz) of tile id ``tile``."""
+        ix, rest = divmod(int(tile), self.shape[1] * self.shape[2])
+        iy, iz = divmod(rest, self.shape[2])
+        return ix, iy, iz
+
+    def core_box(self, tile: int) -> tuple[FloatArray, FloatArray]:
+        """(3,), (3,) float64 lower and upper corner of ``tile``'s core in coordinate units
+        (before clamping: edge tiles also own what lies beyond)."""
+        cell = np.asarray(self.cell_of(tile), dtype=np.float64)
+        lo = np.asarray(self.origin) + cell * np.asarray(self.size)
+        hi = lo + np.asarray(self.size)
+        if self.scale is None:
+            return lo, hi
+        scale, offset = np.asarray(self.scale), np.asarray(self.offset)
+        return lo * scale + offset, hi * scale + offset
+
+    def neighbours(self, tile: int) -> list[int]:
+        """Ids of the tiles whose halo can overlap ``tile``'s core (excluding ``tile``)."""
+        reach = [math.ceil(h / s) for h, s in zip(self.halo, self.size)]
+        cell = self.cell_of(tile)
+        out = []
+        for d in np.ndindex(*(2 * r + 1 for r in reach)):
+            c = [ci + di - r for ci, di, r in zip(cell, d, reach)]
+            if all(0 <= ci < n for ci, n in zip(c, self.shape)) and tuple(c) != cell:
+                out.append(int(self._ids(np.asarray([c]))[0]))
+        return out
+
+
+def grid_for(lo: FloatArray, hi: FloatArray, *, count: int, tile_points: int, halo: float,
+             scale: FloatArray | None = None, offset: FloatArray | None = None, refine: int = 1) -> TileGrid:
+    """A grid over the box ``lo``-``hi`` ((3,) float64) with about ``tile_points`` per tile
+    (at uniform density), each tile then cut into ``refine`` parts per grid axis.
+
+    The grid is 2-D in XY unless the z extent exceeds the 2-D tile edge, then 3-D with
+    cubic tiles. Tile edges are whole raw units when ``scale`` is given.
+    """
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not (hi >= lo).all():
+        raise ValueError(f"lo, hi: expected (3,) corners with hi >= lo, got {lo} and {hi}")
+    if tile_points < 1 or count < 0:
+        raise ValueError(f"tile_points: expected >= 1 (and count >= 0), got {tile_points} ({count=})")
+    tiles_wanted = max(1.0, count / tile_points)
+    extent = hi - lo
+    side = _side(extent, [0, 1], tiles_wanted)
+    active = [0, 1, 2] if extent[2] > side else [0, 1]
+    if len(active) == 3:
+        side = _side(extent, active, tiles_wanted)
+    shape = [max(1, math.ceil(extent[a] / side - 1e-9)) if a in active else 1 for a in range(3)]
+    shape = [n * refine if a in active else 1 for a, n in enumerate(shape)]
+    halo3 = halo_widths(halo, scale)
+    if scale is None:
+        size = np.where(hi > lo, (hi - lo) / np.asarray(shape), 1.0)
+        return TileGrid(_vec(lo), _vec(size), _ivec(shape), halo3)
+    scale, offset = np.asarray(scale, np.float64), np.asarray(offset, np.float64)
+    lo_raw = np.floor((lo - offset) / scale).astype(np.int64)
+    hi_raw = np.ceil((hi - offset) / scale).astype(np.int64)
+    size_raw = np.maximum(1, -(-(hi_raw - lo_raw + 1) // np.asarray(shape)))
+    return TileGrid(_vec(lo_raw), _vec(size_raw), _ivec(shape), halo3, _vec(scale), _vec(offset))
+
+
+def _vec(values: Any) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
+def _ivec(values: Any) -> tuple[int, int, int]:
+    x, y, z = (int(v) for v in values)
+    return x, y, z
+
+
+def halo_widths(halo: float, scale: FloatArray | None = None) -> tuple[float, float, float]:
+    """Per-axis halo width in the grid's frame for a halo radius ``halo`` (coordinate units):
+    whole raw units plus one when ``scale`` is given, else ``halo`` with a relative margin,
+    so that rounding never leaves a neighbour out of the box test."""
+    halo3 = np.full(3, float(halo))
+    if scale is None:
+        return _vec(halo3 * (1 + 1e-9))
+    return _vec(np.ceil(halo3 / np.asarray(scale, np.float64)) + (halo3 > 0))
+
+
+def _side(extent: FloatArray, axes: list[int], tiles: float) -> float:
+    """Edge of cubic tiles over ``axes`` giving about ``tiles`` tiles; an axis shorter than the
+    edge gets one tile and the others share the count."""
+    axes = [a for a in axes if extent[a] > 0]
+    while axes:
+        side = float(np.prod(extent[axes]) / tiles) ** (1 / len(axes))
+        short = [a for a in axes if extent[a] < side]
+        if not short:
+            return side
+        axes = [a for a in axes if a not in short]
+    return float(extent.max()) or 1.0
+
+
+def tile_counts(grid: TileGrid, owner: IntArray) -> IntArray:
+    """(T,) int64 number of owned points per tile from ``owner: (N,) int64`` tile ids."""
+    return np.bincount(owner, minlength=grid.count).astype(np.int64)
+
+
+def coarse_counts(grid: TileGrid, counts: IntArray, factor: int) -> IntArray:
+    """(T',) int64 owned counts on ``grid.coarsen(factor)`` from ``counts: (T,)`` on ``grid``."""
+    coarse = grid.coarsen(factor)
+    cells = np.stack(np.unravel_index(np.arange(grid.count), grid.shape), axis=1)
+    dims = 3 if grid.shape[2] > 1 else 2
+    cells[:, :dims] //= factor
+    return np.bincount(coarse._ids(cells), weights=counts, minlength=coarse.count).astype(np.int64)

@@ -1,0 +1,115 @@
+"""Real Dask schedulers: a LocalCluster under a memory budget, a `dask scheduler` with two
+`dask worker` processes on 127.0.0.1, a dead address, Ctrl-C leaving no worker behind."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import psutil
+import pytest
+
+from pcstream.engine import run
+from pcstream.errors import InputError
+
+DASK = Path(sys.executable).with_name("dask")
+COMMON = dict(stages=("none",), tile_points=11_000, quiet=True)
+
+
+def _sync_output(src: Path, out: Path) -> bytes:
+    run(src, out, scheduler="sync", memory="1GiB", **COMMON)
+    return out.read_bytes()
+
+
+def test_local_cluster_stays_under_the_budget_and_matches_sync(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")
+    report = run(src, tmp_path / "local.laz", memory="1GiB", report=str(tmp_path / "report.json"), **COMMON)
+    assert report["tiles"]["tasks"] >= 8
+    assert any(k.startswith("worker") for k in report["peak_rss_bytes"]["processes"])
+    assert 0 < report["peak_rss_bytes"]["total"] < 2**30
+    assert report["config"]["memory"] == "1GiB" and (tmp_path / "report.json").exists()
+    assert (tmp_path / "local.laz").read_bytes() == _sync_output(src, tmp_path / "sync.laz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["local.laz", "report.json", "sync.laz"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def dask_cluster(tmp_path: Path) -> Iterator[str]:
+    """A `dask scheduler` and two one-thread `dask worker` processes; their address."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    logs = open(tmp_path / "dask.log", "w")
+    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=logs, stderr=logs)]
+    time.sleep(1.5)
+    procs += [subprocess.Popen([str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
+                                "--local-directory", str(tmp_path / f"w{i}")], stdout=logs, stderr=logs)
+              for i in range(2)]
+    try:
+        from distributed import Client
+
+        with Client(address, timeout="20s", set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=30)
+        yield address
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+        for proc in procs:
+            proc.wait(timeout=30)
+        logs.close()
+
+
+@pytest.mark.slow
+def test_remote_scheduler_with_two_workers_matches_sync(tmp_path: Path, shared, dask_cluster: str) -> None:
+    src = shared("las", "autzen_trim.laz")
+    report = run(src, tmp_path / "remote.laz", scheduler=dask_cluster, memory="1GiB", **COMMON)
+    assert sum(k.startswith("worker") for k in report["peak_rss_bytes"]["processes"]) == 2
+    assert (tmp_path / "remote.laz").read_bytes() == _sync_output(src, tmp_path / "sync.laz")
+
+
+def test_a_dead_scheduler_address_fails_within_10_s(tmp_path: Path, shared) -> None:
+    start = time.monotonic()
+    with pytest.raises(InputError, match="cannot reach tcp://127.0.0.1"):
+        run(shared("las", "simple.las"), tmp_path / "o.las", scheduler=f"tcp://127.0.0.1:{_free_port()}", **COMMON)
+    assert time.monotonic() - start < 10
+    assert list(tmp_path.iterdir()) == []
+
+
+SCRIPT = """
+import sys
+from pcstream.engine import run
+if __name__ == "__main__":
+    run(sys.argv[1], sys.argv[2], stages=("none",), tile_points=200, memory="1GiB", quiet=True)
+"""
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_local_cluster_and_its_workers(tmp_path: Path, shared) -> None:
+    src = shared("las", "simple.las")
+    script = tmp_path / "run_local.py"
+    script.write_text(SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(src), str(tmp_path / "o.las")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    parent = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 60
+    while not [c for c in parent.children(recursive=True) if "spawn" in " ".join(c.cmdline())]:
+        assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    workers = parent.children(recursive=True)
+    start = time.monotonic()
+    os.kill(proc.pid, signal.SIGINT)
+    proc.communicate(timeout=30)
+    assert time.monotonic() - start < 15 and proc.returncode != 0
+    time.sleep(0.5)
+    assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
+    assert not (tmp_path / "o.las").exists()

@@ -1,0 +1,179 @@
+"""The engine with the identity stage: every input point out once, unchanged; plan; refusals."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from pcstream.engine import RunOptions, run
+from pcstream.engine import _check_request as check_request
+from pcstream.engine.plan import survey
+from pcstream.errors import InputError
+from pcstream.stages import get_stage
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# fullwave.laz (point format 10) points into a .wdp waveform file the shared data lacks: the LAS
+# writer refuses it; the two largest files are left to the slow run.
+LARGE = {"las_with_several_extra_byte_bloc.laz", "lone-star.laz"}
+LAS_FILES = sorted(p.name for p in DATA.joinpath("las").glob("*.la[sz]") if p.name != "fullwave.laz") \
+    if DATA.exists() else []
+
+
+def _sorted_records(path: Path) -> tuple[laspy.LasData, np.ndarray]:
+    las = laspy.read(path)
+    return las, np.lexsort([np.asarray(las[d]) for d in ("gps_time", "Z", "Y", "X") if d in las.point_format.dimension_names])
+
+
+def assert_same_points(src: Path, out: Path) -> None:
+    """Sorted raw X/Y/Z and every dimension equal; header fields that must round-trip equal."""
+    a, ka = _sorted_records(src)
+    b, kb = _sorted_records(out)
+    assert len(a.points) == len(b.points)
+    assert list(a.point_format.dimension_names) == list(b.point_format.dimension_names)
+    for dim in a.point_format.dimension_names:
+        assert np.array_equal(np.asarray(a[dim])[ka], np.asarray(b[dim])[kb]), dim
+    ha, hb = a.header, b.header
+    assert (ha.version, ha.point_format.id, ha.point_count) == (hb.version, hb.point_format.id, hb.point_count)
+    assert np.array_equal(ha.scales, hb.scales) and np.array_equal(ha.offsets, hb.offsets)
+    def vlrs(header: laspy.LasHeader) -> list[tuple[str, int]]:  # a COPC index does not describe the output
+        return [(v.user_id, v.record_id) for v in header.vlrs if v.user_id != "copc"]
+
+    assert vlrs(ha) == vlrs(hb)
+
+
+def _count(path: Path) -> int:
+    with laspy.open(path) as las:
+        return int(las.header.point_count)
+
+
+def _tile_points(path: Path) -> int:
+    return max(50, _count(path) // 10)
+
+
+def _identity(path: Path, out: Path, **kw: object) -> dict:
+    options = dict(stages=("none",), scheduler="sync", tile_points=_tile_points(path), quiet=True)
+    return run(path, out, **{**options, **kw})
+
+
+@pytest.mark.parametrize("name", [n if n not in LARGE else pytest.param(n, marks=pytest.mark.slow) for n in LAS_FILES])
+def test_identity_round_trips_every_las_file(tmp_path: Path, shared, name: str) -> None:
+    src = shared("las", name)
+    out = tmp_path / f"out{src.suffix}"
+    report = _identity(src, out)
+    assert report["tiles"]["tasks"] >= 8
+    assert report["input_points"] == report["output_points"] == _count(src)
+    assert_same_points(src, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]  # store removed, no partial file
+
+
+def test_points_outside_the_header_bounds_are_kept(tmp_path: Path, shared) -> None:
+    src = shared("las", "test1_4.las")
+    las = laspy.read(src)
+    xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+    assert ((xyz < las.header.mins) | (xyz > las.header.maxs)).any()
+    _identity(src, tmp_path / "out.las")
+    assert_same_points(src, tmp_path / "out.las")
+
+
+def test_two_runs_give_identical_bytes(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")
+    _identity(src, tmp_path / "a.laz")
+    _identity(src, tmp_path / "b.laz")
+    assert (tmp_path / "a.laz").read_bytes() == (tmp_path / "b.laz").read_bytes()
+
+
+def test_the_tile_store_is_kept_on_request_and_sorted_by_tile(tmp_path: Path, shared) -> None:
+    src = shared("las", "simple.las")
+    _identity(src, tmp_path / "out.las", keep_tiles=True, tile_store=str(tmp_path / "store"))
+    from pcstream.tiling.store import TileStore
+
+    store = TileStore.open(tmp_path / "store")
+    owned = sum(int((~store.load(t).halo).sum()) for t in range(store.grid.count))
+    assert owned == 1065 and store.attrs["tiled"]
+    header = store.attrs["headers"][0]
+    assert header["count"] == 1065 and "pcstream_las" in header["meta"] and header["scale"] == [0.01, 0.01, 0.01]
+    assert store.attrs["fingerprint"]["options"]["tile_points"] == _tile_points(src)
+
+
+def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, shared, capsys: pytest.CaptureFixture) -> None:
+    src = shared("las", "autzen_trim.laz")
+    report = _identity(src, tmp_path / "out.laz", dry_run=True)
+    text = capsys.readouterr().out
+    for word in ("tiles:", "points per tile", "halo", "workers", "memory per worker", "memory total", "disk"):
+        assert word in text
+    assert report["dry_run"] and list(tmp_path.iterdir()) == []
+
+
+def test_a_budget_too_small_is_refused_before_any_work(tmp_path: Path, shared) -> None:
+    src = shared("las", "simple.las")
+    with pytest.raises(InputError, match="memory: 64MiB is too small"):
+        run(src, tmp_path / "out.las", stages=("none",), memory="64MiB", quiet=True)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plan_fits_the_budget_and_splits_dense_tiles(shared) -> None:
+    from pcstream.engine.plan import make_plan
+
+    sv = survey([str(shared("las", "autzen_trim.laz"))])
+    stages = [get_stage("none")]
+    small = make_plan(sv, stages, RunOptions(stages=("none",), memory="400MiB"), cores=2)
+    large = make_plan(sv, stages, RunOptions(stages=("none",), memory="8GiB"), cores=2)
+    for plan in (small, large):
+        assert plan.est_total <= plan.budget
+        assert plan.counts.sum() == 110_000
+    assert small.counts.max() <= large.counts.max()
+    with pytest.raises(InputError, match="tile_points"):
+        make_plan(sv, stages, RunOptions(stages=("none",), memory="400MiB", tile_points=10**8), cores=2)
+
+
+def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dataclasses
+
+    import pcstream.stages
+    from pcstream.engine.plan import make_plan
+    from pcstream.io import CloudHeader, PointChunk, write
+
+    # a stage this hungry leaves room for about 3k rows per task
+    monkeypatch.setattr(pcstream.stages, "IDENTITY", dataclasses.replace(pcstream.stages.IDENTITY, bytes_per_point=3e4))
+    path = tmp_path / "same.xyz"
+    write(path, PointChunk(np.ones((12_000, 3))), CloudHeader(format="xyz", count=12_000))
+    plan = make_plan(survey([str(path)]), [get_stage("none")],
+                     RunOptions(stages=("none",), memory="300MiB", scheduler="sync"))
+    assert plan.tasks[0].parts > 1 and len(plan.tasks) == plan.tasks[0].parts
+    report = run(path, tmp_path / "out.xyz", stages=("none",), memory="300MiB", scheduler="sync", quiet=True)
+    assert report["output_points"] == 12_000 and report["tiles"]["tasks"] == plan.tasks[0].parts
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(stages=()), "stages"), (dict(stages=("nope",)), "stages"), (dict(memory="lots"), "memory"),
+    (dict(workers=0), "workers"), (dict(scheduler="udp://x"), "scheduler"), (dict(noise_action="burn"), "noise_action"),
+    (dict(classes=(300,)), "classes"), (dict(dedup_tolerance=2.0), "dedup_tolerance"), (dict(colour="red"), "colour"),
+    (dict(stages=("none",), stage_options={"tpdn": {}}), "stage_options"),
+])
+def test_bad_options_are_refused_naming_the_option(bad: dict, match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        RunOptions().with_overrides(**bad)
+
+
+def test_requests_the_input_cannot_meet_are_refused(shared, tmp_path: Path) -> None:
+    sv = survey([str(shared("las", "simple.las"))])  # LAS 1.2, point format 3
+    none = [get_stage("none")]
+    with pytest.raises(InputError, match="high_noise"):
+        check_request(sv, none, RunOptions(stages=("none",), noise_action="classify", high_noise=True), tmp_path / "o.las")
+    big = type(sv)(sv.paths, sv.headers, 2**32, sv.lo, sv.hi, sv.spacing)
+    with pytest.raises(InputError, match="las_version='1.4'"):
+        check_request(big, none, RunOptions(stages=("none",)), tmp_path / "o.las")
+    check_request(big, none, RunOptions(stages=("none",), las_version="1.4"), tmp_path / "o.las")
+    xyz = tmp_path / "p.xyz"
+    xyz.write_text("0 0 0\n1 1 1\n")
+    with pytest.raises(InputError, match="classification"):
+        check_request(survey([str(xyz)]), none, RunOptions(stages=("none",), noise_action="classify"), tmp_path / "o.xyz")
+
+
+def test_every_option_is_declared_with_help_and_flag() -> None:
+    from pcstream.engine.options import option_fields
+
+    for f in option_fields():
+        assert f.metadata["help"] and f.metadata["flag"].startswith("--") and "fingerprint" in f.metadata
