@@ -70,7 +70,7 @@ def _convert_one(src: Path, dst: Path, chunk_size: int, options: WriteOptions) -
         result = convert(src, dst, chunk_size=chunk_size, options=options, quiet=True)
     except (PcstreamError, OSError) as error:
         return BatchEntry(str(src), str(dst), None, "failed", str(error), stat.st_size, stat.st_mtime_ns, None)
-    return BatchEntry(str(src), str(dst), result.count, "ok", None, stat.st_size, stat.st_mtime_ns, dst.stat().st_size)
+    return BatchEntry(str(src), str(dst), result.points, "ok", None, stat.st_size, stat.st_mtime_ns, dst.stat().st_size)
 
 
 def _load_manifest(out_dir: Path) -> dict[str, BatchEntry]:

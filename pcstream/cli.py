@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import tomllib
@@ -32,7 +33,8 @@ class _Parser(argparse.ArgumentParser):
     """An ArgumentParser whose options are recorded with their defaults, for config merging."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, argument_default=argparse.SUPPRESS, **kwargs)
+        kwargs["argument_default"] = argparse.SUPPRESS
+        super().__init__(*args, **kwargs)
         self.option_defaults: dict[str, Any] = {}
 
     def option(self, *flags: str, default: Any = None, **kwargs: Any) -> None:
@@ -190,7 +192,7 @@ def _cmd_convert(config: dict[str, Any]) -> int:
         result = convert(config["inputs"][0], output, chunk_size=config["chunk_size"], options=options,
                          quiet=config["quiet"])
         dropped = f" ({result.dropped:,} invalid points dropped)" if result.dropped else ""
-        log.info("%s: %s points written%s", result.output, f"{result.count:,}", dropped)
+        log.info("%s: %s points written%s", result.output, f"{result.points:,}", dropped)
         return 0
     from pcstream.batch import MANIFEST_NAME, batch_convert, expand_inputs
 
@@ -219,7 +221,8 @@ def _engine_inputs(config: dict[str, Any]) -> list[Path]:
 def _engine(config: dict[str, Any], **fixed: Any) -> int:
     from pcstream.engine import run
 
-    report = run(_engine_inputs(config), config["output"], options=run_options_from(config, **fixed))
+    inputs: list[str | os.PathLike[str]] = list(_engine_inputs(config))
+    report = run(inputs, config["output"], options=run_options_from(config, **fixed))
     if not report.get("dry_run"):
         log.info("%s: %s points in, %s out", config["output"], f"{report['input_points']:,}",
                  f"{report['output_points']:,}")

@@ -30,7 +30,7 @@ def _comma(kind: type) -> Any:
 def _default(field: Field[Any]) -> Any:
     if field.default is not MISSING:
         return field.default
-    return field.default_factory()  # type: ignore[misc]
+    return field.default_factory()  # type: ignore[misc,operator]
 
 
 def _argparse_kwargs(field: Field[Any]) -> dict[str, Any]:

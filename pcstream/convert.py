@@ -13,11 +13,11 @@ __all__ = ["ConvertResult", "convert", "same_file"]
 
 
 class ConvertResult(NamedTuple):
-    """count: points written; dropped: invalid points dropped (``drop_invalid``)."""
+    """points: points written; dropped: invalid points dropped (``drop_invalid``)."""
 
     source: Path
     output: Path
-    count: int
+    points: int
     dropped: int
 
 
