@@ -1,0 +1,12 @@
+"""Denoising: TPDn (triangulation-based, parameter-free) and the SOR / radius baselines.
+
+Stage declarations live in :mod:`pcstream.denoise.stage` (imported by the engine by name).
+"""
+from __future__ import annotations
+
+from pcstream.denoise.outliers import radius_outlier, sor
+from pcstream.denoise.threshold import Histograms, ThresholdFit, Thresholds
+from pcstream.denoise.tpdn import DenoiseResult, denoise, tpdn_partial
+
+__all__ = ["denoise", "tpdn_partial", "DenoiseResult", "Histograms", "Thresholds", "ThresholdFit", "sor",
+           "radius_outlier"]

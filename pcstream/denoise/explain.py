@@ -1,0 +1,67 @@
+"""What TPDn decided and why: its fitted histograms, polynomials and thresholds as JSON and
+a PNG (matplotlib, Agg backend, imported only here)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pcstream._typing import PathLikeStr
+from pcstream.denoise.threshold import DEGREES, ThresholdFit, Thresholds
+
+__all__ = ["fit_to_dict", "thresholds_to_dict", "write_explanation"]
+
+_UNITS = {"angle": "median dihedral angle of incident triangles (degrees)",
+          "size": "normalised patch size log2((r / spacing)^2)"}
+
+
+def fit_to_dict(fit: ThresholdFit) -> dict[str, Any]:
+    """A JSON-ready dict of one feature's fit (arrays as lists, AICs by degree)."""
+    return {"edges": fit.edges.tolist(), "counts": fit.counts.tolist(), "range": [fit.lo, fit.hi],
+            "degree": fit.degree, "coefficients": fit.coefficients.tolist(),
+            "aic": {str(d): (None if not np.isfinite(a) else float(a)) for d, a in zip(DEGREES, fit.aics)},
+            "mode": fit.mode, "threshold": fit.threshold, "spread": fit.spread,
+            "soft_centre": fit.threshold + fit.spread, "fallback": fit.fallback}
+
+
+def thresholds_to_dict(thresholds: Thresholds) -> dict[str, Any]:
+    """Both features' fits by name (None for a feature that was not fitted)."""
+    return {name: (None if fit is None else fit_to_dict(fit) | {"feature": _UNITS[name]})
+            for name, fit in zip(Thresholds._fields, thresholds)}
+
+
+def write_explanation(thresholds: Thresholds, prefix: PathLikeStr, *, title: str = "TPDn") -> tuple[Path, Path]:
+    """Write ``<prefix>.json`` and ``<prefix>.png``; returns both paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    base = Path(prefix)
+    base.parent.mkdir(parents=True, exist_ok=True)
+    json_path, png_path = base.with_suffix(".json"), base.with_suffix(".png")
+    json_path.write_text(json.dumps(thresholds_to_dict(thresholds), indent=1))
+    fig, axes = plt.subplots(1, len(Thresholds._fields), figsize=(11, 4))
+    for ax, name, fit in zip(np.atleast_1d(axes), Thresholds._fields, thresholds):
+        ax.set_xlabel(_UNITS[name])
+        if fit is None:
+            ax.set_title(f"{name}: not fitted (too few samples)")
+            continue
+        centres = 0.5 * (fit.edges[:-1] + fit.edges[1:])
+        ax.bar(centres, fit.counts, width=np.diff(fit.edges), color="0.8", label="histogram")
+        if fit.degree:
+            poly = np.polynomial.Polynomial(fit.coefficients, domain=[fit.lo, fit.hi])
+            x = np.linspace(fit.lo, fit.hi, 400)
+            ax.plot(x, poly(x), color="C0", label=f"degree {fit.degree} (min AIC)")
+        for value, style, label in ((fit.mode, ":", "mode"), (fit.threshold, "--", "inflection"),
+                                    (fit.threshold + fit.spread, "-", "soft-threshold centre")):
+            ax.axvline(value, color="C3", linestyle=style, label=f"{label} {value:.3g}")
+        ax.set_title(f"{name}{' (fallback: mode + 2 MAD)' if fit.fallback else ''}")
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return json_path, png_path

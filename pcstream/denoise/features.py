@@ -1,0 +1,119 @@
+"""TPDn's geometric features: normal variation on the triangulation, and patch size.
+
+Letters: N points, T triangles, E adjacent triangle pairs, K neighbours.
+
+Per triangle t:
+
+* ``dihedral``: the mean, over the triangles sharing an edge with t, of the angle between
+  the two face normals, folded to [0°, 90°] because GP3-style normals are unoriented (the
+  mean, not the max, so one noisy neighbour does not flag a clean triangle); 90° for a
+  triangle with no neighbour across any edge;
+* ``area`` (coordinate units²).
+
+Per point:
+
+* ``angle``: the median ``dihedral`` of its incident triangles (a median, so one large
+  triangle hung from an outlier does not move its surface neighbours); a point in no
+  triangle is a strong noise candidate and gets 90°;
+* ``size``: the normalised patch size on a log scale, log2((r / s)²) with r the point's
+  umbrella radius, the mean distance to its ``UMBRELLA`` nearest neighbours (the six
+  around a point of a regular triangulation), and s the reference spacing of the whole
+  dataset, never of the point's own neighbourhood: a point off the surface among other
+  outliers has a large r, but so do its neighbours;
+* ``elevation``: sin of the median angle at which the point is seen above its neighbours'
+  tangent planes: ~0 on a smooth surface and also ON a sharp crease (the point lies in both
+  planes), large for a point off the surface. Used to protect edges (see ``tpdn``).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from pcstream._typing import FloatArray, IntArray
+from pcstream.denoise.normals import Neighbours
+
+__all__ = ["UMBRELLA", "TriangleFeatures", "PointFeatures", "triangle_features", "point_features",
+           "per_point_median"]
+
+UMBRELLA = 6
+
+
+class TriangleFeatures(NamedTuple):
+    """normals: (T, 3) unit face normals; area: (T,); dihedral: (T,) degrees in [0, 90]."""
+
+    normals: FloatArray
+    area: FloatArray
+    dihedral: FloatArray
+
+
+class PointFeatures(NamedTuple):
+    """angle: (N,) degrees in [0, 90]; size: (N,) log2 (umbrella radius / spacing)²;
+    elevation: (N,) in [0, 1]; triangles: (N,) int64 incident triangle count (0: isolated)."""
+
+    angle: FloatArray
+    size: FloatArray
+    elevation: FloatArray
+    triangles: IntArray
+
+
+def triangle_features(xyz: FloatArray, triangles: IntArray, adjacency: IntArray) -> TriangleFeatures:
+    """Features of (T, 3) ``triangles`` over ``xyz``: (N, 3) float64, with (E, 2)
+    ``adjacency`` (pairs of triangle rows sharing an edge)."""
+    p = xyz[triangles]
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm = np.linalg.norm(cross, axis=1)
+    normals = cross / np.where(norm > 0, norm, 1.0)[:, None]
+    cos = np.abs(np.einsum("ej,ej->e", normals[adjacency[:, 0]], normals[adjacency[:, 1]]))
+    angle = np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+    total = np.bincount(adjacency.ravel(), weights=np.repeat(angle, 2), minlength=len(triangles))
+    count = np.bincount(adjacency.ravel(), minlength=len(triangles))
+    dihedral = np.where(count > 0, total / np.maximum(count, 1), 90.0)
+    return TriangleFeatures(normals, 0.5 * norm, dihedral)
+
+
+def per_point_median(n_points: int, triangles: IntArray, values: FloatArray, *, empty: float) -> FloatArray:
+    """(N,) median of per-triangle ``values`` ((T,)) over each point's incident triangles
+    ((T, 3) ``triangles``); ``empty`` where a point has none."""
+    owner = triangles.ravel()
+    vals = np.repeat(values, 3)
+    order = np.lexsort((vals, owner))
+    vals = vals[order]
+    count = np.bincount(owner, minlength=n_points)
+    start = np.cumsum(count) - count
+    has = count > 0
+    out = np.full(n_points, empty, dtype=np.float64)
+    out[has] = 0.5 * (vals[(start + (count - 1) // 2)[has]] + vals[(start + count // 2)[has]])
+    return out
+
+
+def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours, triangles: IntArray,
+                   features: TriangleFeatures, *, spacing: float) -> PointFeatures:
+    """Per-point features of ``xyz``: (N, 3) float64 with unit ``normals`` (N, 3), its kNN
+    (at least ``UMBRELLA`` columns), the triangulation's (T, 3) ``triangles`` and the
+    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²))."""
+    n = len(xyz)
+    valid = neighbours.idx >= 0
+    first = valid[:, :UMBRELLA]
+    count = first.sum(axis=1)
+    total = np.where(first, neighbours.dist[:, :UMBRELLA], 0.0).sum(axis=1)
+    radius = np.where(count > 0, total / np.maximum(count, 1), np.inf)
+    with np.errstate(divide="ignore"):
+        size = 2.0 * np.log2(radius / spacing)
+    safe = np.maximum(neighbours.idx, 0)
+    rel = xyz[:, None, :] - xyz[safe]
+    length = np.linalg.norm(rel, axis=2)
+    sine = np.abs(np.einsum("nkj,nkj->nk", rel, normals[safe])) / np.where(length > 0, length, 1.0)
+    elevation = _row_median(sine, valid & (length > 0))
+    angle = per_point_median(n, triangles, features.dihedral, empty=90.0)
+    return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n))
+
+
+def _row_median(values: FloatArray, valid: np.ndarray) -> FloatArray:
+    """(N,) median of each row's valid entries of (N, K) ``values``; 0 for an empty row."""
+    count = valid.sum(axis=1)
+    ordered = np.sort(np.where(valid, values, np.inf), axis=1)
+    rows = np.arange(len(values))
+    lo = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(ordered, np.minimum(count // 2, values.shape[1] - 1)[:, None], axis=1)[:, 0]
+    return np.where(count > 0, 0.5 * (lo + hi), 0.0) if len(rows) else np.empty(0)

@@ -1,0 +1,116 @@
+"""Engine declarations of the denoising stages: ``TPDN``, ``SOR``, ``RADIUS``.
+
+Halos, in multiples of the dataset spacing s (median nearest-neighbour distance), for a
+surface sampled at about uniform density (k neighbours then reach sqrt(k / pi) / sqrt(rho)
+with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r_32 ≈ 6.8 s):
+
+* TPDn: a core point's angle feature is the median dihedral of its incident triangles; a
+  dihedral needs the triangles across each edge; which triangles exist needs the fans of
+  their vertices (and the manifold clean-up the fans of the edge ends), each fan its
+  min(mu·r_6, r_16) ≈ 5 s neighbourhood plus those neighbours' normals (r_16). Three fan
+  radii plus one normal radius: 3 · 5 s + 5 s = 20 s. Checked: two tiles with a 20 s
+  halo give the untiled decision on every surface point; a sparse outlier whose 16
+  neighbours lie farther than the halo can differ (tests/test_denoise_tpdn.py).
+* SOR: the k-NN of a core point, k ≤ 50: r_50 ≈ 8.5 s → 10 s; the cloud mean and std come
+  from a global statistic (count, sum, sum of squares of the core points' mean distances),
+  so tiles match the untiled result up to rounding in the last bits of the limit.
+* radius: the search radius, ``radius`` spacings (≤ 10) → 10 s.
+
+bytes_per_point: tracemalloc peak on 100 000 points (camel, random sampling, σ 1 % + 5 %
+outliers), plus ~10 % for the k-d tree (C++ memory tracemalloc does not see): TPDn 2 911,
+SOR(20) 336, SOR(50) 816, radius 32 bytes per point. TPDn's (B, K) fan arrays are built
+in chunks of 65 536 points, so its figure falls somewhat for larger tiles.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from pcstream._typing import FloatArray
+from pcstream.denoise.outliers import radius_outlier, sor_means
+from pcstream.denoise.threshold import Histograms, merge_histograms
+from pcstream.denoise.tpdn import denoise, tpdn_partial
+from pcstream.stages import GlobalStat, Stage, StageContext, StageResult
+
+__all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
+
+
+def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Histograms:
+    return tpdn_partial(xyz, ctx.core, spacing=ctx.spacing, threads=ctx.threads)
+
+
+def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing,
+                     thin=bool(ctx.options.get("thin", False)), threads=ctx.threads)
+    return StageResult(keep=result.keep, scores=result.scores)
+
+
+TPDN = Stage(
+    name="tpdn",
+    summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
+    run=_tpdn_run,
+    halo=lambda spacing: 20.0 * spacing,
+    bytes_per_point=3200.0,
+    global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms),
+)
+
+
+class SorStat(NamedTuple):
+    """Count, sum and sum of squares of the positive per-point mean k-NN distances."""
+
+    n: int
+    total: float
+    squares: float
+
+
+def _sor_k(ctx: StageContext) -> int:
+    return int(ctx.options.get("k", 20))
+
+
+def _sor_stat(mean: FloatArray) -> SorStat:
+    mean = mean[mean > 0]
+    return SorStat(len(mean), float(mean.sum()), float(np.dot(mean, mean)))
+
+
+def _sor_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> SorStat:
+    return _sor_stat(sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)[np.asarray(ctx.core, dtype=bool)])
+
+
+def _sor_merge(a: SorStat, b: SorStat) -> SorStat:
+    return SorStat(a.n + b.n, a.total + b.total, a.squares + b.squares)
+
+
+def _sor_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    mean = sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)
+    stat: SorStat = _sor_stat(mean[np.asarray(ctx.core, dtype=bool)]) if ctx.stat is None else ctx.stat
+    if stat.n < 2:
+        return StageResult(keep=mean > 0, scores=mean)
+    centre = stat.total / stat.n
+    std = np.sqrt(max(stat.squares - stat.n * centre * centre, 0.0) / (stat.n - 1))
+    limit = centre + float(ctx.options.get("std_ratio", 2.0)) * std
+    return StageResult(keep=(mean > 0) & (mean < limit), scores=mean)
+
+
+SOR = Stage(
+    name="sor",
+    summary="statistical outlier removal, Open3D's definition (options k=20, std_ratio=2.0)",
+    run=_sor_run,
+    halo=lambda spacing: 10.0 * spacing,
+    bytes_per_point=900.0,
+    global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
+)
+
+
+def _radius_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    radius = float(ctx.options.get("radius", 5.0)) * ctx.spacing
+    min_points = int(ctx.options.get("min_points", 8))
+    return StageResult(keep=radius_outlier(xyz, radius=radius, min_points=min_points, workers=ctx.threads))
+
+
+RADIUS = Stage(
+    name="radius",
+    summary="radius outlier removal, Open3D's definition (options radius=5 spacings, min_points=8)",
+    run=_radius_run,
+    halo=lambda spacing: 10.0 * spacing,
+    bytes_per_point=100.0,
+)

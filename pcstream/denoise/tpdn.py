@@ -1,0 +1,183 @@
+"""TPDn: the parameter-free triangulation-based denoiser (pure numpy/scipy).
+
+Pipeline, all on a locally centred float64 copy (translation, scale and rotation
+invariant): exact duplicates merged (they share their representative's decision), kNN
+(``NORMAL_K``) → PCA normals → local GP3-style triangulation (every triangle proposed by at
+least one of its vertices, so every point with a fan has features; mu·r with r the
+umbrella radius instead of PCL's d1, which is unstable on randomly sampled points) →
+per-point features (``features``) → histograms → thresholds (``threshold``) → soft mask.
+
+Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ one standard
+deviation of the valid peak): p_f = sigmoid((x − (T + w)) / (w / 2)), a soft threshold
+centred two spreads past the mode (where a Gaussian keeps 97.7 % of its mass). Fusion:
+
+    p = 1 − (1 − p_angle · (1 − ω) · g) · (1 − p_size),
+    g = sigmoid((size − m_size) / (w_size / 2)),   ω = clip(1 − elevation / sin 45°, 0, 1)
+
+The normal variation counts only where the patch is also stretched (g: points lifted off
+a surface stretch their triangles; thin, curved or creased valid parts only bend them),
+and not for points lying on their neighbours' tangent planes (retention weight ω: a
+point on a sharp crease or corner lies on both planes and keeps ω ≈ 1 whatever its normal
+variation; a point seen more than GP3's 45° surface angle above them gets ω = 0).
+``keep`` is p < 0.5. The patch-size term is never protected: an isolated point is far
+from everything wherever it is.
+"""
+from __future__ import annotations
+
+import logging
+from typing import NamedTuple
+
+import numpy as np
+from scipy.special import expit
+
+from pcstream._typing import BoolArray, FloatArray, IntArray, as_points
+from pcstream.denoise.features import UMBRELLA, PointFeatures, point_features, triangle_features
+from pcstream.denoise.normals import NORMAL_K, Neighbours, estimate_normals, knn
+from pcstream.denoise.threshold import EDGES, Histograms, ThresholdFit, Thresholds, fit_thresholds, histograms
+from pcstream.denoise.triangulate import Triangulation, triangulate
+
+__all__ = ["DenoiseResult", "Analysis", "MIN_POINTS", "analyse", "reference_spacing", "tpdn_partial",
+           "denoise", "noise_probability"]
+
+log = logging.getLogger(__name__)
+
+MIN_POINTS = NORMAL_K + 1  # fewer distinct points than one neighbourhood: nothing to judge
+_SIN_SURFACE = np.sin(np.radians(45.0))
+_FAN_NEIGHBOURS = 16  # a point's 2-D Delaunay ring lies well inside its 16 nearest
+
+
+class DenoiseResult(NamedTuple):
+    """keep: (N,) bool, True for points judged valid; scores: (N,) float64 noise
+    probability in [0, 1]; thresholds: the fits used (None when nothing was fitted)."""
+
+    keep: BoolArray
+    scores: FloatArray
+    thresholds: Thresholds | None
+
+
+class Analysis(NamedTuple):
+    """Everything TPDn computes before thresholds, for the N input points.
+
+    features: per-point features (indexed like the input), None for degenerate input;
+    protection: (N,) retention weight ω in [0, 1]; unique: (U, 3) the centred distinct points the triangulation is on;
+    inverse: (N,) int64 row of ``unique`` for each input point; triangulation: over
+    ``unique``, or None when there are fewer than ``MIN_POINTS`` distinct points.
+    """
+
+    features: PointFeatures | None
+    protection: FloatArray
+    unique: FloatArray
+    inverse: IntArray
+    triangulation: Triangulation | None
+
+
+def _validated(xyz: object) -> FloatArray:
+    pts = as_points("xyz", xyz)
+    bad = int((~np.isfinite(pts).all(axis=1)).sum())
+    if bad:
+        raise ValueError(f"xyz: {bad} of {len(pts)} rows contain NaN or inf; drop them before denoising")
+    return pts
+
+
+def reference_spacing(xyz: FloatArray) -> float:
+    """The median distance from each distinct point of ``xyz`` ((N, 3) float64) to its
+    nearest neighbour: the scale that makes TPDn's patch size scale-free (0 if undefined)."""
+    pts = np.unique(_validated(xyz), axis=0)
+    if len(pts) < 2:
+        return 0.0
+    return float(np.median(knn(pts - pts.mean(axis=0), k=1).dist[:, 0]))
+
+
+def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) -> Analysis:
+    """TPDn's features of ``xyz``: (N, 3) float64; ``spacing``: the dataset's reference
+    spacing (coordinate units, default :func:`reference_spacing` of ``xyz``); ``threads``
+    for the k-d tree queries."""
+    pts = _validated(xyz)
+    unique = pts - pts.mean(axis=0) if len(pts) else pts
+    inverse = np.arange(len(pts), dtype=np.int64)
+    wide = knn(unique, k=min(_FAN_NEIGHBOURS, max(len(unique) - 1, 1)), workers=threads) if len(pts) > 1 else None
+    if wide is not None and (wide.dist[:, 0] == 0).any():  # merge exact duplicates, then search again
+        unique, inverse = np.unique(unique, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1).astype(np.int64)
+        wide = knn(unique, k=min(_FAN_NEIGHBOURS, max(len(unique) - 1, 1)), workers=threads)
+    if wide is None or len(unique) < MIN_POINTS:
+        return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
+    nb = Neighbours(wide.dist[:, :NORMAL_K], wide.idx[:, :NORMAL_K])
+    spacing = float(np.median(nb.dist[:, 0])) if spacing is None else float(spacing)
+    if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
+        return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
+    normals = estimate_normals(unique, neighbours=nb)
+    radius = nb.dist[:, :UMBRELLA].mean(axis=1)
+    tri = triangulate(unique, normals.normals, neighbours=wide, spacing=radius, min_votes=1,
+                      max_neighbours=_FAN_NEIGHBOURS)
+    feats = point_features(unique, normals.normals, nb, tri.triangles,
+                           triangle_features(unique, tri.triangles, tri.adjacency), spacing=spacing)
+    protection = np.clip(1.0 - feats.elevation / _SIN_SURFACE, 0.0, 1.0)
+    expanded = PointFeatures(feats.angle[inverse], feats.size[inverse], feats.elevation[inverse],
+                             feats.triangles[inverse])
+    return Analysis(expanded, protection[inverse], unique, inverse, tri)
+
+
+def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: float | None = None,
+                 threads: int = 1) -> Histograms:
+    """The mergeable statistic of one tile: fine feature histograms of its ``core`` points
+    ((N,) bool, default all), over ``xyz``: (N, 3) float64 with the halo included."""
+    analysis = analyse(xyz, spacing=spacing, threads=threads)
+    if analysis.features is None:
+        return Histograms(*(np.zeros(len(EDGES[name]) - 1, dtype=np.int64) for name in Histograms._fields))
+    return histograms(analysis.features, core)
+
+
+def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
+    """(N,) soft threshold of feature values ``x`` under ``fit`` (zeros when fit is None)."""
+    if fit is None:
+        return np.zeros(len(x))
+    return expit((x - (fit.threshold + fit.spread)) / (0.5 * fit.spread))
+
+
+def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray | None = None,
+            spacing: float | None = None, thin: bool = False, threads: int = 1) -> DenoiseResult:
+    """TPDn on ``xyz``: (N, 3) float64 → which points to keep (an exact subset: index your
+    own arrays with ``keep``).
+
+    stat: globally merged histograms (the engine's two-pass statistic); default: this
+    cloud's own, over ``core`` ((N,) bool, default all). spacing: the dataset's reference
+    spacing (default: this cloud's). thin: also thin flat, redundant regions (see
+    ``_redundant``; off by default). threads: for the
+    k-d tree queries.
+    Degenerate input (fewer than ``MIN_POINTS`` distinct points, no spread) keeps every
+    point with a logged warning; NaN/inf rows are a ValueError naming their count.
+    """
+    analysis = analyse(xyz, spacing=spacing, threads=threads)
+    n = len(analysis.inverse)
+    if analysis.features is None:
+        if n:
+            log.warning("tpdn: %d points, %d distinct: fewer than %d, every point kept",
+                        n, len(analysis.unique), MIN_POINTS)
+        return DenoiseResult(np.ones(n, dtype=bool), np.zeros(n), None)
+    feats = analysis.features
+    thresholds = fit_thresholds(histograms(feats, core) if stat is None else stat)
+    p_size = noise_probability(feats.size, thresholds.size)
+    p_angle = noise_probability(feats.angle, thresholds.angle) * (1.0 - analysis.protection)
+    if thresholds.size is not None:  # the fusion: normal variation counts where the patch is stretched
+        p_angle *= expit((feats.size - thresholds.size.mode) / (0.5 * thresholds.size.spread))
+    scores = 1.0 - (1.0 - p_angle) * (1.0 - p_size)
+    keep = scores < 0.5
+    if thresholds.angle is None and thresholds.size is None:
+        log.warning("tpdn: no feature histogram could be fitted; every point kept")
+    if thin and thresholds.angle is not None:
+        keep &= ~_redundant(analysis, (scores < 0.05) & (feats.angle <= thresholds.angle.threshold))
+    return DenoiseResult(keep, scores, thresholds)
+
+
+def _redundant(analysis: Analysis, flat: BoolArray) -> BoolArray:
+    """(N,) bool: ``flat`` points (certainly valid, normal variation inside the valid peak,
+    below its inflection) whose nearest distinct neighbour is also flat and has a lower
+    index: in a flat patch roughly one point in three goes, and a chain of drops always
+    ends at a kept point."""
+    nb = knn(analysis.unique, k=1)
+    flat_u = np.zeros(len(analysis.unique), dtype=bool)
+    flat_u[analysis.inverse] = flat
+    j = nb.idx[:, 0]
+    drop_u = flat_u & (j >= 0) & flat_u[np.maximum(j, 0)] & (j < np.arange(len(j)))
+    return drop_u[analysis.inverse]

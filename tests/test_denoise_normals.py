@@ -1,0 +1,103 @@
+"""kNN and PCA normals of TPDn, each against a plain-loop twin."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcstream.denoise.normals import NORMAL_K, Neighbours, estimate_normals, knn, tangent_basis
+
+
+def knn_naive(xyz: np.ndarray, k: int) -> Neighbours:
+    """Brute force: all pairwise distances, self dropped by index."""
+    n = len(xyz)
+    dist = np.full((n, k), np.inf)
+    idx = np.full((n, k), -1, dtype=np.int64)
+    for i in range(n):
+        d = np.linalg.norm(xyz - xyz[i], axis=1)
+        others = [j for j in np.argsort(d, kind="stable") if j != i][:k]
+        dist[i, :len(others)] = d[others]
+        idx[i, :len(others)] = others
+    return Neighbours(dist, idx)
+
+
+def normals_naive(xyz: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    nb = knn_naive(xyz, k)
+    normals, curvature = np.zeros_like(xyz), np.zeros(len(xyz))
+    for i in range(len(xyz)):
+        members = np.vstack([xyz[i], xyz[nb.idx[i][nb.idx[i] >= 0]]])
+        centred = members - members.mean(axis=0)
+        w, v = np.linalg.eigh(centred.T @ centred / len(members))
+        normals[i], curvature[i] = v[:, 0], w[0] / w.sum()
+    return normals, curvature
+
+
+def test_knn_matches_brute_force():
+    xyz = np.random.default_rng(0).random((300, 3))
+    fast, slow = knn(xyz, k=8), knn_naive(xyz, 8)
+    np.testing.assert_allclose(fast.dist, slow.dist, rtol=1e-12)
+    assert np.array_equal(fast.idx, slow.idx)
+
+
+def test_knn_pads_when_fewer_points_than_k():
+    nb = knn(np.eye(3), k=5)
+    assert nb.idx.shape == (3, 5)
+    assert (nb.idx[:, 2:] == -1).all() and np.isinf(nb.dist[:, 2:]).all()
+    assert (nb.idx[:, :2] != np.arange(3)[:, None]).all()
+
+
+def test_knn_removes_self_among_duplicates():
+    xyz = np.vstack([np.zeros((5, 3)), np.ones((1, 3))])
+    nb = knn(xyz, k=3)
+    assert not (nb.idx == np.arange(6)[:, None]).any()
+    assert (nb.dist[:5] == 0).all()
+
+
+def test_normals_match_plain_loop_up_to_sign():
+    rng = np.random.default_rng(1)
+    uv = rng.random((400, 2))
+    xyz = np.column_stack([uv, 0.3 * np.sin(3 * uv[:, 0]) + 0.01 * rng.normal(size=400)])
+    fast = estimate_normals(xyz)
+    normals, curvature = normals_naive(xyz, NORMAL_K)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", fast.normals, normals)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(fast.curvature, curvature, atol=1e-12)
+
+
+def test_plane_normal_is_exact_and_curvature_zero():
+    rng = np.random.default_rng(2)
+    xyz = np.column_stack([rng.random((200, 2)), np.full(200, 7.0)])
+    res = estimate_normals(xyz)
+    np.testing.assert_allclose(np.abs(res.normals[:, 2]), 1.0, atol=1e-12)
+    assert np.abs(res.curvature).max() < 1e-12
+
+
+def test_isotropic_cloud_has_high_curvature():
+    res = estimate_normals(np.random.default_rng(3).normal(size=(500, 3)))
+    assert np.median(res.curvature) > 0.15  # 1/3 for a perfectly isotropic neighbourhood
+
+
+def test_identical_points_give_zero_curvature():
+    res = estimate_normals(np.ones((20, 3)))
+    assert (res.curvature == 0).all()
+    np.testing.assert_allclose(np.linalg.norm(res.normals, axis=1), 1.0)
+
+
+def test_tangent_basis_is_orthonormal():
+    n = np.random.default_rng(4).normal(size=(100, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    u, v = tangent_basis(n)
+    frame = np.stack([u, v, n], axis=1)
+    np.testing.assert_allclose(frame @ frame.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (100, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", np.cross(u, v), n), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((4, 2)), np.zeros(3), [[1, 2, "x"]]])
+def test_bad_points_raise(bad):
+    with pytest.raises(ValueError):
+        knn(bad, k=2)
+    with pytest.raises(ValueError):
+        estimate_normals(bad)
+
+
+def test_bad_k_raises():
+    with pytest.raises(ValueError, match="k"):
+        knn(np.zeros((4, 3)), k=0)
