@@ -1,17 +1,23 @@
-"""Engine scaling: time and peak memory of `pcstream.engine.run` against input size.
+"""Engine scaling: time per phase and summed peak memory of `pcstream.engine.run` against input size.
 
 Builds inputs by replicating ../shared/data/las/autzen_trim.laz (110 000 points, LAS 1.2
-point format 3) side by side into LAS files of growing size, then runs the identity stage
-through the whole engine (survey, counting pass, tile store, per-tile tasks, stitch) in a
-child process per run, on a LocalCluster and on the sync scheduler under each --memory budget.
-Records points/s per phase, tiles, the plan's memory estimate and the measured
-summed peak RSS (VmHWM of the client and every worker), which should stay flat in size.
+point format 3) side by side into LAS (or LAZ) files of about 1 M, 4 M and 16 M points, then
+runs the identity stage through the whole engine (survey and counting pass, tile store,
+per-tile tasks on a LocalCluster, stitch) in a child process per run. Records seconds and
+points/s per phase, a plain decode pass of the same file (the reader's own rate, for the
+tiling-to-decode ratio), the plan's memory estimate and the summed peak RSS (VmHWM of the
+client and every worker). Targets: tiling >= 5 M pts/s from LAS and >= 0.6 x the decode rate
+from LAZ; total time linear in size (16 M / 1 M <= 17x); summed peak RSS flat and under budget.
 
-    python benchmarks/engine_scaling.py [--copies 4 16 32] [--memory 640MiB 1GiB] [--force]
+    python benchmarks/engine_scaling.py [--copies 9 36 146] [--memory 1GiB] [--format las|laz] [--force]
+
+Refuses to run while the machine is loaded (1-minute load > 0.5); --force runs anyway for a
+smoke test and then records nothing.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 from pathlib import Path
 
@@ -24,42 +30,61 @@ SOURCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "autz
 RUN = """
 import re, time
 from pcstream.engine import run
+from pcstream.io import open_reader
 if __name__ == "__main__":
     t = time.perf_counter()
-    report = run({src!r}, {dst!r}, stages=("none",), memory={memory!r}, scheduler={scheduler!r}, quiet=True)
+    with open_reader({src!r}) as reader:
+        decoded = sum(len(chunk) for chunk in reader.chunks(1_000_000))
+    decode_s = time.perf_counter() - t
+    t = time.perf_counter()
+    report = run({src!r}, {dst!r}, stages=("none",), memory={memory!r}, quiet=True)
     est = re.search(r"memory total: estimated ([\\d,]+) MiB", report["plan"]).group(1)
-    RESULT = {{"points": report["input_points"], "seconds": time.perf_counter() - t, "phases": report["seconds"],
-              "tasks": report["tiles"]["tasks"], "estimated_mib": int(est.replace(",", "")),
-              "peaks_mib": {{k: v / 2**20 for k, v in report["peak_rss_bytes"]["processes"].items()}},
-              "total_peak_mib": report["peak_rss_bytes"]["total"] / 2**20}}
+    RESULT = {{"points": report["input_points"], "decoded": decoded, "decode_s": decode_s,
+              "seconds": time.perf_counter() - t, "phases": report["seconds"], "tasks": report["tiles"]["tasks"],
+              "estimated_mib": int(est.replace(",", "")), "total_peak_mib": report["peak_rss_bytes"]["total"] / 2**20}}
 """
+
+
+def _row(result: dict, memory: str) -> dict:
+    points, phases = result["points"], result["phases"]
+    return {"points": points, "tasks": result["tasks"], "seconds": result["seconds"],
+            "Mpts_per_s": points / result["seconds"] / 1e6,
+            "decode_Mpts_s": result["decoded"] / result["decode_s"] / 1e6,
+            "planning_s": phases["planning"], "tiling_s": phases["tiling"],
+            "tiling_Mpts_s": points / phases["tiling"] / 1e6,
+            "tiling_to_decode": (points / phases["tiling"]) / (result["decoded"] / result["decode_s"]),
+            "processing_s": phases["processing"], "stitching_s": phases["stitching"],
+            "estimated_MiB": result["estimated_mib"], "summed_peak_MiB": result["total_peak_mib"], "budget": memory}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--copies", type=int, nargs="+", default=[4, 16, 32])
-    parser.add_argument("--memory", nargs="+", default=["640MiB", "1GiB"])
-    parser.add_argument("--force", action="store_true", help="record even on a loaded machine")
+    parser.add_argument("--copies", type=int, nargs="+", default=[9, 36, 146], help="copies of autzen_trim per input")
+    parser.add_argument("--memory", default="1GiB")
+    parser.add_argument("--format", choices=["las", "laz"], default="las")
+    parser.add_argument("--force", action="store_true", help="run on a loaded machine (a smoke run: nothing recorded)")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for copies in args.copies:
-            src = Path(tmp) / f"autzen_x{copies}.las"
+            src = Path(tmp) / f"autzen_x{copies}.{args.format}"
             replicate(SOURCE, src, copies)
-            for memory, scheduler in [(m, s) for m in args.memory for s in ("local", "sync")]:
-                result = run_measured(RUN.format(src=str(src), dst=str(Path(tmp) / "out.las"),
-                                                 memory=memory, scheduler=scheduler))
-                phases = result["phases"]
-                rows.append({"points": result["points"], "scheduler": scheduler, "tasks": result["tasks"],
-                             "seconds": result["seconds"], "Mpts_per_s": result["points"] / result["seconds"] / 1e6,
-                             "tiling_s": phases["tiling"], "processing_s": phases["processing"],
-                             "stitching_s": phases["stitching"], "estimated_MiB": result["estimated_mib"],
-                             "summed_peak_MiB": result["total_peak_mib"], "client_peak_MiB": result["peak_rss_mib"],
-                             "budget": memory})
-                print(table(rows[-1:], list(rows[-1])), flush=True)
+            result = run_measured(RUN.format(src=str(src), dst=str(Path(tmp) / f"out.{args.format}"),
+                                             memory=args.memory))
+            rows.append(_row(result, args.memory))
+            print(table(rows[-1:], list(rows[-1])), flush=True)
+            src.unlink()
     print(table(rows, list(rows[0])))
-    print(save("engine_scaling", rows, load, {"source": SOURCE.name}))
+    if len(rows) > 1:
+        print(f"time ratio largest/smallest: {rows[-1]['seconds'] / rows[0]['seconds']:.1f}x for "
+              f"{rows[-1]['points'] / rows[0]['points']:.1f}x the points; summed peak RSS "
+              f"{min(r['summed_peak_MiB'] for r in rows):.0f}-{max(r['summed_peak_MiB'] for r in rows):.0f} MiB")
+    load_end = os.getloadavg()[0]
+    if args.force:
+        print(f"forced run (load {load:.2f} at start, {load_end:.2f} at end): not recorded")
+        return
+    print(save(f"engine_scaling_{args.format}", rows, load, {"source": SOURCE.name, "load_average_at_end": load_end}))
 
 
 if __name__ == "__main__":

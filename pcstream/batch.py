@@ -8,6 +8,7 @@ input with its output, point count, status and error.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -133,7 +134,8 @@ def batch_convert(inputs: list[Path], out_dir: Path, *, fmt: str, memory: str | 
     workers = plan_workers(memory, chunk_size, max(1, len(todo)))
     with progress_bar("convert files", len(inputs), quiet=quiet, unit="files") as bar:
         bar.advance(len(inputs) - len(todo))
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a forked child inherits lazrs's thread pool without its threads and hangs
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(_convert_one, src, dst, chunk_size, options): src for src, dst in todo}
             for future, src in futures.items():
                 entries[src] = future.result()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pcstream.engine import run
+from pcstream.engine import RunOptions, run
 from pcstream.engine.stitch import seam_duplicates
 from pcstream.errors import ProcessingError
 from pcstream.stages import STAGE_MODULES, GlobalStat, Stage, StageContext, StageResult
@@ -109,8 +109,9 @@ def test_global_statistic_is_merged_over_tiles(tmp_path: Path, shared) -> None:
     assert sum(v[0] == 7 for v in a.values()) > 25  # the rule did classify points
 
 
-def test_noise_actions_remove_withhold_and_pass_through(tmp_path: Path, shared) -> None:
+def test_noise_actions_drop_withhold_and_pass_through(tmp_path: Path, shared) -> None:
     src = shared("las", "file_with_both_wkt_and_geotiff_vlrs.las")
+    assert RunOptions().noise_action == "drop"  # the default
     classify = _run(src, tmp_path / "c.las", True, stages=("t_radius",), noise_action="classify", high_noise=True)
     removed = _run(src, tmp_path / "r.las", True, stages=("t_radius",))
     withheld = _run(src, tmp_path / "h.las", True, stages=("t_radius",), noise_action="withhold")

@@ -1,6 +1,7 @@
 """The engine with the identity stage: every input point out once, unchanged; plan; refusals."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import laspy
@@ -14,11 +15,10 @@ from pcstream.errors import InputError
 from pcstream.stages import get_stage
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-# fullwave.laz (point format 10) points into a .wdp waveform file the shared data lacks: the LAS
-# writer refuses it; the two largest files are left to the slow run.
+# every shared LAS/LAZ file, fullwave.laz (point format 10, no .wdp beside it) included; the two
+# largest are left to the slow run.
 LARGE = {"las_with_several_extra_byte_bloc.laz", "lone-star.laz"}
-LAS_FILES = sorted(p.name for p in DATA.joinpath("las").glob("*.la[sz]") if p.name != "fullwave.laz") \
-    if DATA.exists() else []
+LAS_FILES = sorted(p.name for p in DATA.joinpath("las").glob("*.la[sz]")) if DATA.exists() else []
 
 
 def _sorted_records(path: Path) -> tuple[laspy.LasData, np.ndarray]:
@@ -66,6 +66,17 @@ def test_identity_round_trips_every_las_file(tmp_path: Path, shared, name: str) 
     assert report["input_points"] == report["output_points"] == _count(src)
     assert_same_points(src, out)
     assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]  # store removed, no partial file
+
+
+def test_waveform_points_without_their_wdp_file_go_through_with_a_logged_warning(
+        tmp_path: Path, shared, caplog: pytest.LogCaptureFixture) -> None:
+    src = shared("las", "fullwave.laz")
+    assert not src.with_suffix(".wdp").exists()
+    with caplog.at_level(logging.WARNING, logger="pcstream"):
+        report = _identity(src, tmp_path / "out.laz")
+    assert report["output_points"] == 10_750
+    assert any("no .wdp file" in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
+    assert_same_points(src, tmp_path / "out.laz")
 
 
 def test_points_outside_the_header_bounds_are_kept(tmp_path: Path, shared) -> None:
@@ -149,6 +160,7 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
 @pytest.mark.parametrize("bad, match", [
     (dict(stages=()), "stages"), (dict(stages=("nope",)), "stages"), (dict(memory="lots"), "memory"),
     (dict(workers=0), "workers"), (dict(scheduler="udp://x"), "scheduler"), (dict(noise_action="burn"), "noise_action"),
+    (dict(noise_action="remove"), "noise_action: expected one of drop, classify, withhold"),
     (dict(classes=(300,)), "classes"), (dict(dedup_tolerance=2.0), "dedup_tolerance"), (dict(colour="red"), "colour"),
     (dict(stages=("none",), stage_options={"tpdn": {}}), "stage_options"),
 ])

@@ -29,9 +29,9 @@ def _chunks(cloud: PointChunk, size: int) -> list[PointChunk]:
 GRID = TileGrid((0.0, 0.0, 0.0), (10.0, 10.0, 40.0), (4, 4, 1), (2.0, 2.0, 2.0))
 
 
-def _build(path: Path, sources: list[PointChunk], buckets: np.ndarray, chunk: int = 97) -> np.ndarray:
+def _build(path: Path, sources: list[PointChunk], slab_bytes: int = 2**20, chunk: int = 97) -> np.ndarray:
     create_store(path, grid=GRID, dims=DIMS, attrs={"fingerprint": {}})
-    return write_points(path, [(i, iter(_chunks(c, chunk))) for i, c in enumerate(sources)], bucket_of_tile=buckets)
+    return write_points(path, [(i, iter(_chunks(c, chunk))) for i, c in enumerate(sources)], slab_bytes=slab_bytes)
 
 
 def _expected_rows(sources: list[PointChunk]) -> list[tuple[int, bool, int, int]]:
@@ -46,11 +46,11 @@ def _expected_rows(sources: list[PointChunk]) -> list[tuple[int, bool, int, int]
     return sorted(rows, key=lambda r: (r[0], r[2], r[3] // 97, r[1], r[3]))
 
 
-@pytest.mark.parametrize("n_buckets", [1, 3, 16])
-def test_store_holds_each_point_once_in_core_and_copies_in_halos(tmp_path: Path, n_buckets: int) -> None:
+# slabs of 3 and 11 rows (runs cross slab ends) and one larger than the store
+@pytest.mark.parametrize("slab_bytes", [200, 700, 2**20])
+def test_store_holds_each_point_once_in_core_and_copies_in_halos(tmp_path: Path, slab_bytes: int) -> None:
     sources = [_cloud(700, 1), _cloud(300, 2)]
-    buckets = np.arange(GRID.count) * n_buckets // GRID.count
-    owned = _build(tmp_path / "s", sources, buckets)
+    owned = _build(tmp_path / "s", sources, slab_bytes)
     store = TileStore.open(tmp_path / "s")
     assert owned.sum() == 1000 and store.attrs["tiled"]
     got = []
@@ -63,12 +63,12 @@ def test_store_holds_each_point_once_in_core_and_copies_in_halos(tmp_path: Path,
             for name in DIMS:
                 assert np.array_equal(data.attrs[name][row], cloud.attrs[name][data.source_index[row]])
     assert got == _expected_rows(sources)
-    assert not (tmp_path / "s" / "spill").exists()
+    assert not (tmp_path / "s" / "spill.bin").exists()
 
 
 def test_owned_counts_match_the_grid(tmp_path: Path) -> None:
     cloud = _cloud(500, 3)
-    owned = _build(tmp_path / "s", [cloud], np.zeros(GRID.count, np.int64))
+    owned = _build(tmp_path / "s", [cloud])
     assert owned.tolist() == np.bincount(GRID.owner(cloud.xyz), minlength=GRID.count).tolist()
     store = TileStore.open(tmp_path / "s")
     assert store.offsets[0] == 0 and (np.diff(store.offsets) >= 0).all()
@@ -76,7 +76,7 @@ def test_owned_counts_match_the_grid(tmp_path: Path) -> None:
 
 
 def test_result_is_visible_only_after_its_marker(tmp_path: Path) -> None:
-    _build(tmp_path / "s", [_cloud(200, 4)], np.zeros(GRID.count, np.int64))
+    _build(tmp_path / "s", [_cloud(200, 4)])
     store = TileStore.open(tmp_path / "s")
     assert read_marker(store.path, 5, 0) is None
     with pytest.raises(KeyError):
@@ -91,9 +91,25 @@ def test_result_is_visible_only_after_its_marker(tmp_path: Path) -> None:
 
 
 def test_empty_result_round_trips(tmp_path: Path) -> None:
-    _build(tmp_path / "s", [_cloud(50, 5)], np.zeros(GRID.count, np.int64))
+    _build(tmp_path / "s", [_cloud(50, 5)])
     store = TileStore.open(tmp_path / "s")
     empty = store.load(0).take(np.zeros(len(store.load(0).xyz), bool))
     write_result(store.path, 0, 0, empty, {})
     back = read_result(store, 0, 0)
     assert len(back.xyz) == 0 and back.attrs["normal"].shape == (0, 3)
+
+
+def test_prefetched_yields_every_chunk_in_order_and_passes_errors_on() -> None:
+    from pcstream.tiling.store import prefetched
+
+    chunks = _chunks(_cloud(50, 6), 7)
+    assert [len(c) for c in prefetched(iter(chunks))] == [len(c) for c in chunks]
+
+    def failing():
+        yield chunks[0]
+        raise OSError("disk gone")
+
+    got = prefetched(failing())
+    assert len(next(got)) == 7
+    with pytest.raises(OSError, match="disk gone"):
+        next(got)

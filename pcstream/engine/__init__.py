@@ -16,7 +16,7 @@ import numpy as np
 
 from pcstream.engine.options import RunOptions
 from pcstream.engine.plan import Plan, Survey, make_plan, survey
-from pcstream.engine.report import build_report, write_report
+from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
@@ -29,7 +29,7 @@ from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
 from pcstream.tiling.store import TileStore, create_store, read_marker, write_points
 
-__all__ = ["run", "RunOptions", "Plan"]
+__all__ = ["run", "RunOptions", "Plan", "summary"]
 
 LAS_LEGACY_MAX = 2**32 - 1
 GENERATED_RATIO = 4  # output points per input point assumed for a generating stage (PU-Net x4)
@@ -80,7 +80,7 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
                 yield number, reader.chunks(plan.chunk_points)
 
     with progress_bar("tiling", sv.count, quiet=opts.quiet) as bar:
-        owned = write_points(store, sources(), bucket_of_tile=plan.bucket_of_tile, on_points=bar.advance)
+        owned = write_points(store, sources(), on_points=bar.advance)
     if (owned != plan.counts).any():
         raise ProcessingError(f"{sv.paths[0]}: tiling owned {int(owned.sum()):,} points, the counting pass "
                               f"{int(plan.counts.sum()):,}: did an input change during the run?")
@@ -133,6 +133,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     if opts.dry_run:
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
+    clock["planning"] = time.perf_counter()
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
     if not open_for_resume(store, fp, restart=opts.restart):
         _tile(store, plan, fp, opts)

@@ -19,7 +19,7 @@ from pcstream.stages import stage_names
 
 __all__ = ["RunOptions", "NOISE_ACTIONS", "option_fields"]
 
-NOISE_ACTIONS = ("remove", "classify", "withhold")
+NOISE_ACTIONS = ("drop", "classify", "withhold")
 
 
 def _opt(default: Any, help: str, flag: str, *, fingerprint: bool, factory: bool = False) -> Any:
@@ -55,7 +55,7 @@ class RunOptions:
                             fingerprint=False)
     restart: bool = _opt(False, "discard an existing tile store instead of resuming it", "--restart",
                          fingerprint=False)
-    noise_action: str = _opt("remove", "what to do with noise: remove, classify (ASPRS class 7) or "
+    noise_action: str = _opt("drop", "what to do with noise: drop, classify (ASPRS class 7) or "
                              "withhold (set the withheld flag)", "--noise-action", fingerprint=True)
     high_noise: bool = _opt(False, "classify noise as class 18 (high noise; LAS point formats 6-10)",
                             "--high-noise", fingerprint=True)

@@ -6,8 +6,8 @@ The memory model, for a budget B covering the whole job (summed peak RSS)::
 
 client: the interpreter with distributed/zarr/scipy plus the in-process scheduler,
 nannies and the forkserver; worker: a worker process with the stages' imports (torch,
-open3d); client work: the largest of one read chunk with its halo copies (tiling), one
-sort bucket and one tile output (stitching); task: the rows of one tile (core + halo)
+open3d); client work: the largest of one read chunk with its halo copies (tiling), the
+sort pass's slab and one tile output (stitching); task: the rows of one tile (core + halo)
 times the bytes one row costs in a task (its stored columns, copies, the stages'
 ``bytes_per_point``). The fixed costs were measured on this project's machine (VmHWM):
 interpreter + numpy/scipy/zarr/pcstream 75 MiB, + distributed 95 MiB; a LocalCluster
@@ -33,6 +33,7 @@ from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.stages import Stage
 from pcstream.tiling.grid import TileGrid, coarse_counts, grid_for, halo_widths, tile_counts
+from pcstream.tiling.store import SLAB_BYTES, prefetched
 
 __all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
 
@@ -46,11 +47,11 @@ SPACING_SAMPLE = 10_000
 SPACING_BLOCK = 200_000
 READ_OVERHEAD_BYTES = 64  # the reader's own buffers per chunk point (laspy raw records, decoding)
 # Client bytes per row, measured (VmHWM) on replicated autzen_trim (63-byte rows): a read chunk
-# while tiling costs ~6 rows per point (decoded arrays, grid frame and cells, records, the
-# per-bucket copies), a sort bucket 2 (read, argsort, one sorted Zarr chunk), a tile's
-# output while stitching 3.
+# while tiling costs ~6 rows per point (the chunk being decoded ahead, the decoded arrays,
+# grid frame and cells, packed and sorted records), a tile's output while stitching 3.
 # A task holds ~4 (its rows as read, Zarr's read buffer, the kept core, the result records).
-CHUNK_ROWS, BUCKET_ROWS, STITCH_ROWS, TASK_ROWS = 6, 2, 3, 4
+CHUNK_ROWS, STITCH_ROWS, TASK_ROWS = 6, 3, 4
+SORT_BYTES = 2 * SLAB_BYTES  # the sort pass: its slab and Zarr's copy of the chunks being written
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,6 @@ class Plan:
     grid: TileGrid
     counts: np.ndarray = field(repr=False)  # (T,) int64 owned points per tile
     tasks: tuple[TaskSpec, ...]
-    bucket_of_tile: np.ndarray = field(repr=False)
     spacing: float
     halo: float
     workers: int
@@ -262,7 +262,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     chunk_cost = CHUNK_ROWS * sv.row_bytes * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density)) + READ_OVERHEAD_BYTES
     free = budget * SAFETY - client_fixed
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
-    client_work = int(chunk_points * chunk_cost)
+    client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
     if cluster:
         candidates = [cluster]
     elif sync:
@@ -295,14 +295,12 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     halo = float(sum(stage.halo(spacing) for stage in stages))
     tasks = _tasks(grid, counts, rows_max)
     out_rows = int(counts.max() * (1 + _box_halo_fraction(grid)))
-    bucket_rows = max(client_work // (BUCKET_ROWS * sv.row_bytes), 1)
-    client_work = max(client_work, max(bucket_rows, out_rows) * BUCKET_ROWS * sv.row_bytes,
-                      out_rows * STITCH_ROWS * sv.row_bytes)
+    client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
     task_bytes = out_rows * task_bpp
     # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
     client_bytes = int(client_fixed + client_work + (task_bytes if sync else 0))
     worker_bytes = int(worker_fixed + threads * rows_max * task_bpp)
-    return Plan(sv, grid, counts, tasks, _buckets(counts, bucket_rows), spacing, halo,
+    return Plan(sv, grid, counts, tasks, spacing, halo,
                 0 if sync else workers, threads, max(1, cores // (workers * threads)), chunk_points, task_bpp,
                 worker_fixed, client_bytes, 0 if sync else worker_bytes, budget)
 
@@ -318,7 +316,7 @@ def _fit_grid(sv: Survey, stages: list[Stage], target: float, rows_max: float,
     sample = _CentreSample(sv)
     for path in sv.paths:
         with open_reader(path) as reader:
-            for chunk in reader.chunks(chunk_points):
+            for chunk in prefetched(reader.chunks(chunk_points)):
                 counts += tile_counts(fine, fine.owner(chunk.xyz))
                 sample.add(chunk.xyz)
     spacing = sample.spacing() or sv.spacing
@@ -347,7 +345,7 @@ class _CentreSample:
         self.points = np.empty((0, 3))
 
     def _inside(self, xyz: np.ndarray, half: float) -> np.ndarray:
-        return (np.abs(xyz[:, :2] - self.centre[:2]) <= half).all(axis=1)
+        return (np.abs(xyz[:, 0] - self.centre[0]) <= half) & (np.abs(xyz[:, 1] - self.centre[1]) <= half)
 
     def add(self, xyz: np.ndarray) -> None:
         self.points = np.concatenate([self.points, xyz[self._inside(xyz, self.half)]])
@@ -381,15 +379,3 @@ def _tasks(grid: TileGrid, counts: np.ndarray, rows_max: float) -> tuple[TaskSpe
         parts = max(1, math.ceil(counts[tile] * (1 + frac) / rows_max))
         out.extend(TaskSpec(int(tile), p, parts) for p in range(parts))
     return tuple(out)
-
-
-def _buckets(counts: np.ndarray, bucket_rows: int) -> np.ndarray:
-    """(T,) int64 bucket of each tile: runs of consecutive tiles of at most ``bucket_rows`` owned
-    points (a bigger tile gets a bucket of its own)."""
-    out = np.empty(len(counts), np.int64)
-    bucket, held = 0, 0
-    for tile, n in enumerate(counts.tolist()):
-        if held and held + n > bucket_rows:
-            bucket, held = bucket + 1, 0
-        out[tile], held = bucket, held + n
-    return out

@@ -6,7 +6,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["build_report", "write_report", "stage_totals"]
+__all__ = ["build_report", "write_report", "stage_totals", "summary"]
 
 
 def stage_totals(infos: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -46,3 +46,18 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
 def write_report(path: str | Path, report: dict[str, Any]) -> None:
     """Write ``report`` as indented JSON to ``path``."""
     Path(path).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+
+
+def summary(report: dict[str, Any]) -> str:
+    """A few lines of text for people: points in and out, each stage's effect, tiles, time, memory."""
+    lines = [f"{report['input_points']:,} points in, {report['output_points']:,} out "
+             f"({', '.join(f'{path}: {n:,}' for path, n in report['outputs'].items())})"]
+    for name, t in report["stages"].items():
+        lines.append(f"  {name}: {int(t['removed']):,} noise, {int(t['generated']):,} generated, {t['seconds']:.1f} s")
+    tiles = report["tiles"]
+    lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried; "
+                 f"{report['deduplicated_generated']:,} seam duplicates dropped")
+    lines.append("seconds: " + ", ".join(f"{phase} {sec:.1f}" for phase, sec in report["seconds"].items()))
+    lines.append(f"peak memory: {report['peak_rss_bytes']['total'] / 2**20:,.0f} MiB summed over "
+                 f"{len(report['peak_rss_bytes']['processes'])} process(es)")
+    return "\n".join(lines)

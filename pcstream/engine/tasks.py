@@ -6,7 +6,7 @@ stages and writes the tile's core under a fresh attempt key, marker last.
 
 Applying a :class:`StageResult` to the tile's points: points already noise (class 7/18) or
 withheld, and points outside ``classes``, are not given to the stage and pass through
-unchanged. ``keep`` False removes a point, or classifies it (7, or 18 with ``high_noise``),
+unchanged. ``keep`` False drops a point, or classifies it (7, or 18 with ``high_noise``),
 or sets its withheld flag, by ``noise_action``. Generated points take every attribute from
 their nearest input point, get the ``synthetic`` flag, and belong to this tile when its
 core owns their coordinates.
@@ -41,7 +41,7 @@ class TaskConfig:
     stage_options: dict[str, dict[str, Any]]
     spacing: float
     threads: int = 1
-    noise_action: str = "remove"
+    noise_action: str = "drop"
     high_noise: bool = False
     classes: tuple[int, ...] | None = None
     stats: tuple[Any, ...] = field(default=())  # merged global statistic per stage (None if none)
@@ -100,7 +100,7 @@ def _eligible(points: _Points, classes: tuple[int, ...] | None) -> np.ndarray:
 
 def _mark_noise(points: _Points, noise: np.ndarray, cfg: TaskConfig) -> _Points:
     """Apply ``noise_action`` to the points where ``noise: (N,) bool``."""
-    if cfg.noise_action == "remove":
+    if cfg.noise_action == "drop":
         return points.take(~noise)
     name, value = ("classification", 18 if cfg.high_noise else 7) if cfg.noise_action == "classify" \
         else ("withheld", 1)

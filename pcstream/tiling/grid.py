@@ -66,6 +66,11 @@ class TileGrid:
         """JSON-able fields (``TileGrid(**{k: tuple(v)...})`` rebuilds the grid)."""
         return {k: list(v) if v is not None else None for k, v in self.__dict__.items()}
 
+    @property
+    def dims(self) -> int:
+        """2 for a grid in XY (one tile in z), else 3: only these axes decide a tile."""
+        return 3 if self.shape[2] > 1 else 2
+
     def frame(self, xyz: FloatArray) -> np.ndarray:
         """(N, 3) coordinates in the comparison frame: int64 raw integers or float64."""
         xyz = as_points("xyz", xyz)
@@ -73,22 +78,48 @@ class TileGrid:
             return xyz
         return np.round((xyz - np.asarray(self.offset)) / np.asarray(self.scale)).astype(np.int64)
 
-    def _cells(self, q: np.ndarray, shift: np.ndarray | float = 0.0) -> IntArray:
-        """Clamped per-axis tile index of ``q + shift``, (N, 3) int64."""
-        origin, size = np.asarray(self.origin), np.asarray(self.size)
-        if self.scale is None:
-            cells = np.floor((q + shift - origin) / size).astype(np.int64)
-        else:
-            cells = (q + np.asarray(shift, dtype=np.int64) - origin.astype(np.int64)) // size.astype(np.int64)
-        return np.clip(cells, 0, np.asarray(self.shape) - 1)
+    # The private helpers work axis-major, (dims, N): numpy's inner loop then runs along the
+    # points, not along an axis of length 2 or 3 (ten times slower with a broadcast (3,) operand).
+    def _column(self, values: tuple[float, float, float]) -> np.ndarray:
+        return np.asarray(values[:self.dims], np.float64)[:, None]
 
-    def _ids(self, cells: IntArray) -> IntArray:
+    def _frame(self, xyz: FloatArray) -> np.ndarray:
+        """(dims, N) float64 :meth:`frame` of the deciding axes (raw integers held exactly)."""
+        xyz = as_points("xyz", xyz)
+        q = np.empty((self.dims, len(xyz)))
+        for axis, row in enumerate(q):  # one strided column at a time: a transposed view would be iterated point-major
+            if self.scale is None or self.offset is None:
+                row[:] = xyz[:, axis]
+            else:
+                np.subtract(xyz[:, axis], self.offset[axis], out=row)
+                row /= self.scale[axis]
+        return q if self.scale is None else np.round(q, out=q)
+
+    def _cells(self, q: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
+        """Clamped per-axis tile index of ``q + shift`` ((dims, N) float64 frame, shift (dims, 1)),
+        as (dims, N) float64 integers.
+
+        In the raw frame every operand is an integer below 2**52, so the float quotient never
+        rounds across an integer and its floor is the exact integer division.
+        """
+        cells = q - self._column(self.origin) if shift is None else q + shift
+        if shift is not None:
+            cells -= self._column(self.origin)
+        cells /= self._column(self.size)
+        np.floor(cells, out=cells)
+        return np.clip(cells, 0, self._column(self.shape) - 1, out=cells)
+
+    def _ids(self, cells: np.ndarray) -> IntArray:
+        """(N,) int64 tile ids of (2, N) or (3, N) cells, integer or integral float (a missing z is 0)."""
         _, ny, nz = self.shape
-        return (cells[:, 0] * ny + cells[:, 1]) * nz + cells[:, 2]
+        ids = cells[0] * (ny * nz) + cells[1] * nz
+        if len(cells) == 3:
+            ids += cells[2]
+        return ids.astype(np.int64)
 
     def owner(self, xyz: FloatArray) -> IntArray:
         """(N,) int64 id of the tile whose core owns each point of ``xyz: (N, 3) float64``."""
-        return self._ids(self._cells(self.frame(xyz)))
+        return self._ids(self._cells(self._frame(xyz)))
 
     def halo_copies(self, xyz: FloatArray) -> HaloCopies:
         """Every (point, tile) pair where the point lies in the tile's halo but not its core.
@@ -100,23 +131,21 @@ class TileGrid:
 
     def assign(self, xyz: FloatArray) -> tuple[IntArray, HaloCopies]:
         """:meth:`owner` and :meth:`halo_copies` of ``xyz`` at once (one pass over the frame)."""
-        q = self.frame(xyz)
+        q = self._frame(xyz)
         cells = self._cells(q)
         own = self._ids(cells)
-        if not any(self.halo):
+        halo = self._column(self.halo)
+        if not halo.any():
             return own, HaloCopies(np.empty(0, np.int64), np.empty(0, np.int64))
-        halo = np.asarray(self.halo)
-        if self.scale is not None:
-            halo = halo.astype(np.int64)
         lo, hi = self._cells(q, -halo), self._cells(q, halo)
-        near = np.flatnonzero((lo != hi).any(axis=1))  # points whose halo box reaches another tile
-        lo, hi, own_near = lo[near], hi[near], own[near]
+        near = np.flatnonzero((lo != hi).any(axis=0))  # points whose halo box reaches another tile
+        lo, hi, own_near = lo[:, near], hi[:, near], own[near]
         points, tiles = [np.empty(0, np.int64)], [np.empty(0, np.int64)]
-        span = (hi - lo).max(axis=0) if len(near) else np.zeros(3, np.int64)
+        span = (hi - lo).max(axis=1).astype(np.int64) if len(near) else np.zeros(self.dims, np.int64)
         for d in np.ndindex(*(span + 1)):
-            cand = lo + np.asarray(d)
+            cand = lo + np.asarray(d)[:, None]
             ids = self._ids(cand)
-            ok = (cand <= hi).all(axis=1) & (ids != own_near)
+            ok = (cand <= hi).all(axis=0) & (ids != own_near)
             points.append(near[ok])
             tiles.append(ids[ok])
         point, tile = np.concatenate(points), np.concatenate(tiles)
@@ -155,7 +184,7 @@ class TileGrid:
         for d in np.ndindex(*(2 * r + 1 for r in reach)):
             c = [ci + di - r for ci, di, r in zip(cell, d, reach)]
             if all(0 <= ci < n for ci, n in zip(c, self.shape)) and tuple(c) != cell:
-                out.append(int(self._ids(np.asarray([c]))[0]))
+                out.append(int(self._ids(np.asarray([c]).T)[0]))
         return out
 
 
@@ -235,4 +264,4 @@ def coarse_counts(grid: TileGrid, counts: IntArray, factor: int) -> IntArray:
     cells = np.stack(np.unravel_index(np.arange(grid.count), grid.shape), axis=1)
     dims = 3 if grid.shape[2] > 1 else 2
     cells[:, :dims] //= factor
-    return np.bincount(coarse._ids(cells), weights=counts, minlength=coarse.count).astype(np.int64)
+    return np.bincount(coarse._ids(cells.T), weights=counts, minlength=coarse.count).astype(np.int64)

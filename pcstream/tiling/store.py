@@ -4,21 +4,24 @@ Layout of the store directory (a Zarr v3 group)::
 
     zarr.json              attrs: grid, columns, sources, fingerprint, tiled flag
     points/records         (M, R) uint8: one R-byte record per row, rows sorted by tile (stable:
-                           reading order within a tile). A record holds tile (int64), halo (bool,
-                           True for a copy whose owner is another tile), source (uint16 input
-                           file number), index (int64 point index in that file), xyz (3 float64)
-                           and every attribute as c000, c001 ... (names in attrs["columns"]).
-                           One array, so loading a tile is one read; zarr 3.1 cannot store
-                           structured dtypes, hence the bytes.
+                           reading order within a tile, per read chunk its owned points before
+                           its halo copies). A record holds halo (bool, True for a copy whose
+                           owner is another tile), source (uint16 input file number), index
+                           (int64 point index in that file), xyz (3 float64) and every attribute
+                           as c000, c001 ... (names in attrs["columns"]). One array, so loading
+                           a tile is one read; zarr 3.1 cannot store structured dtypes, hence
+                           the bytes.
     index/offsets          (T + 1,) int64, tile t's rows are offsets[t]:offsets[t + 1]
     results/tile-000007/part-000-attempt-<uuid>.npy   one file per task attempt (write_result)
     results/tile-000007/part-000.done.json   completion marker naming the winning attempt
 
-The store is built by a bucketed external sort: one streaming pass appends each point's
-record (and its halo copies) to the spill file of the bucket holding its tile, then each
-bucket is loaded alone, stably sorted by tile and written at its rows. Memory is one read
-chunk (with its halo copies) during the pass and one bucket after it. Rows are written by
-this one process in order, so no two writers share a Zarr chunk.
+The store is built by an external sort in two sequential passes. Pass 1 packs each read
+chunk (owners plus halo copies) into records, sorts them by tile and appends them to one
+spill file as a single write, noting where each tile's run lies. Pass 2 reads the runs back
+tile by tile straight into a slab buffer whose length is a whole number of Zarr chunks, and
+writes each full slab with one Zarr call, so every chunk is written once, whole, by this one
+process. Memory is one read chunk (with its records) in pass 1 and one slab in pass 2; the
+spill file is read with ``preadv``, never mapped, so the page cache does not count as ours.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -39,10 +43,12 @@ from pcstream.io.points import PointChunk
 from pcstream.tiling.grid import TileGrid
 
 __all__ = ["TileData", "TileStore", "create_store", "write_points", "write_result", "read_result", "read_marker",
-           "CHUNK_BYTES"]
+           "CHUNK_BYTES", "SLAB_BYTES"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
+SLAB_BYTES = 16 * 2**20  # pass 2's write buffer (rounded down to whole Zarr chunks)
 MIN_ROW_CHUNK = 4_096
+PACK_BLOCK = 1 << 14  # records packed per block: the block stays in cache while every column is copied in
 
 
 class TileData(NamedTuple):
@@ -82,8 +88,8 @@ def _columns(dims: dict[str, np.dtype]) -> list[tuple[str, str, list[int]]]:
 
 
 def _record_dtype(columns: list[Any]) -> np.dtype:
-    """The row record: tile, halo, source, index, xyz, then ``columns`` ((name, dtype, shape))."""
-    fields: list[Any] = [("tile", "<i8"), ("halo", "?"), ("source", "<u2"), ("index", "<i8"), ("xyz", "<f8", (3,))]
+    """The row record: halo, source, index, xyz, then ``columns`` ((name, dtype, shape))."""
+    fields: list[Any] = [("halo", "?"), ("source", "<u2"), ("index", "<i8"), ("xyz", "<f8", (3,))]
     fields += [(f"c{i:03d}", dt, tuple(shape)) for i, (_, dt, shape) in enumerate(columns)]
     return np.dtype(fields)
 
@@ -123,96 +129,144 @@ def create_store(path: Path, *, grid: TileGrid, dims: dict[str, np.dtype], attrs
     group.attrs.update({**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "tiled": False})
 
 
-def _spill(path: Path, bucket: int) -> Path:
-    return path / "spill" / f"bucket-{bucket:05d}.bin"
+class _Runs:
+    """Where pass 1 put each tile's rows: per chunk, the tiles present and their spill rows."""
+
+    def __init__(self) -> None:
+        self.tiles: list[IntArray] = []
+        self.starts: list[IntArray] = []
+        self.lengths: list[IntArray] = []
+
+    def add(self, counts: IntArray, first_row: int) -> None:
+        present = np.flatnonzero(counts)
+        self.tiles.append(present)
+        self.starts.append(first_row + (np.cumsum(counts) - counts)[present])
+        self.lengths.append(counts[present])
+
+    def in_tile_order(self) -> tuple[IntArray, IntArray]:
+        """(R,) int64 spill row starts and lengths of the runs in store order, runs that follow
+        each other in the spill file merged."""
+        if not self.tiles:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        order = np.argsort(np.concatenate(self.tiles), kind="stable")  # chunks stay in reading order
+        starts, lengths = np.concatenate(self.starts)[order], np.concatenate(self.lengths)[order]
+        new = np.ones(len(starts), bool)
+        new[1:] = starts[1:] != starts[:-1] + lengths[:-1]
+        first = np.flatnonzero(new)
+        return starts[first], np.add.reduceat(lengths, first)
 
 
-def _records(grid: TileGrid, chunk: PointChunk, source: int, first: int, dtype: np.dtype,
-             names: list[str]) -> np.ndarray:
-    """Spill records of ``chunk``: each point once for its owner, once per halo it is in."""
-    owner, copies = grid.assign(chunk.xyz)
+def _pack(chunk: PointChunk, source: int, first: int, dtype: np.dtype, names: list[str]) -> np.ndarray:
+    """(N,) records of ``chunk`` in reading order, halo False, a cache-sized block at a time."""
     n = len(chunk)
-    rec = np.empty(n + len(copies.point), dtype)
-    core_rows = slice(None)  # the owners' records take the chunk's columns without a gather
-    for part, rows, index, tiles, halo in ((rec[:n], core_rows, np.arange(n), owner, False),
-                                           (rec[n:], copies.point, copies.point, copies.tile, True)):
-        part["tile"], part["halo"], part["source"], part["index"] = tiles, halo, source, first + index
-        part["xyz"] = chunk.xyz[rows]
-        for i, name in enumerate(names):
-            part[f"c{i:03d}"] = chunk.attrs[name][rows]
+    rec = np.empty(n, dtype)
+    columns = [("xyz", chunk.xyz)] + [(f"c{i:03d}", chunk.attrs[name]) for i, name in enumerate(names)]
+    for a in range(0, n, PACK_BLOCK):
+        block = rec[a:a + PACK_BLOCK]
+        block["halo"], block["source"], block["index"] = False, source, np.arange(first + a, first + a + len(block))
+        for name, values in columns:
+            block[name] = values[a:a + PACK_BLOCK]
     return rec
 
 
-def _spill_by_bucket(path: Path, rec: np.ndarray, buckets: IntArray) -> None:
-    """Append each record to its bucket's spill file, in order."""
-    present = np.unique(buckets)
-    if len(present) == 1:
-        with open(_spill(path, int(present[0])), "ab") as fh:
-            rec.tofile(fh)
-        return
-    order = np.argsort(buckets, kind="stable")
-    bounds = np.searchsorted(buckets[order], present).tolist() + [len(rec)]
-    for b, lo, hi in zip(present.tolist(), bounds[:-1], bounds[1:]):
-        with open(_spill(path, b), "ab") as fh:
-            rec[order[lo:hi]].tofile(fh)
+def _sorted_records(grid: TileGrid, chunk: PointChunk, source: int, first: int, dtype: np.dtype,
+                    names: list[str]) -> tuple[np.ndarray, IntArray, IntArray]:
+    """Records of ``chunk`` (each point once for its owner, once per halo it is in) sorted by
+    tile, stably; their (T,) int64 rows per tile and owned points per tile."""
+    owner, copies = grid.assign(chunk.xyz)
+    n = len(chunk)
+    tiles = np.concatenate([owner, copies.tile])
+    order = np.argsort(tiles, kind="stable")
+    rows = np.concatenate([np.arange(n), copies.point])[order] if len(copies.point) else order
+    # whole records gathered as opaque bytes: numpy copies each one with a memcpy, not field by field
+    rec = _pack(chunk, source, first, dtype, names).view(np.dtype((np.void, dtype.itemsize)))[rows].view(dtype)
+    if len(copies.point):
+        rec["halo"] = order >= n
+    return rec, np.bincount(tiles, minlength=grid.count), np.bincount(owner, minlength=grid.count)
 
 
 def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]], *,
-                 bucket_of_tile: IntArray, on_points: Callable[[int], None] = lambda n: None) -> IntArray:
+                 on_points: Callable[[int], None] = lambda n: None, slab_bytes: int = SLAB_BYTES) -> IntArray:
     """Fill the store at ``path`` from ``sources`` ((file number, chunk iterator) pairs).
 
-    bucket_of_tile: (T,) int64 non-decreasing bucket number of each tile. Returns the (T,)
-    int64 owned point count per tile. Marks the store tiled when done.
+    Returns the (T,) int64 owned point count per tile. Marks the store tiled when done.
+    ``slab_bytes``: pass 2's write buffer (tests make it tiny to cross slab boundaries).
     """
     group = zarr.open_group(str(path), mode="r+")
     attrs = _attrs(group)
     tgrid = _grid(attrs)
     names = [c[0] for c in attrs["columns"]]
     dtype = _record_dtype(attrs["columns"])
-    (path / "spill").mkdir(exist_ok=True)
+    spill = path / "spill.bin"
     rows = np.zeros(tgrid.count, np.int64)
     owned = np.zeros(tgrid.count, np.int64)
-    for source, chunks in sources:
-        first = 0
-        for chunk in chunks:
-            rec = _records(tgrid, chunk, source, first, dtype, names)
-            first += len(chunk)
-            rows += np.bincount(rec["tile"], minlength=tgrid.count)
-            owned += np.bincount(rec["tile"][~rec["halo"]], minlength=tgrid.count)
-            _spill_by_bucket(path, rec, bucket_of_tile[rec["tile"]])
-            on_points(len(chunk))
-    _sort_buckets(path, group, rows, bucket_of_tile, dtype, names)
+    runs = _Runs()
+    with open(spill, "wb") as fh:
+        for source, chunks in sources:
+            first = 0
+            for chunk in prefetched(chunks):
+                rec, counts, own = _sorted_records(tgrid, chunk, source, first, dtype, names)
+                runs.add(counts, int(rows.sum()))
+                rec.tofile(fh)
+                first += len(chunk)
+                rows += counts
+                owned += own
+                on_points(len(chunk))
+    _write_sorted(spill, group, rows, runs, dtype.itemsize, slab_bytes)
     group.attrs["tiled"] = True
-    shutil.rmtree(path / "spill")
+    spill.unlink()
     return owned
 
 
-def _sort_buckets(path: Path, group: zarr.Group, rows: IntArray, bucket_of_tile: IntArray,
-                  dtype: np.dtype, names: list[str]) -> None:
+def _write_sorted(spill: Path, group: zarr.Group, rows: IntArray, runs: _Runs, itemsize: int,
+                  slab_bytes: int) -> None:
+    """Pass 2: the spill's runs in tile order into ``points/records`` a whole slab at a time."""
     total = int(rows.sum())
-    offsets = np.concatenate([[0], np.cumsum(rows)])
     # chunks about a tile long (a task reads little else) and at most CHUNK_BYTES: Zarr's write
-    # path holds several copies of each chunk it writes
+    # path holds a copy of each chunk it writes
     mean_tile = total / max(int((rows > 0).sum()), 1)
-    largest = 2 ** int(np.log2(max(CHUNK_BYTES // dtype.itemsize, MIN_ROW_CHUNK)))
+    largest = 2 ** int(np.log2(max(CHUNK_BYTES // itemsize, MIN_ROW_CHUNK)))
     chunk = int(np.clip(2 ** round(np.log2(max(mean_tile, 1))), MIN_ROW_CHUNK, largest))
     # uncompressed: the store is temporary and zstd on interleaved records costs more than the disk;
     # write_empty_chunks skips Zarr's all-fill-value scan of every chunk (5x the write time here)
-    records = group.create_array("points/records", shape=(total, dtype.itemsize), dtype="u1",
-                                 chunks=(chunk, dtype.itemsize), compressors=None,
-                                 config={"write_empty_chunks": True})
-    for b in np.unique(bucket_of_tile):
-        spill = _spill(path, int(b))
-        if not spill.exists():
-            continue
-        rec = np.fromfile(spill, dtype)
-        order = np.argsort(rec["tile"], kind="stable")
-        start = int(offsets[np.flatnonzero(bucket_of_tile == b)[0]])
-        for i in range(0, len(rec), chunk):  # sorted a Zarr chunk at a time: no sorted copy of the bucket
-            part = rec[order[i:i + chunk]]
-            records[start + i:start + i + len(part)] = part.view(np.uint8).reshape(len(part), dtype.itemsize)
-        spill.unlink()
+    records = group.create_array("points/records", shape=(total, itemsize), dtype="u1",
+                                 chunks=(chunk, itemsize), compressors=None, config={"write_empty_chunks": True})
+    slab_rows = max(slab_bytes // itemsize // chunk * chunk, min(slab_bytes // itemsize, chunk), 1)
+    slab = np.empty((min(slab_rows, max(total, 1)), itemsize), np.uint8)
+    view = memoryview(slab.reshape(-1))
+    done = fill = 0
+    with open(spill, "rb", buffering=0) as fh:
+        for start, length in zip(*(a.tolist() for a in runs.in_tile_order())):
+            while length:
+                take = min(length, len(slab) - fill)
+                _read_exactly(fh.fileno(), view[fill * itemsize:(fill + take) * itemsize], start * itemsize)
+                start, length, fill = start + take, length - take, fill + take
+                if fill == len(slab):
+                    records[done:done + fill] = slab
+                    done, fill = done + fill, 0
+    if fill:
+        records[done:done + fill] = slab[:fill]
+    offsets = np.concatenate([[0], np.cumsum(rows)])
     group.create_array("index/offsets", data=offsets.astype(np.int64), chunks=(max(len(offsets), 1),))
+
+
+def _read_exactly(fd: int, buffer: memoryview, offset: int) -> None:
+    while len(buffer):
+        got = os.preadv(fd, [buffer], offset)
+        if got == 0:
+            raise EOFError(f"spill file ends before byte {offset}")
+        buffer, offset = buffer[got:], offset + got
+
+
+def prefetched(chunks: Iterator[PointChunk]) -> Iterator[PointChunk]:
+    """``chunks``, each read in a background thread while the previous one is processed (the
+    readers' decoding, lazrs included, releases the GIL). One chunk ahead, no more."""
+    chunks = iter(chunks)
+    with ThreadPoolExecutor(1, thread_name_prefix="pcstream-read") as pool:
+        ahead = pool.submit(next, chunks, None)
+        while (chunk := ahead.result()) is not None:
+            ahead = pool.submit(next, chunks, None)
+            yield chunk
 
 
 # --- per-tile results -------------------------------------------------------------------
