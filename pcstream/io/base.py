@@ -2,25 +2,29 @@
 
 A reader opens and validates its file in ``__init__`` (raising :class:`FormatError` that
 names the file), exposes :attr:`header`, and yields :class:`PointChunk` s of at most ``n``
-points from :meth:`chunks` without ever holding the whole file.
+points from :meth:`Reader.chunks` (which checks ``n`` and calls the format's ``_chunks``)
+without ever holding the whole file.
 
 A writer writes into a hidden temporary file beside its target; :meth:`close` renames it
 into place, :meth:`abort` (or any exception inside ``with``) removes it, so a failed or
-interrupted write leaves neither target nor temporary file.
+interrupted write leaves neither target nor temporary file. :meth:`Writer.write` checks each
+chunk against ``like.dims`` (:func:`checked_attributes`) before the format's ``_write`` sees it.
 """
 from __future__ import annotations
 
 import os
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
+import numpy as np
+
 from pcstream.errors import FormatError, InputError
 from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
 
-__all__ = ["Reader", "Writer", "WriteOptions"]
+__all__ = ["Reader", "Writer", "WriteOptions", "checked_attributes"]
 
 
 @dataclass(frozen=True)
@@ -57,9 +61,16 @@ class Reader(ABC):
     def count(self) -> int:
         return self.header.count
 
-    @abstractmethod
     def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
-        """Yield chunks of ``n`` points (the last may be shorter), in file order."""
+        """Chunks of ``n`` points (the last may be shorter), in file order; ``ValueError``
+        naming ``n`` unless it is a positive integer."""
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"n: expected a positive number of points, got {n!r}")
+        return self._chunks(int(n))
+
+    @abstractmethod
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
+        """Yield chunks of ``n ≥ 1`` points (the last may be shorter), in file order."""
 
     def close(self) -> None:
         """Release the file; the default holds nothing open."""
@@ -89,9 +100,18 @@ class Writer(ABC):
         self.dropped_invalid = 0  # points a writer dropped under ``drop_invalid``
         self._done = False
 
-    @abstractmethod
     def write(self, chunk: PointChunk) -> None:
-        """Append ``chunk``'s points (attributes named as in ``like.dims``)."""
+        """Append ``chunk``'s points; its attributes must be exactly ``like.dims``, castable to
+        their declared dtypes (:func:`checked_attributes`), else :class:`InputError` naming the file."""
+        try:
+            attrs = checked_attributes(chunk, self.like.dims)
+        except ValueError as exc:
+            raise InputError(f"{self.path}: {exc}") from None
+        self._write(PointChunk(chunk.xyz, attrs))
+
+    @abstractmethod
+    def _write(self, chunk: PointChunk) -> None:
+        """Append ``chunk``, whose attributes are ``like.dims`` in their declared dtypes."""
 
     @abstractmethod
     def _finish(self) -> None:
@@ -130,3 +150,36 @@ class Writer(ABC):
             self.close()
         else:
             self.abort()
+
+
+def _castable(source: np.dtype, target: np.dtype) -> bool:
+    integral = "biu"
+    return np.can_cast(source, target, casting="same_kind") or (source.kind in integral and target.kind in "iu")
+
+
+def checked_attributes(chunk: PointChunk, dims: Mapping[str, np.dtype]) -> dict[str, np.ndarray]:
+    """``chunk.attrs`` cast to ``dims`` (name → dtype, a sub-array dtype for ``(N, k)``), in its order.
+
+    ``ValueError`` naming missing or extra attributes, one whose per-point shape differs, one
+    whose dtype kind cannot be stored as declared (float into int), or integers out of range.
+    """
+    missing = sorted(set(dims) - set(chunk.attrs))
+    extra = sorted(set(chunk.attrs) - set(dims))
+    if missing or extra:
+        raise ValueError(f"chunk attributes do not match the header: missing {missing}, extra {extra}")
+    out = {}
+    for name, dt in dims.items():
+        target = np.dtype(dt)
+        values = np.asarray(chunk.attrs[name])
+        if values.shape[1:] != target.shape:
+            raise ValueError(f"attribute {name!r}: expected per-point shape {target.shape}, got {values.shape[1:]}")
+        if values.dtype == target.base:
+            out[name] = values
+            continue
+        if not _castable(values.dtype, target.base):
+            raise ValueError(f"attribute {name!r}: cannot store {values.dtype} as {target.base}")
+        cast = values.astype(target.base)
+        if target.base.kind in "iu" and not np.array_equal(cast, values):
+            raise ValueError(f"attribute {name!r}: values out of the {target.base} range")
+        out[name] = cast
+    return out

@@ -31,7 +31,8 @@ from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_ext
                                   crs_summary, decode_las_meta, describe, encode_las_meta, fix_header,
                                   merge_extra_bytes_vlrs, new_layout, parse_records, read_template,
                                   template_layout, typed_records)
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
+from pcstream.io.las_points import Decoded, RecordDecoder, raw_xyz, sub_fields
+from pcstream.io.points import CloudHeader, PointChunk
 
 __all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta"]
 
@@ -59,10 +60,13 @@ class Reader(base.Reader):
         self._file = open(self.path, "rb")
         try:
             self._las = self._open()
+            h = self._las.header
+            self._decoder = RecordDecoder(h.point_format, np.array(h.scales, np.float64), np.array(h.offsets, np.float64))
             self.header = self._describe()
         except BaseException:
             self._file.close()
             raise
+        self._raw_bounds = self._header_raw_bounds() if check_bounds else None
         self._warned_bounds = False
 
     def _open(self) -> laspy.LasReader:
@@ -127,13 +131,18 @@ class Reader(base.Reader):
             meta.update(crs_name=name, epsg=epsg)
             if geographic and h.point_count and (np.abs(lo[:2]) > (180, 90)).any() | (np.abs(hi[:2]) > (180, 90)).any():
                 log.warning("%s: the CRS %s is geographic but the x/y bounds are not degrees", self.path, name)
-        empty = _decode(laspy.PackedPointRecord.zeros(0, h.point_format))
         return CloudHeader(
-            format="laz" if h.are_points_compressed else "las", count=int(h.point_count),
-            dims={k: np.dtype((v.dtype, v.shape[1:])) if v.ndim > 1 else v.dtype for k, v in empty.items()},
+            format="laz" if h.are_points_compressed else "las", count=int(h.point_count), dims=dict(self._decoder.dims),
             bounds=(lo, hi), scale=np.array(h.scales, dtype=np.float64), offset=np.array(h.offsets, dtype=np.float64),
             crs_wkt=crs_wkt, xyz_dtype=np.dtype(np.int32), source=self.path, meta=meta,
         )
+
+    def _header_raw_bounds(self) -> tuple[FloatArray, FloatArray] | None:
+        """The header bounds in raw integer units, widened by one unit; None when the header has none."""
+        h = self._las.header
+        if not (np.any(h.mins) or np.any(h.maxs)):
+            return None
+        return (np.asarray(h.mins) - h.offsets) / h.scales - 1, (np.asarray(h.maxs) - h.offsets) / h.scales + 1
 
     def _crs_wkt(self, h: laspy.LasHeader) -> str | None:
         try:  # a CRS record that does not parse must not stop the points from being read
@@ -143,13 +152,32 @@ class Reader(base.Reader):
             log.warning("%s: the CRS records do not parse, reading without a CRS: %s", self.path, exc)
             return None
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"n: expected a positive number of points, got {n!r}")
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
+        done = 0
+        for records in self._records(n):
+            decoded = self._decoder.decode(records)
+            self._check_bounds(decoded, records, done)
+            yield decoded.chunk
+            done += len(records)
+
+    def _records(self, n: int) -> Iterator[np.ndarray]:
+        """Raw record arrays of at most ``n`` points: memory-mapped one chunk at a time from an
+        uncompressed file (no copy, and nothing stays mapped), decompressed by lazrs from a LAZ."""
         h = self._las.header
         if h.point_count == 0:
             return
-        records = self._las.chunk_iterator(int(n))
+        if not h.are_points_compressed:
+            dtype = h.point_format.dtype()
+            for start in range(0, h.point_count, n):
+                offset = h.offset_to_point_data + start * dtype.itemsize
+                try:
+                    records = np.memmap(self._file, dtype=dtype, mode="r", offset=offset,
+                                        shape=(min(n, h.point_count - start),))
+                except ValueError as exc:  # the file shrank since it was opened
+                    raise self.fail(f"truncated point data after point {start} of {h.point_count}: {exc}") from None
+                yield records
+            return
+        records = self._las.chunk_iterator(n)
         done = 0
         while True:
             try:
@@ -160,22 +188,18 @@ class Reader(base.Reader):
                 raise self.fail(f"corrupt or truncated point data after point {done} of {h.point_count}: {exc}") from None
             if record is None:
                 return
-            self._check_bounds(record, done)
-            scaled = [record.array[a].astype(np.float64) * h.scales[i] + h.offsets[i] for i, a in enumerate(_XYZ)]
-            yield PointChunk(np.column_stack(scaled), _decode(record))
+            yield record.array
             done += len(record)
 
-    def _check_bounds(self, record: laspy.PackedPointRecord, done: int) -> None:
-        h = self._las.header
-        if not self.check_bounds or not (np.any(h.mins) or np.any(h.maxs)):
+    def _check_bounds(self, decoded: Decoded, records: np.ndarray, done: int) -> None:
+        if self._raw_bounds is None:
             return
-        raw = np.column_stack([record.array[a] for a in _XYZ])
-        lo = (np.asarray(h.mins) - h.offsets) / h.scales - 1
-        hi = (np.asarray(h.maxs) - h.offsets) / h.scales + 1
+        lo, hi = self._raw_bounds
+        if (decoded.raw_lo >= lo).all() and (decoded.raw_hi <= hi).all():
+            return
+        raw = raw_xyz(records)
         outside = int(((raw < lo) | (raw > hi)).any(axis=1).sum())
-        if not outside:
-            return
-        if h.are_points_compressed:
+        if self._las.header.are_points_compressed:
             raise self.fail(f"{outside} points after point {done} decode outside the header bounds: corrupt "
                             "compressed data (open with check_bounds=False if the header bounds are just stale)")
         if not self._warned_bounds:
@@ -184,21 +208,6 @@ class Reader(base.Reader):
 
     def close(self) -> None:
         self._file.close()
-
-
-def _decode(record: laspy.PackedPointRecord) -> dict[str, np.ndarray]:
-    """Every non-XYZ dimension of ``record``: sub-fields unpacked, scaled extra bytes scaled."""
-    out = {}
-    for dim in record.point_format.dimensions:
-        if dim.name in _XYZ:
-            continue
-        if dim.kind == laspy.DimensionKind.BitField:
-            out[dim.name] = np.asarray(record[dim.name])
-        elif not dim.is_standard and dim.is_scaled:
-            out[dim.name] = record.array[dim.name] * dim.scales + dim.offsets
-        else:
-            out[dim.name] = np.ascontiguousarray(record.array[dim.name])
-    return out
 
 
 class Writer(base.Writer):
@@ -259,33 +268,35 @@ class Writer(base.Writer):
             log.info("%s: LAS %s point format %d, scale %s, offset %s", self.path, header.version,
                      header.point_format.id, self.chosen_scale, self.chosen_offset)
 
-    def write(self, chunk: PointChunk) -> None:
-        missing, extra = sorted(set(self.like.dims) - set(chunk.attrs)), sorted(set(chunk.attrs) - set(self.like.dims))
-        if missing or extra:
-            raise InputError(f"{self.path}: chunk attributes do not match the header: missing {missing}, extra {extra}")
-        finite = np.asarray(np.isfinite(chunk.xyz).all(axis=1))
-        invalid = len(chunk) - int(finite.sum())
-        if invalid:
+    def _write(self, chunk: PointChunk) -> None:
+        finite = np.isfinite(chunk.xyz)
+        if not finite.all():
+            rows = np.asarray(finite.all(axis=1))
+            invalid = len(chunk) - int(rows.sum())
             if not self.options.drop_invalid:
                 raise InputError(f"{self.path}: {invalid} of {len(chunk)} points in this chunk have NaN or infinite "
                                  "coordinates, which LAS cannot store (WriteOptions(drop_invalid=True) drops them)")
             self.dropped_invalid += invalid
-            chunk = chunk.take(finite)
+            chunk = chunk.take(rows)
         if len(chunk) == 0:
             return
         if self._pending:
             self._pending = False
             self._set_quantisation(self._quantisation(chunk.xyz.min(axis=0), chunk.xyz.max(axis=0), round_offset=True))
-        record = laspy.PackedPointRecord.zeros(len(chunk), self._layout.header.point_format)
-        for axis, values in zip(_XYZ, self._quantise(chunk.xyz).T):
-            record.array[axis] = values
+        point_format = self._layout.header.point_format
+        record = laspy.PackedPointRecord.zeros(len(chunk), point_format)
+        raw_xyz(record.array)[...] = self._quantise(chunk.xyz)
+        packed: dict[str, np.ndarray] = {}  # bit sub-fields or-ed into their byte, stored once
         for name in self.like.dims:
-            dim = self._layout.header.point_format.dimension_by_name(name)
+            dim = point_format.dimension_by_name(name)
             values = self._encode(name, chunk.attrs[name], dim)
             if dim.kind == laspy.DimensionKind.BitField:
-                record[name] = values
+                composed, shift, _ = sub_fields(point_format.id)[name]
+                packed[composed] = packed.get(composed, np.uint8(0)) | (values << shift)
             else:
                 record.array[name] = values
+        for composed, byte in packed.items():
+            record.array[composed] = byte
         try:
             self._writer().write_points(record)
         except laspy.errors.LaspyException as exc:
@@ -295,14 +306,13 @@ class Writer(base.Writer):
     def _quantise(self, xyz: FloatArray) -> np.ndarray:
         """``xyz: (N, 3) float64`` → ``(N, 3) int32`` raw LAS coordinates, or InputError on overflow."""
         raw = np.round((xyz - self.chosen_offset) / self.chosen_scale)
+        if raw.min() >= _INT32.min and raw.max() <= _INT32.max:
+            return raw.astype(np.int32)
         low, high = raw.min(axis=0), raw.max(axis=0)
-        overflow = np.flatnonzero((low < _INT32.min) | (high > _INT32.max))
-        if overflow.size:
-            axis = overflow[0]
-            raise InputError(f"{self.path}: {'xyz'[axis]} coordinates overflow the LAS int32 range at scale "
-                             f"{self.chosen_scale[axis]:g} and offset {self.chosen_offset[axis]:.10g} "
-                             f"(stored values {low[axis]:.0f}..{high[axis]:.0f})")
-        return raw.astype(np.int32)
+        axis = np.flatnonzero((low < _INT32.min) | (high > _INT32.max))[0]
+        raise InputError(f"{self.path}: {'xyz'[axis]} coordinates overflow the LAS int32 range at scale "
+                         f"{self.chosen_scale[axis]:g} and offset {self.chosen_offset[axis]:.10g} "
+                         f"(stored values {low[axis]:.0f}..{high[axis]:.0f})")
 
     def _encode(self, name: str, values: np.ndarray, dim: laspy.DimensionInfo) -> np.ndarray:
         """``values`` of attribute ``name`` as the raw values LAS dimension ``dim`` stores."""
@@ -317,6 +327,8 @@ class Writer(base.Writer):
             clipped = np.clip(rounded, 0, 65535)
             self._clipped_intensity += int(np.count_nonzero(clipped != rounded))
             return clipped.astype(np.uint16)
+        if values.dtype == target and dim.kind != laspy.DimensionKind.BitField:
+            return values
         if target.kind in "ui" and len(values):
             if values.dtype.kind == "f":
                 if not np.isfinite(values).all():

@@ -18,8 +18,8 @@ import numpy as np
 
 from pcstream.errors import InputError
 from pcstream.io import base
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
-from pcstream.io.precision import XyzEncoder, checked_attributes
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.precision import XyzEncoder
 
 __all__ = ["Reader", "Writer", "npy_header"]
 
@@ -97,7 +97,7 @@ class Reader(base.Reader):
         except (ValueError, OSError) as exc:
             raise self.fail(f"unreadable .npy: {exc}") from None
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
         array = self._load()
         for start in range(0, self.header.count, n):
             part = np.array(array[start:start + n])
@@ -128,8 +128,8 @@ class Writer(base.Writer):
         self._file = open(self.tmp_path, "wb")
         self._file.write(self._header)
 
-    def write(self, chunk: PointChunk) -> None:
-        attrs = checked_attributes(chunk, self.like.dims)
+    def _write(self, chunk: PointChunk) -> None:
+        attrs = chunk.attrs
         records = np.empty(len(chunk), dtype=self._dtype)
         xyz = self.encoder.encode(chunk.xyz)
         for i, c in enumerate("xyz"):

@@ -4,7 +4,8 @@ Scalar attributes are columns of their own type (bool, int8 … uint64, float16/
 ``(N, k)`` attribute is one ``fixed_size_list<k>`` column (not split into ``name_0 …``).
 Schema metadata keys ``pcstream_las``, ``crs_wkt`` and ``pcstream_origin`` carry the LAS
 header, the CRS and an ``offset_auto`` origin. The writer writes one row group per chunk;
-the reader streams ``iter_batches`` and takes the count from the footer and the bounds from
+the reader streams ``iter_batches`` (no read-ahead, one decoding thread: memory stays at
+a batch and a row group) and takes the count from the footer and the bounds from
 the x/y/z column statistics when every row group has them.
 """
 from __future__ import annotations
@@ -18,8 +19,8 @@ import pyarrow.parquet as pq
 
 from pcstream.errors import InputError
 from pcstream.io import base
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
-from pcstream.io.precision import XyzEncoder, checked_attributes, format_origin, parse_origin
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.precision import XyzEncoder, format_origin, parse_origin
 
 __all__ = ["Reader", "Writer", "arrow_type"]
 
@@ -50,7 +51,8 @@ class Reader(base.Reader):
     def __init__(self, path: str | os.PathLike[str]) -> None:
         super().__init__(path)
         try:
-            self._file = pq.ParquetFile(self.path)
+            # no pre-buffering: it reads ahead of the batch asked for, so memory grew with the file
+            self._file = pq.ParquetFile(self.path, pre_buffer=False)
         except (pa.ArrowException, OSError) as exc:
             raise self.fail(f"not a readable Parquet file: {exc}") from None
         try:
@@ -98,10 +100,11 @@ class Reader(base.Reader):
         shift = np.zeros(3) if origin is None else np.asarray(origin)
         return lo + shift, hi + shift
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
         origin = self.header.meta.get("pcstream_origin")
         try:
-            for batch in self._file.iter_batches(batch_size=n, columns=self._names):
+            # one decoding thread: threaded decoding holds several row groups' buffers at a time
+            for batch in self._file.iter_batches(batch_size=n, columns=self._names, use_threads=False):
                 columns = {name: self._column(name, batch.column(name)) for name in self._names}
                 xyz = np.stack([columns.pop(c) for c in "xyz"], axis=1).astype(np.float64)
                 yield PointChunk(xyz if origin is None else xyz + origin, columns)
@@ -136,8 +139,8 @@ class Writer(base.Writer):
         self._schema = pa.schema([pa.field(c, xyz_type) for c in "xyz"] + fields, metadata=metadata)
         self._writer = pq.ParquetWriter(self.tmp_path, self._schema)
 
-    def write(self, chunk: PointChunk) -> None:
-        attrs = checked_attributes(chunk, self.like.dims)
+    def _write(self, chunk: PointChunk) -> None:
+        attrs = chunk.attrs
         xyz = self.encoder.encode(chunk.xyz)
         if not len(chunk):
             return

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from typing import BinaryIO
 
 import lzf
@@ -26,8 +26,8 @@ import numpy as np
 
 from pcstream.errors import InputError
 from pcstream.io import base
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
-from pcstream.io.precision import XyzEncoder, checked_attributes, decode_text, encode_text, format_origin, parse_origin
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.precision import XyzEncoder, decode_text, encode_text, format_origin, parse_origin
 from pcstream.io.text import count_data_lines, iter_rows
 
 __all__ = ["Reader", "Writer", "rechunk"]
@@ -41,20 +41,7 @@ _PACKED = (("rgba", ("red", "green", "blue", "alpha")), ("rgb", ("red", "green",
 _WIDTH = 20
 _LZF_MAX_RATIO = 90  # one 3-byte LZF back reference expands to at most 264 bytes
 
-
-def rechunk(chunks: Iterable[PointChunk], n: int) -> Iterator[PointChunk]:
-    """The points of ``chunks`` regrouped into chunks of exactly ``n`` (the last may be shorter)."""
-    pending: list[PointChunk] = []
-    size = 0
-    for chunk in chunks:
-        pending.append(chunk)
-        size += len(chunk)
-        while size >= n:
-            whole = PointChunk.concat(pending)
-            yield whole.take(slice(0, n))
-            pending, size = [whole.take(slice(n, None))], size - n
-    if size:
-        yield PointChunk.concat(pending)
+rechunk = PointChunk.rechunk  # the name this module exported before PointChunk had it
 
 
 def _width(dtype: np.dtype) -> int:
@@ -272,9 +259,9 @@ class Reader(base.Reader):
         chunk = PointChunk(xyz if origin is None else xyz + origin, attrs)
         return chunk.take(np.isfinite(xyz).all(axis=1)) if self.drop_nan else chunk
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
         parts = (self._chunk(columns) for columns in self._columns(n))
-        yield from (rechunk(parts, n) if self.drop_nan else parts)
+        yield from (PointChunk.rechunk(parts, n) if self.drop_nan else parts)
 
 
 def _pcd_type(dtype: np.dtype) -> tuple[str, int] | None:
@@ -349,8 +336,8 @@ class Writer(base.Writer):
             head += b" " * _WIDTH + b"\n"
         return bytes(head + b"DATA binary\n")
 
-    def write(self, chunk: PointChunk) -> None:
-        attrs = checked_attributes(chunk, self.like.dims)
+    def _write(self, chunk: PointChunk) -> None:
+        attrs = chunk.attrs
         records = np.zeros(len(chunk), dtype=self._dtype)
         xyz = self.encoder.encode(chunk.xyz)
         for i, c in enumerate("xyz"):

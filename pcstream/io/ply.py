@@ -23,8 +23,8 @@ import numpy as np
 
 from pcstream.errors import InputError
 from pcstream.io import base
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
-from pcstream.io.precision import (XyzEncoder, attribute_layout, checked_attributes, decode_text, describe_dims,
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.precision import (XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
 from pcstream.io.text import count_data_lines, iter_rows
 
@@ -163,7 +163,7 @@ class Reader(base.Reader):
                                     f"of {self.header.count} vertices")
                 yield np.frombuffer(buf, dtype=self._dtype)
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
         origin = self.header.meta.get("pcstream_origin")
         for rec in self._records(n):
             xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
@@ -207,8 +207,8 @@ class Writer(base.Writer):
         self._file = open(self.tmp_path, "wb")
         self._file.write(head + b"\nend_header\n")
 
-    def write(self, chunk: PointChunk) -> None:
-        attrs = checked_attributes(chunk, self.like.dims)
+    def _write(self, chunk: PointChunk) -> None:
+        attrs = chunk.attrs
         records = np.empty(len(chunk), dtype=self._dtype)
         xyz = self.encoder.encode(chunk.xyz)
         for i, c in enumerate("xyz"):

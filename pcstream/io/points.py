@@ -7,7 +7,7 @@ format-specific metadata a writer of the same format needs to reproduce it exact
 """
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -63,6 +63,31 @@ class PointChunk:
             np.concatenate([p.xyz for p in parts]),
             {k: np.concatenate([p.attrs[k] for p in parts]) for k in names},
         )
+
+    @staticmethod
+    def rechunk(chunks: Iterable["PointChunk"], n: int) -> Iterator["PointChunk"]:
+        """The points of ``chunks``, in order, regrouped into chunks of exactly ``n`` points
+        (the last may be shorter; none is empty). ``ValueError`` naming ``n`` unless ``n >= 1``."""
+        if n < 1:
+            raise ValueError(f"n: expected a positive number of points, got {n!r}")
+        return _rechunk(chunks, n)
+
+
+def _rechunk(chunks: Iterable[PointChunk], n: int) -> Iterator[PointChunk]:
+    pending: list[PointChunk] = []
+    size = 0
+    for chunk in chunks:
+        pending.append(chunk)
+        size += len(chunk)
+        if size < n:
+            continue
+        whole = PointChunk.concat(pending)
+        whole_chunks = size - size % n
+        for start in range(0, whole_chunks, n):
+            yield whole.take(slice(start, start + n))
+        pending, size = [whole.take(slice(whole_chunks, None))], size % n
+    if size:
+        yield PointChunk.concat(pending)
 
 
 @dataclass

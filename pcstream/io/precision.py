@@ -8,9 +8,9 @@ recorded origin (the minimum corner of ``like.bounds``, else of the first chunk 
 finite point) which the reader adds back; the origin is written as :data:`ORIGIN_WIDTH`
 fixed-width text so a writer can patch it in when it finishes.
 
-Attributes: every writer checks that a chunk carries exactly ``like.dims`` and casts each
-attribute to its declared dtype (same-kind casts, integers range-checked), see
-:func:`checked_attributes`. Formats with flat scalar columns (PLY, text) store an ``(N, k)``
+Attributes: :meth:`pcstream.io.base.Writer.write` hands a writer only chunks that carry
+exactly ``like.dims``, each in its declared dtype (:func:`pcstream.io.base.checked_attributes`,
+re-exported here). Formats with flat scalar columns (PLY, text) store an ``(N, k)``
 attribute as columns ``name_0 … name_{k-1}`` and declare the real layout in one
 ``pcstream_dims`` header line (:func:`describe_dims`), which also restores dtypes they lack
 (bool, 64-bit integers, float16). Header text that may hold spaces or newlines (a WKT) is
@@ -26,7 +26,7 @@ import numpy as np
 
 from pcstream._typing import FloatArray
 from pcstream.errors import InputError
-from pcstream.io.base import WriteOptions
+from pcstream.io.base import WriteOptions, checked_attributes  # noqa: F401 - re-exported
 from pcstream.io.points import CloudHeader, PointChunk
 
 __all__ = ["ORIGIN_WIDTH", "XyzEncoder", "attribute_layout", "checked_attributes", "decode_text", "describe_dims",
@@ -133,36 +133,6 @@ class XyzEncoder:
             self._check(*span)
         shifted = xyz if self.origin is None else xyz - self.origin
         return shifted.astype(self.dtype)
-
-
-def _castable(source: np.dtype, target: np.dtype) -> bool:
-    integral = "biu"
-    return np.can_cast(source, target, casting="same_kind") or (source.kind in integral and target.kind in "iu")
-
-
-def checked_attributes(chunk: PointChunk, dims: Mapping[str, np.dtype]) -> dict[str, np.ndarray]:
-    """``chunk.attrs`` cast to ``dims``.
-
-    ``ValueError`` naming missing or extra attributes, one whose per-point shape differs, one
-    whose dtype kind cannot be stored as declared (float into int), or integers out of range.
-    """
-    missing = sorted(set(dims) - set(chunk.attrs))
-    extra = sorted(set(chunk.attrs) - set(dims))
-    if missing or extra:
-        raise ValueError(f"chunk attributes do not match the header: missing {missing}, extra {extra}")
-    out = {}
-    for name, dt in dims.items():
-        target = np.dtype(dt)
-        values = np.asarray(chunk.attrs[name])
-        if values.shape[1:] != target.shape:
-            raise ValueError(f"attribute {name!r}: expected per-point shape {target.shape}, got {values.shape[1:]}")
-        if not _castable(values.dtype, target.base):
-            raise ValueError(f"attribute {name!r}: cannot store {values.dtype} as {target.base}")
-        cast = values.astype(target.base, copy=False)
-        if target.base.kind in "iu" and not np.array_equal(cast, values):
-            raise ValueError(f"attribute {name!r}: values out of the {target.base} range")
-        out[name] = cast
-    return out
 
 
 def flat_columns(dims: Mapping[str, np.dtype]) -> list[tuple[str, np.dtype]]:

@@ -24,8 +24,8 @@ import numpy as np
 from pcstream.errors import FormatError, InputError
 from pcstream.io import base
 from pcstream.io.formats import format_of
-from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
-from pcstream.io.precision import (XyzEncoder, attribute_layout, checked_attributes, decode_text, describe_dims,
+from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.precision import (XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
 
 __all__ = ["Reader", "Writer", "count_data_lines", "iter_rows", "xyz_decimals"]
@@ -194,7 +194,7 @@ class Reader(base.Reader):
                 self._first_line += 1
         return comments, names, None, 0
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
         origin = self.header.meta.get("pcstream_origin")
         with open(self.path, "rb") as f:
             f.seek(self._offset)
@@ -258,8 +258,8 @@ class Writer(base.Writer):
         self._file = open(self.tmp_path, "wb")
         self._file.write(head)
 
-    def write(self, chunk: PointChunk) -> None:
-        attrs = checked_attributes(chunk, self.like.dims)
+    def _write(self, chunk: PointChunk) -> None:
+        attrs = chunk.attrs
         xyz = self.encoder.encode(chunk.xyz)
         columns = [_format(xyz[:, i], self._decimals[i]) for i in range(3)]
         for name, values in attrs.items():
