@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 from pcstream.errors import FormatError, InputError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions, open_reader, open_writer, read, write
 from pcstream.io.npy import npy_header
-from pcstream.io.precision import (XyzEncoder, attribute_layout, checked_attributes, describe_dims, finite_range,
+from pcstream.io.base import checked_attributes
+from pcstream.io.precision import (XyzEncoder, attribute_layout, describe_dims, finite_range,
                                    float32_problem, format_origin, group_columns, parse_dims, parse_origin)
 
 

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from pcstream.errors import FormatError, InputError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions, open_reader, open_writer, read, write
-from pcstream.io.pcd import rechunk, unpack_rgb
+from pcstream.io.pcd import unpack_rgb
 
 SCANS = Path(__file__).resolve().parents[2] / "shared" / "data" / "scans"
 REAL = sorted(SCANS.glob("*.pcd")) if SCANS.is_dir() else []
@@ -201,7 +201,7 @@ def test_drop_nan_counts_and_rechunks(tmp_path, data):
 def test_rechunk_matches_concatenation():
     rng = np.random.default_rng(3)
     parts = [PointChunk(rng.random((k, 3)), {"a": np.arange(k)}) for k in (0, 3, 7, 1, 0, 12)]
-    out = list(rechunk(parts, 5))
+    out = list(PointChunk.rechunk(parts, 5))
     assert [len(p) for p in out] == [5, 5, 5, 5, 3]
     assert np.array_equal(PointChunk.concat(out).xyz, PointChunk.concat(parts).xyz)
 

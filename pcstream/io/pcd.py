@@ -30,7 +30,7 @@ from pcstream.io.points import CloudHeader, PointChunk
 from pcstream.io.precision import XyzEncoder, decode_text, encode_text, format_origin, parse_origin
 from pcstream.io.text import count_data_lines, iter_rows
 
-__all__ = ["Reader", "Writer", "rechunk"]
+__all__ = ["Reader", "Writer"]
 
 _SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
 _KIND = {"F": "f", "I": "i", "U": "u"}
@@ -41,7 +41,6 @@ _PACKED = (("rgba", ("red", "green", "blue", "alpha")), ("rgb", ("red", "green",
 _WIDTH = 20
 _LZF_MAX_RATIO = 90  # one 3-byte LZF back reference expands to at most 264 bytes
 
-rechunk = PointChunk.rechunk  # the name this module exported before PointChunk had it
 
 
 def _width(dtype: np.dtype) -> int:

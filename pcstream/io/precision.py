@@ -26,10 +26,10 @@ import numpy as np
 
 from pcstream._typing import FloatArray
 from pcstream.errors import InputError
-from pcstream.io.base import WriteOptions, checked_attributes  # noqa: F401 - re-exported
+from pcstream.io.base import WriteOptions
 from pcstream.io.points import CloudHeader, PointChunk
 
-__all__ = ["ORIGIN_WIDTH", "XyzEncoder", "attribute_layout", "checked_attributes", "decode_text", "describe_dims",
+__all__ = ["ORIGIN_WIDTH", "XyzEncoder", "attribute_layout", "decode_text", "describe_dims",
            "encode_text", "finite_range", "flat_columns", "float32_problem", "format_origin", "group_columns",
            "parse_dims", "parse_origin"]
 
