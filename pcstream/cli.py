@@ -224,8 +224,9 @@ def _engine(config: dict[str, Any], **fixed: Any) -> int:
     inputs: list[str | os.PathLike[str]] = list(_engine_inputs(config))
     report = run(inputs, config["output"], options=run_options_from(config, **fixed))
     if not report.get("dry_run"):
-        log.info("%s: %s points in, %s out", config["output"], f"{report['input_points']:,}",
-                 f"{report['output_points']:,}")
+        from pcstream.engine import summary
+
+        log.info("%s", summary(report))
     return 0
 
 
