@@ -1,0 +1,133 @@
+"""The ``upsample`` API: PU-Net ×4 on clouds of any size, via patches and a Voronoi merge.
+
+``generate`` returns only NEW points (what the engine's ``punet`` stage adds to the
+original points); ``upsample`` returns the input followed by the generated points,
+``ratio·N`` (or ``target_count``) in all. PU-Net itself outputs r·N points that replace
+its input; keeping the measured input points and adding generated ones never moves a
+real point. Ratios above 4 reapply the model to the ×4 cloud.
+"""
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcstream._typing import FloatArray, PathLikeStr, as_points
+from pcstream.errors import InputError, ProcessingError
+from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, voxel_seeds
+from pcstream.upsample.registry import build_model, get_upsampler
+
+if TYPE_CHECKING:
+    from torch import nn
+
+__all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_PATCH_POINT"]
+
+# Peak inference memory per patch input point (the activations of one forward): the
+# max-RSS growth of a fresh process over one forward at batch 32 or 64 × 256 points was
+# 24–25 kB per point; rounded up for the allocator's slack.
+BYTES_PER_PATCH_POINT = 32_000
+
+
+def default_weights(name: str = "punet") -> Path:
+    """The shipped weights file of upsampler ``name`` (inside the installed package)."""
+    file = get_upsampler(name).weights
+    path = Path(str(resources.files("pcstream.upsample") / "weights" / str(file))) if file else None
+    if path is None or not path.exists():
+        raise ProcessingError(f"punet: no shipped weights for {name!r} ({path}); train them with "
+                              "python -m pcstream.upsample.train --config configs/train_punet.toml")
+    return path
+
+
+@lru_cache(maxsize=4)
+def load_model(weights: str, *, name: str = "punet", device: str = "cpu") -> nn.Module:
+    """The model ``name`` with the float32 state dict at ``weights``, in eval mode (cached)."""
+    import torch
+
+    model = build_model(name)
+    try:
+        state = torch.load(weights, map_location=device, weights_only=True)
+        model.load_state_dict(state)
+    except (OSError, RuntimeError, KeyError) as err:
+        raise InputError(f"{weights}: not a {name} state dict ({err})") from err
+    return model.to(device).eval()
+
+
+def _check(xyz: object, ratio: float, target_count: int | None, threads: int | None,
+           memory_mb: float) -> tuple[FloatArray, int]:
+    xyz = as_points("xyz", xyz)
+    if not np.isfinite(xyz).all():
+        raise ValueError("xyz: coordinates must be finite")
+    if len(xyz) < 8:
+        raise ValueError(f"xyz: PU-Net needs at least 8 points, got {len(xyz)}")
+    if not memory_mb > 0:
+        raise ValueError(f"memory_mb: expected > 0, got {memory_mb}")
+    if not ratio >= 1.0:
+        raise ValueError(f"ratio: expected a real number ≥ 1, got {ratio}")
+    total = round(ratio * len(xyz)) if target_count is None else int(target_count)
+    if total < len(xyz):
+        raise ValueError(f"target_count: expected ≥ the {len(xyz)} input points, got {total}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads: expected ≥ 1, got {threads}")
+    return xyz, total
+
+
+def _model_pass(xyz: FloatArray, *, model: nn.Module, device: str, memory_mb: float, patch_size: int) -> Merged:
+    """One ×r pass: the merged outputs of all patches (see :func:`patches.merge`)."""
+    import torch
+
+    k = min(patch_size, len(xyz) - len(xyz) % 8)
+    seeds = voxel_seeds(xyz, max(1, math.ceil(SEEDS_PER_POINT * len(xyz))))
+    patches = make_patches(xyz, seeds, k=k, tree=cKDTree(xyz))
+    batch = max(1, int(memory_mb * 2**20 // (BYTES_PER_PATCH_POINT * k)))
+    outputs = []
+    with torch.inference_mode():
+        for start in range(0, len(seeds), batch):
+            chunk = torch.from_numpy(patches.points[start:start + batch]).to(device)
+            outputs.append(model(chunk).cpu().numpy())
+    return merge(np.concatenate(outputs), patches, xyz[seeds])
+
+
+def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
+             weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
+             memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
+    """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
+
+    target_count defaults to round(ratio·N). Deterministic for fixed inputs and threads.
+    memory_mb bounds the activations of one inference batch; threads sets
+    ``torch.set_num_threads`` (default: leave torch's setting).
+    """
+    xyz, total = _check(xyz, ratio, target_count, threads, memory_mb)
+    want = total - len(xyz)
+    if want == 0:
+        return np.empty((0, 3), dtype=np.float64)
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
+    up = get_upsampler(model)
+    merged = _model_pass(xyz, model=net, device=device, memory_mb=memory_mb, patch_size=up.patch_size)
+    first = pick(merged, min(want, (up.ratio - 1) * len(xyz)), seed=seed)
+    if len(first) == want:
+        return first
+    rest = generate(np.concatenate([xyz, first]), target_count=total, device=device, weights=weights,
+                    seed=seed + 1, memory_mb=memory_mb, model=model)
+    return np.concatenate([first, rest])
+
+
+def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
+             weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
+             memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
+    """xyz: (N, 3) float64, any units → (M, 3) float64: the N inputs, then M − N generated.
+
+    M = target_count, or round(ratio·N) for a real ratio ≥ 1 (ratio 1: the input itself).
+    See :func:`generate` for the options.
+    """
+    new = generate(xyz, ratio, target_count=target_count, device=device, weights=weights, threads=threads,
+                   seed=seed, memory_mb=memory_mb, model=model)
+    return np.concatenate([as_points("xyz", xyz), new])

@@ -1,0 +1,46 @@
+"""The engine's ``punet`` stage: PU-Net ×4 on a tile, returning only generated points.
+
+Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path, default the
+shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations per inference batch,
+default 512), seed (0), model (a registered upsampler name, "punet"). torch is imported only when a tile actually runs.
+
+Halo: a core point's generated neighbours come from the patch of a seed within about one
+Voronoi-cell radius of it (a cell holds ~256/3 points: radius √(85/π)·s ≈ 5.2·s on a
+surface of spacing s), and that patch spans its 256 nearest points (radius √(256/π)·s ≈
+9·s). 5.2 + 9 ≈ 14·s, rounded up to 16·s.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pcstream._typing import FloatArray
+from pcstream.stages import Stage, StageContext, StageResult
+
+__all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT"]
+
+HALO_SPACINGS = 16.0
+# Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
+# coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB, rounded up. The model's
+# activations are bounded separately by memory_mb.
+BYTES_PER_POINT = 1024.0
+
+
+def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    from pcstream.upsample.infer import generate
+
+    o = ctx.options
+    new = generate(xyz, float(o.get("ratio", 4.0)), device=str(o.get("device", "cpu")),
+                   weights=o.get("weights"), threads=ctx.threads, seed=int(o.get("seed", 0)),
+                   memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")))
+    return StageResult(generated=new)
+
+
+PUNET = Stage(
+    name="punet",
+    summary="PU-Net x4 upsampling: new points generated on the surface (input points kept)",
+    run=_run,
+    halo=lambda spacing: HALO_SPACINGS * spacing,
+    bytes_per_point=BYTES_PER_POINT,
+    imports=("torch",),
+    generates=True,
+)

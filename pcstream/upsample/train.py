@@ -1,0 +1,203 @@
+"""Train PU-Net ×4 on CPU, resumably: ``python -m pcstream.upsample.train --config FILE``.
+
+The run lives in ``[train] out_dir`` (under runs/, gitignored): ``checkpoint.pt`` (model,
+optimiser, step, wall time, RNG states; written atomically every ``checkpoint_minutes``
+and at the end) and the patch cache. The loss curve goes to ``[train] log_csv`` and a PNG
+beside it. A rerun with the same config resumes from the checkpoint (``--no-resume`` starts
+over); ``--export`` writes the shipped weights and card from the checkpoint and exits.
+
+Loss: ``fidelity_weight·F + repulsion_weight·repulsion`` where F is Chamfer for the first
+``warmup_steps`` steps (the exact EMD assignment is ~100× slower on an untrained, collapsed
+output) and EMD afterwards, on the first ``emd_items`` items of each (random) batch only,
+an unbiased estimate of the batch mean that bounds the assignment cost per step.
+Adam (betas 0.9, 0.999, no weight decay) with step decay ``lr·decay^(step // decay_every)``,
+computed from the config so that a resumed run follows an edited schedule.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import time
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
+from pcstream.upsample.export import export, plot_curve
+from pcstream.upsample.losses import chamfer, emd, repulsion
+from pcstream.upsample.registry import build_model
+
+__all__ = ["train_main", "train", "load_config", "validation_cd", "learning_rate"]
+
+LOG_FIELDS = ["step", "wall_s", "loss", "fidelity", "kind", "repulsion", "lr", "val_cd", "step_s"]
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """Read a TOML config; relative paths in [data] and [train] resolve against its folder."""
+    path = Path(path)
+    cfg = tomllib.loads(path.read_text())
+    base = path.resolve().parent
+    data = cfg["data"]
+    for key in ("meshes", "las"):
+        data[key] = [str((base / p).resolve()) for p in data.get(key, [])]
+    for key in ("out_dir", "log_csv", "weights_dir"):
+        cfg["train"][key] = str((base / cfg["train"][key]).resolve())
+    cfg["config_path"] = str(path.resolve())
+    return cfg
+
+
+def validation_cd(model: torch.nn.Module, val: PatchSet, *, count: int, seed: int, batch: int) -> float:
+    """Mean ``pcstream.metrics.cd`` (squared, both ways, unit-sphere patch units) of the
+    output against the 1024-point GT over ``count`` validation patches spread evenly over
+    the set (so every held-out source counts), unaugmented, inputs drawn with ``seed``."""
+    from pcstream.metrics import cd
+
+    rng = np.random.default_rng(seed)
+    chosen = val.gt[np.linspace(0, len(val.gt) - 1, min(count, len(val.gt))).astype(np.int64)]
+    scores = []
+    with torch.inference_mode():
+        for start in range(0, len(chosen), batch):
+            target = torch.from_numpy(chosen[start:start + batch])
+            keep = np.argsort(rng.random(target.shape[:2]), axis=1)[:, :INPUT_SIZE]
+            inputs = torch.from_numpy(np.take_along_axis(chosen[start:start + batch], keep[..., None], axis=1))
+            pred = model(inputs).double().numpy()
+            scores += [cd(p, g) for p, g in zip(pred, target.double().numpy())]
+    return float(np.mean(scores))
+
+
+def _fidelity(step: int, t: Mapping[str, Any], pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, str]:
+    if step < int(t["warmup_steps"]):
+        return chamfer(pred, gt), "chamfer"
+    k = int(t["emd_items"])
+    return emd(pred[:k], gt[:k], workers=int(t["threads"])), "emd"
+
+
+def _save(path: Path, state: dict[str, Any]) -> None:
+    partial = path.with_suffix(".partial")
+    torch.save(state, partial)
+    partial.replace(path)
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log rows past ``step`` (written after the checkpoint a resumed run starts from)."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def train(cfg: Mapping[str, Any], *, resume: bool = True) -> Path:
+    """Run (or resume) the training described by ``cfg``; returns the checkpoint path."""
+    t = cfg["train"]
+    torch.set_num_threads(int(t["threads"]))
+    out = Path(t["out_dir"])
+    log_csv = Path(t["log_csv"])
+    ckpt_path = out / "checkpoint.pt"
+    train_set, val_set = load_or_build(cfg["data"], out)
+    model = build_model(str(t.get("model", "punet")), ratio=int(t["ratio"]))
+    opt = torch.optim.Adam(model.parameters(), lr=float(t["lr"]), betas=(0.9, 0.999))
+    rng = np.random.default_rng(int(t["seed"]))
+    torch.manual_seed(int(t["seed"]))
+    step, wall = 0, 0.0
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        step, wall = int(state["step"]), float(state["wall_s"])
+        _truncate_log(log_csv, step)
+    elif log_csv.exists():
+        log_csv.unlink()
+    log_csv.parent.mkdir(parents=True, exist_ok=True)
+    new_log = not log_csv.exists()
+    with log_csv.open("a", newline="") as f:
+        writer = csv.DictWriter(f, LOG_FIELDS)
+        if new_log:
+            writer.writeheader()
+        _loop(cfg, model, opt, rng, train_set, val_set, step, wall, writer, f, ckpt_path)
+    plot_curve(log_csv)
+    return ckpt_path
+
+
+def learning_rate(step: int, t: Mapping[str, Any]) -> float:
+    """Step decay from the config (not from a saved scheduler, so a resumed run follows it)."""
+    return float(t["lr"]) * float(t["decay"]) ** (step // int(t["decay_every"]))
+
+
+def _loop(cfg: Mapping[str, Any], model: torch.nn.Module, opt: torch.optim.Optimizer,
+          rng: np.random.Generator, train_set: PatchSet,
+          val_set: PatchSet, step: int, wall: float, writer: csv.DictWriter, log: Any, ckpt_path: Path) -> None:
+    t = cfg["train"]
+    steps, every = int(t["steps"]), float(t["checkpoint_minutes"]) * 60.0
+    last_ckpt = time.monotonic()
+    start = time.monotonic() - wall
+
+    def checkpoint() -> None:
+        _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
+                          "numpy_rng": rng.bit_generator.state,
+                          "torch_rng": torch.get_rng_state(), "step": step,
+                          "wall_s": time.monotonic() - start, "config": dict(cfg)})
+        plot_curve(Path(t["log_csv"]))
+
+    while step < steps:
+        tic = time.monotonic()
+        model.train()
+        inputs, target = sample_batch(train_set.gt, rng, batch=int(t["batch"]),
+                                      scale=tuple(t["scale"]), jitter=float(t["jitter"]),
+                                      jitter_clip=float(t["jitter_clip"]))
+        pred = model(inputs)
+        fid, kind = _fidelity(step, t, pred, target)
+        rep = repulsion(pred)
+        loss = float(t["fidelity_weight"]) * fid + float(t["repulsion_weight"]) * rep
+        lr = learning_rate(step, t)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        val_cd = math.nan
+        if step % int(t["val_every"]) == 0 or step == steps:
+            model.eval()
+            val_cd = validation_cd(model, val_set, count=int(t["val_patches"]), seed=0, batch=int(t["batch"]))
+        writer.writerow({"step": step, "wall_s": f"{time.monotonic() - start:.1f}", "loss": f"{float(loss.detach()):.6g}",
+                         "fidelity": f"{float(fid.detach()):.6g}", "kind": kind, "repulsion": f"{float(rep.detach()):.6g}",
+                         "lr": f"{lr:.3g}", "val_cd": f"{val_cd:.6g}",
+                         "step_s": f"{time.monotonic() - tic:.3f}"})
+        log.flush()
+        if time.monotonic() - last_ckpt >= every or step == steps:
+            checkpoint()
+            last_ckpt = time.monotonic()
+
+
+def train_main(config_path: str, *, resume: bool = True, export_only: bool = False) -> None:
+    """Entry point for ``pcstream train --config FILE``: train (resuming), then export."""
+    cfg = load_config(config_path)
+    ckpt = Path(cfg["train"]["out_dir"]) / "checkpoint.pt"
+    if not export_only:
+        ckpt = train(cfg, resume=resume)
+    export(ckpt, Path(cfg["train"]["weights_dir"]), log_csv=Path(cfg["train"]["log_csv"]))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m pcstream.upsample.train", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", required=True, help="training config TOML (e.g. configs/train_punet.toml)")
+    parser.add_argument("--no-resume", dest="resume", action="store_false", help="start over, ignoring a checkpoint")
+    parser.add_argument("--export", dest="export_only", action="store_true",
+                        help="only export weights + card from the latest checkpoint")
+    args = parser.parse_args(argv)
+    train_main(args.config, resume=args.resume, export_only=args.export_only)
+
+
+if __name__ == "__main__":
+    main()

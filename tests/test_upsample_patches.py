@@ -1,0 +1,190 @@
+"""Seeds, patches, the Voronoi merge and the ``upsample``/``generate`` API and stage.
+
+The merge tests use a stand-in upsampler registered for the test ("replicate": each
+patch point copied r times), so that exact coverage can be checked independently of
+what the trained weights produce; the shipped weights get a determinism and locality
+test on a real scan.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
+from torch import nn
+
+from pcstream.stages import StageContext, get_stage
+from pcstream.upsample import generate, upsample
+from pcstream.upsample.infer import default_weights
+from pcstream.upsample.patches import Merged, make_patches, merge, pick, voxel_seeds, voxel_seeds_at
+from pcstream.upsample.registry import Upsampler, register
+
+
+class Replicate(nn.Module):
+    """(B, N, 3) → (B, r·N, 3): every point r times, branch-major like PU-Net."""
+
+    def __init__(self, ratio: int) -> None:
+        super().__init__()
+        self.ratio = ratio
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.repeat(1, self.ratio, 1)
+
+
+register(Upsampler(name="replicate-test", build=Replicate, ratio=4, patch_size=256, weights=None))
+
+
+@pytest.fixture
+def replicate(tmp_path: Path) -> dict[str, object]:
+    path = tmp_path / "empty.pt"
+    torch.save({}, path)
+    return {"model": "replicate-test", "weights": path}
+
+
+def voxel_seeds_naive(xyz: np.ndarray, size: float) -> np.ndarray:
+    lo = xyz.min(0)
+    voxels: dict[tuple[int, ...], list[int]] = {}
+    for i, p in enumerate(xyz):
+        voxels.setdefault(tuple(int(v) for v in np.floor((p - lo) / size)), []).append(i)
+    seeds = []
+    for members in voxels.values():
+        c = xyz[members].mean(0)
+        seeds.append(min(members, key=lambda i: (float(np.linalg.norm(xyz[i] - c)), i)))
+    return np.sort(np.array(seeds, dtype=np.int64))
+
+
+def plane(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.random((n, 2)), np.zeros(n)])
+
+
+def sphere(n: int, seed: int = 0) -> np.ndarray:
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 60), size=st.floats(0.05, 2.0))
+def test_voxel_seeds_match_naive(seed, n, size):
+    xyz = np.random.default_rng(seed).uniform(-1, 1, (n, 3))
+    np.testing.assert_array_equal(voxel_seeds_at(xyz, size), voxel_seeds_naive(xyz, size))
+
+
+@pytest.mark.parametrize("cloud", [plane(20_000), sphere(20_000)], ids=["plane", "sphere"])
+def test_seed_count_is_near_the_target(cloud):
+    seeds = voxel_seeds(cloud, 234)
+    assert 0.75 * 234 <= len(seeds) <= 1.25 * 234
+    assert len(np.unique(seeds)) == len(seeds)
+
+
+def test_patches_are_unit_sphere_normalised_and_invertible():
+    xyz = sphere(3000) * 1000.0 + [5e5, 4e6, 100.0]
+    seeds = voxel_seeds(xyz, 30)
+    p = make_patches(xyz, seeds, k=256)
+    assert p.points.dtype == np.float32 and p.points.shape == (len(seeds), 256, 3)
+    np.testing.assert_allclose(np.linalg.norm(p.points, axis=2).max(1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(p.points.mean(1), 0.0, atol=1e-6)
+    back = p.points.astype(np.float64) * p.scale[:, None, None] + p.centre[:, None]
+    _, idx = cKDTree(xyz).query(xyz[seeds], k=256)
+    np.testing.assert_allclose(back, xyz[idx], atol=1e-3)  # float32 patch coordinates, metres
+
+
+@pytest.mark.parametrize("cloud", [plane(6000, 1), sphere(6000, 2) * 50.0], ids=["plane", "sphere"])
+def test_merge_produces_every_region_exactly_once(cloud):
+    seeds = voxel_seeds(cloud, 70)
+    patches = make_patches(cloud, seeds, k=256)
+    outputs = np.tile(patches.points, (1, 4, 1))
+    own, _ = merge(outputs, patches, cloud[seeds])
+    _, source = cKDTree(cloud).query(own)
+    assert np.array_equal(np.bincount(source, minlength=len(cloud)), np.full(len(cloud), 4))
+
+
+def test_pick_thins_and_tops_up_exactly():
+    merged = Merged(np.arange(30.0).reshape(10, 3), np.arange(30.0, 45.0).reshape(5, 3))
+    assert pick(merged, 7, seed=0).shape == (7, 3)
+    topped = pick(merged, 13, seed=0)
+    assert np.array_equal(topped[:10], merged.own) and len(np.unique(topped[:, 0])) == 13
+    with pytest.raises(ValueError, match="count"):
+        pick(merged, 16, seed=0)
+
+
+@pytest.mark.parametrize("cloud", [plane(4000, 3), sphere(4000, 4)], ids=["plane", "sphere"])
+def test_generated_density_matches_the_input_density(cloud, replicate):
+    new = generate(cloud, 4.0, **replicate)
+    assert new.shape == (3 * len(cloud), 3)
+    cells = np.floor(cloud / 0.25).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    inputs = np.bincount(inverse.reshape(-1), minlength=len(keys))
+    lookup = {tuple(k): i for i, k in enumerate(keys)}
+    made = np.bincount([lookup[tuple(c)] for c in np.floor(new / 0.25).astype(np.int64)], minlength=len(keys))
+    busy = inputs >= 30
+    ratio = made[busy] / (3.0 * inputs[busy])
+    assert 0.7 < ratio.min() and ratio.max() < 1.3  # a region covered twice would read ≈ 2
+    dist, _ = cKDTree(new).query(cloud)
+    spacing = np.median(cKDTree(cloud).query(cloud, k=2)[0][:, 1])
+    assert dist.max() < 3 * spacing  # no holes
+
+
+@pytest.mark.parametrize("kwargs,total", [({"ratio": 2.5}, 2500), ({"target_count": 2345}, 2345),
+                                          ({"ratio": 1.0}, 1000), ({"ratio": 10.0}, 10_000),
+                                          ({"target_count": 5001}, 5001)])
+def test_output_counts_are_exact(kwargs, total, replicate):
+    cloud = sphere(1000, 5)
+    out = upsample(cloud, **kwargs, **replicate)
+    assert out.shape == (total, 3) and out.dtype == np.float64
+    assert np.array_equal(out[:1000], cloud)
+
+
+@pytest.mark.parametrize("n", [8, 50, 300])
+def test_clouds_smaller_than_a_patch_are_upsampled(n, replicate):
+    assert generate(sphere(n, 8), 4.0, **replicate).shape == (3 * n, 3)
+
+
+def test_generate_is_deterministic_and_seeded(replicate):
+    cloud = plane(3000, 6) * 20.0
+    a, b = generate(cloud, 3.0, **replicate), generate(cloud, 3.0, **replicate)
+    assert a.tobytes() == b.tobytes()
+    assert generate(cloud, 3.0, seed=1, **replicate).tobytes() != a.tobytes()
+
+
+@pytest.mark.parametrize("kwargs,name", [({"xyz": np.zeros((5, 2))}, "xyz"),
+                                         ({"xyz": np.full((20, 3), np.nan)}, "xyz"),
+                                         ({"ratio": 0.5}, "ratio"), ({"ratio": float("nan")}, "ratio"),
+                                         ({"target_count": 10}, "target_count"), ({"threads": 0}, "threads"),
+                                         ({"memory_mb": 0.0}, "memory_mb"),
+                                         ({"xyz": np.ones((4, 3)) * np.arange(4)[:, None]}, "xyz")])
+def test_bad_arguments_name_themselves(kwargs, name, replicate):
+    args = {"xyz": sphere(100), **kwargs}
+    with pytest.raises(ValueError, match=name):
+        upsample(args.pop("xyz"), **args, **replicate)
+
+
+def test_stage_declaration_and_run(replicate):
+    stage = get_stage("punet")
+    assert stage.generates and stage.imports == ("torch",) and stage.halo(0.5) == pytest.approx(8.0)
+    cloud = plane(2000, 7)
+    ctx = StageContext(core=np.ones(2000, dtype=bool), spacing=0.02, options={"ratio": 2.0, **replicate})
+    result = stage.run(cloud, {}, ctx)
+    assert result.generated.shape == (2000, 3) and result.keep is None
+
+
+def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):
+    laspy = pytest.importorskip("laspy")
+    las = laspy.read(shared("las", "autzen_trim.laz"))
+    xyz = np.column_stack([las.x, las.y, las.z])
+    centre = xyz[len(xyz) // 2]
+    _, idx = cKDTree(xyz).query(centre, k=5000)
+    crop = xyz[np.sort(idx)]
+    try:
+        default_weights()
+    except Exception as err:  # ProcessingError when the package ships no weights yet
+        pytest.skip(str(err))
+    a = generate(crop, 4.0, threads=2)
+    assert a.tobytes() == generate(crop, 4.0, threads=2).tobytes()
+    dist, _ = cKDTree(crop).query(a)
+    spacing = np.median(cKDTree(crop).query(crop, k=2)[0][:, 1])
+    assert a.shape == (15_000, 3) and np.percentile(dist, 95) < 3 * spacing
