@@ -14,14 +14,20 @@ points), inlier retention, CD, P2F mean and p95. JSON to
     python benchmarks/denoise_quality.py --quick          # 1 seed, 5 meshes
     python benchmarks/denoise_quality.py --all-meshes --seeds 1 --levels 'sigma1%+out5%' \
         --out benchmarks/results/denoise_quality_target.json
-    python benchmarks/denoise_quality.py --speed 1000000  # points/s vs Open3D SOR(20, 2.0)
+    python benchmarks/denoise_quality.py --table1 --quick   # degree 4/5/6 sensitivity (Table 1)
+    python benchmarks/denoise_quality.py --real             # benchmarks/denoise_real.py
+    python benchmarks/denoise_quality.py --speed 1000000    # benchmarks/denoise_speed.py
+
+Table 1 (``--table1``): the same meshes at n = the largest ``--sizes`` (10 000), absolute
+σ = 0.01-0.05 in the unit-sphere frame without outliers, TPDn with the degree of the
+threshold polynomials forced to 4, 5, 6 and chosen by AIC; CD and P2F mean per degree
+and their spread (largest deviation of degrees 4-6 from their mean). JSON to
+``benchmarks/results/denoise_table1.json``.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -29,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from pcstream import metrics, synth
-from pcstream.denoise.normals import knn
 from pcstream.denoise.outliers import radius_outlier, sor
 from pcstream.denoise.tpdn import denoise, reference_spacing
 
@@ -40,6 +45,8 @@ LEVELS = {"sigma0.5%": (0.005, "diagonal", 0.0), "sigma1%": (0.01, "diagonal", 0
           "sigma2%": (0.02, "diagonal", 0.0), "sigma1%+out5%": (0.01, "diagonal", 0.05),
           "sigma0.05abs+out5%": (0.05, "absolute", 0.05)}
 QUICK_MESHES = ("camel", "chair", "fandisk", "duck", "star")
+DEGREE_CHOICES = (None, 4, 5, 6)  # None: chosen by AIC
+TABLE1 = ROOT / "benchmarks" / "results" / "denoise_table1.json"
 
 
 def methods(xyz: np.ndarray) -> dict[str, np.ndarray]:
@@ -92,29 +99,37 @@ def print_table(summary: dict[str, Any]) -> None:
             print(f"{level:28} {method:11} {cells}")
 
 
-def speed(n: int) -> dict[str, float]:
-    """TPDn and Open3D SOR(20, 2.0) rates on n points of a noisy mesh sample, and the k-d
-    tree's share of TPDn's time (a tree build and the 16-NN query TPDn makes, timed alone).
-    Both use every core (Open3D's OpenMP default; TPDn's k-d tree queries)."""
-    import open3d as o3d
+def table1(mesh_names: list[str], size: int, seeds: list[int], sigmas: list[float]) -> dict[str, Any]:
+    """The paper's Table 1: CD and P2F of TPDn with the threshold polynomials' degree forced
+    to 4, 5 and 6 (and chosen by AIC), at absolute σ (unit-sphere frame), no outliers;
+    means over meshes and seeds, and per σ the spread of the degrees 4-6 around their mean."""
+    rows: dict[tuple[float, str], list[dict[str, float]]] = defaultdict(list)
+    for name in mesh_names:
+        mesh = synth.load_mesh(MESHES / f"{name}.off")
+        for sigma in sigmas:
+            for seed in seeds:
+                case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode="absolute", seed=seed, n_gt=8192)
+                for degree in DEGREE_CHOICES:
+                    rows[(sigma, str(degree))].append(score(case, denoise(case.input_points, degree=degree).keep))
+    summary: dict[str, Any] = {}
+    for sigma in sigmas:
+        by_degree = {d: {k: float(np.mean([v[k] for v in rows[(sigma, d)]])) for k in ("removed", "cd", "p2f_mean")}
+                     for d in map(str, DEGREE_CHOICES)}
+        spread = {}
+        for key in ("cd", "p2f_mean"):
+            values = np.array([by_degree[str(d)][key] for d in DEGREE_CHOICES if d is not None])
+            spread[key] = float(np.abs(values - values.mean()).max() / values.mean())
+        summary[f"sigma={sigma:g}"] = {"by_degree": by_degree, "spread_vs_mean": spread}
+    return {"meshes": mesh_names, "size": size, "seeds": seeds, "sigmas": sigmas, "results": summary}
 
-    mesh = synth.load_mesh(MESHES / "camel.off")
-    case = synth.make_case(mesh, n_input=n, sigma=0.01, outlier_fraction=0.05, input_method="random", seed=0,
-                           n_gt=64)
-    xyz = case.input_points
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    start = time.perf_counter()
-    cloud.remove_statistical_outlier(20, 2.0)
-    sor_s = time.perf_counter() - start
-    threads = os.cpu_count() or 1
-    start = time.perf_counter()
-    denoise(xyz, threads=threads)
-    tpdn_s = time.perf_counter() - start
-    start = time.perf_counter()
-    knn(xyz - xyz.mean(axis=0), k=16, workers=threads)
-    tree_s = time.perf_counter() - start
-    return {"points": n, "threads": threads, "open3d_sor_s": sor_s, "open3d_sor_points_per_s": n / sor_s, "tpdn_s": tpdn_s,
-            "tpdn_points_per_s": n / tpdn_s, "tpdn_over_sor_rate": sor_s / tpdn_s, "kdtree_share": tree_s / tpdn_s}
+
+def print_table1(summary: dict[str, Any]) -> None:
+    print(f"{'sigma':10} " + " ".join(f"{'CD d=' + str(d):>11}" for d in DEGREE_CHOICES) + " "
+          + " ".join(f"{'P2F d=' + str(d):>11}" for d in DEGREE_CHOICES) + f" {'CD ±':>7} {'P2F ±':>7}")
+    for level, res in summary.items():
+        cells = [res["by_degree"][str(d)][key] for key in ("cd", "p2f_mean") for d in DEGREE_CHOICES]
+        print(f"{level:10} " + " ".join(f"{c:11.6f}" for c in cells)
+              + f" {100 * res['spread_vs_mean']['cd']:6.2f}% {100 * res['spread_vs_mean']['p2f_mean']:6.2f}%")
 
 
 def main() -> None:
@@ -124,20 +139,32 @@ def main() -> None:
     parser.add_argument("--levels", nargs="+", choices=list(LEVELS), default=list(LEVELS))
     parser.add_argument("--seeds", type=int, help="number of seeds (default 3, or 1 with --quick)")
     parser.add_argument("--all-meshes", action="store_true", help="all 21 meshes even with --quick")
-    parser.add_argument("--out", type=Path, default=RESULTS, help="JSON result path")
-    parser.add_argument("--speed", type=int, metavar="N", help="only the speed test on N points")
-    args = parser.parse_args()
-    if args.speed:
-        result = speed(args.speed)
-        print(json.dumps(result, indent=1))
-        out = args.out.with_name("denoise_speed.json")
+    parser.add_argument("--out", type=Path, help="JSON result path (default per section)")
+    section = parser.add_mutually_exclusive_group()
+    section.add_argument("--table1", action="store_true", help="the degree sensitivity study (paper Table 1)")
+    section.add_argument("--real", action="store_true", help="real scans and LiDAR (benchmarks/denoise_real.py)")
+    section.add_argument("--speed", type=int, metavar="N", help="speed on N points (benchmarks/denoise_speed.py)")
+    args, rest = parser.parse_known_args()
+    if args.speed or args.real:
+        import subprocess
+        import sys
+
+        script = "denoise_speed.py" if args.speed else "denoise_real.py"
+        extra = ["--points", str(args.speed)] if args.speed else []
+        raise SystemExit(subprocess.call([sys.executable, str(Path(__file__).with_name(script)), *extra, *rest]))
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    quick_names = args.quick and not args.all_meshes
+    names = list(QUICK_MESHES) if quick_names else sorted(p.stem for p in MESHES.glob("*.off"))
+    seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 3)))
+    if args.table1:
+        result = table1(names, max(args.sizes), seeds, [0.01, 0.02, 0.03, 0.04, 0.05])
+        print_table1(result["results"])
+        out = args.out or TABLE1
     else:
-        quick_names = args.quick and not args.all_meshes
-        names = list(QUICK_MESHES) if quick_names else sorted(p.stem for p in MESHES.glob("*.off"))
-        seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 3)))
         result = quality(names, args.sizes, seeds, args.levels) | {"quick": args.quick}
         print_table(result["results"])
-        out = args.out
+        out = args.out or RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
 

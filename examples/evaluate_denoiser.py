@@ -10,7 +10,7 @@ import numpy as np
 
 import pcstream
 from pcstream.denoise.outliers import sor
-from pcstream.evaluate import format_table
+from pcstream.evaluation import format_table
 from pcstream.meshio import load_mesh
 from pcstream.metrics import inlier_retention, outlier_recall
 from pcstream.synth import make_case

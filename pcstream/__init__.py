@@ -15,12 +15,12 @@ from pcstream.io import read, write
 
 __version__ = "0.1.0"
 
-# name → "module:attribute", imported on first access
+# name → "module:attribute" (or a callable package), imported on first access
 _LAZY = {
     "run": "pcstream.engine:run",
-    "denoise": "pcstream.denoise:denoise",
-    "upsample": "pcstream.upsample.infer:upsample",
-    "evaluate": "pcstream.evaluate:evaluate",
+    "denoise": "pcstream.denoise",
+    "upsample": "pcstream.upsample",
+    "evaluate": "pcstream.evaluation:evaluate",
 }
 
 __all__ = ["open", "read", "write", *_LAZY, "CloudHeader", "PointChunk", "WriteOptions",
@@ -30,5 +30,6 @@ __all__ = ["open", "read", "write", *_LAZY, "CloudHeader", "PointChunk", "WriteO
 def __getattr__(name: str) -> Any:
     if name not in _LAZY:
         raise AttributeError(f"module 'pcstream' has no attribute {name!r}")
-    module, attribute = _LAZY[name].split(":")
-    return getattr(importlib.import_module(module), attribute)
+    module, _, attribute = _LAZY[name].partition(":")
+    loaded = importlib.import_module(module)
+    return getattr(loaded, attribute) if attribute else loaded

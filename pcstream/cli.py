@@ -244,7 +244,7 @@ def _cmd_upsample(config: dict[str, Any]) -> int:
 
 
 def _cmd_eval(config: dict[str, Any]) -> int:
-    from pcstream.evaluate import evaluate, format_table, per_point_distances
+    from pcstream.evaluation import evaluate, format_table, per_point_distances
 
     if config["gt_mesh"] is None and config["gt_points"] is None:
         raise InputError("eval: give --gt-mesh and/or --gt-points")

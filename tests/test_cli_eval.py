@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pcstream.cli import main
-from pcstream.evaluate import METRIC_KEYS, evaluate
+from pcstream.evaluation import METRIC_KEYS, evaluate
 from pcstream.io import CloudHeader, PointChunk, read, write
 from pcstream.meshio import load_mesh, save_mesh
 from pcstream.synth import make_case

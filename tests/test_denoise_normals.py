@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pcstream.denoise.normals import NORMAL_K, Neighbours, estimate_normals, knn, tangent_basis
+from pcstream.denoise.normals import (NORMAL_K, Neighbours, estimate_normals, knn, normals_from_offsets, spatial_order,
+                                      tangent_basis)
 
 
 def knn_naive(xyz: np.ndarray, k: int) -> Neighbours:
@@ -101,3 +102,49 @@ def test_bad_points_raise(bad):
 def test_bad_k_raises():
     with pytest.raises(ValueError, match="k"):
         knn(np.zeros((4, 3)), k=0)
+
+
+def morton_naive(xyz: np.ndarray) -> list[int]:
+    """Z-order by interleaving the 21 bits of each quantised coordinate in a loop."""
+    low, extent = xyz.min(axis=0), float((xyz.max(axis=0) - xyz.min(axis=0)).max())
+    codes = []
+    for p in xyz:
+        cell = [min(int((p[a] - low[a]) * ((2**21 - 1) / extent)), 2**21 - 1) for a in range(3)]
+        codes.append(sum(((cell[a] >> b) & 1) << (3 * b + a) for b in range(21) for a in range(3)))
+    return codes
+
+
+def test_spatial_order_is_a_morton_sort_with_equal_rows_adjacent():
+    rng = np.random.default_rng(5)
+    xyz = np.vstack([rng.random((300, 3)) * [10, 3, 1], np.repeat(rng.random((20, 3)), 3, axis=0)])
+    xyz = xyz[rng.permutation(len(xyz))]
+    order = spatial_order(xyz)
+    assert sorted(order.tolist()) == list(range(len(xyz)))
+    codes = np.array(morton_naive(xyz), dtype=object)[order]
+    assert all(a <= b for a, b in zip(codes[:-1], codes[1:]))
+    rows = [tuple(r) for r in xyz[order]]
+    seen, last = set(), None
+    for r in rows:  # a row equal to an earlier one only ever follows it directly
+        assert r not in seen or r == last
+        seen.add(r)
+        last = r
+    assert len(spatial_order(np.zeros((0, 3)))) == 0 and spatial_order(np.ones((4, 3))).tolist() == [0, 1, 2, 3]
+
+
+def test_closed_form_normals_match_eigh_and_fall_back_when_ill_conditioned():
+    rng = np.random.default_rng(6)
+    rel = rng.normal(size=(3000, 16, 3)) * rng.random((3000, 1, 3)) ** 2
+    rel[:100] = rng.normal(size=(100, 16, 3))  # near-isotropic: eigenvalues close, LAPACK decides
+    rel[100:110] = 0.0  # no spread at all
+    res = normals_from_offsets(rel, np.ones((3000, 16), dtype=bool))
+    pts = np.concatenate([np.zeros((3000, 1, 3)), rel], axis=1)
+    centred = pts - pts.mean(axis=1, keepdims=True)
+    w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / 17)
+    np.testing.assert_allclose(np.linalg.norm(res.normals, axis=1), 1.0, atol=1e-12)
+    total = w.sum(axis=1)
+    expected = np.divide(np.maximum(w[:, 0], 0), total, out=np.zeros(3000), where=total > 0)
+    np.testing.assert_allclose(res.curvature, expected, atol=1e-12)
+    gap = (w[:, 1] - w[:, 0]) / np.maximum(w[:, 2], 1e-300)
+    clear = gap > 1e-2
+    assert clear.sum() > 2500
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", res.normals, v[:, :, 0]))[clear], 1.0, atol=1e-10)

@@ -118,3 +118,22 @@ def test_bin_count_follows_freedman_diaconis():
 def test_bad_histograms_raise(counts, edges):
     with pytest.raises(ValueError, match="counts"):
         fit_threshold(counts, edges)
+
+
+@pytest.mark.parametrize("degree", DEGREES)
+def test_forced_degree_is_used_and_its_inflection_is_a_root(degree):
+    rng = np.random.default_rng(6)
+    counts = fine(np.concatenate([rng.normal(0, 1, 50_000), rng.uniform(0, 8, 3_000)]))
+    auto, forced = fit_threshold(counts, EDGES["size"]), fit_threshold(counts, EDGES["size"], degree=degree)
+    assert forced.degree == degree and np.array_equal(forced.aics, auto.aics)
+    if degree == auto.degree:
+        assert forced.threshold == auto.threshold
+    if not forced.fallback:
+        second = np.polynomial.Polynomial(forced.coefficients, domain=[forced.lo, forced.hi]).deriv(2)
+        assert second(forced.threshold - 1e-3) < 0 < second(forced.threshold + 1e-3)
+
+
+@pytest.mark.parametrize("degree", [3, 7, 4.5, "5"])
+def test_bad_degree_raises(degree):
+    with pytest.raises(ValueError, match="degree"):
+        fit_threshold(fine(np.random.default_rng(7).normal(0, 1, 1000)), EDGES["size"], degree=degree)

@@ -170,7 +170,13 @@ def test_explanation_files(noisy_sheet, tmp_path):
     assert set(data) == {"angle", "size"}
     assert data["size"]["threshold"] == pytest.approx(res.thresholds.size.threshold)
     assert set(data["size"]["aic"]) == {"4", "5", "6"}
+    for name, fit in zip(("angle", "size"), res.thresholds):
+        assert data[name]["soft_centre"] == pytest.approx(fit.threshold + fit.spread)
+        assert data[name]["inflection"] == (None if fit.fallback else pytest.approx(fit.threshold))
+        assert data[name]["samples"] == fit.counts.sum() and len(data[name]["coefficients"]) == fit.degree + 1
     assert png_path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    dotted = write_explanation(res.thresholds, tmp_path / "frame_142255.814212")
+    assert [p.name for p in dotted] == ["frame_142255.814212.json", "frame_142255.814212.png"]
 
 
 def test_quality_on_the_synthetic_protocol(shared):
@@ -209,3 +215,27 @@ def test_feature_aggregates_match_loops(noisy_sheet):
         assert pf.elevation[i] == pytest.approx(np.median(sines))
         assert pf.size[i] == pytest.approx(2 * np.log2(nb.dist[i, :6].mean() / 0.01))
     assert np.array_equal(pf.angle, med)
+
+
+def test_degree_option_reaches_both_fits(noisy_sheet):
+    auto = denoise(noisy_sheet)
+    for degree in (4, 5, 6):
+        res = denoise(noisy_sheet, degree=degree)
+        assert res.thresholds.size.degree == degree and res.thresholds.angle.degree == degree
+        if degree == auto.thresholds.size.degree == auto.thresholds.angle.degree:
+            assert np.array_equal(res.keep, auto.keep)
+    with pytest.raises(ValueError, match="degree"):
+        denoise(noisy_sheet, degree=3)
+
+
+def test_decisions_do_not_depend_on_point_order(noisy_sheet):
+    perm = np.random.default_rng(8).permutation(len(noisy_sheet))
+    assert np.array_equal(denoise(noisy_sheet[perm]).keep, denoise(noisy_sheet).keep[perm])
+
+
+def test_stage_passes_the_degree_option(noisy_sheet):
+    ctx = StageContext(core=np.ones(len(noisy_sheet), dtype=bool), spacing=reference_spacing(noisy_sheet),
+                       options={"degree": 4})
+    expected, auto = denoise(noisy_sheet, spacing=ctx.spacing, degree=4), denoise(noisy_sheet, spacing=ctx.spacing)
+    assert not np.array_equal(expected.scores, auto.scores)  # AIC picks 6 here, so 4 is a real change
+    assert np.array_equal(TPDN.run(noisy_sheet, {}, ctx).scores, expected.scores)

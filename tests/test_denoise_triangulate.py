@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 from pcstream.denoise.normals import NORMAL_K, estimate_normals, knn, tangent_basis
+from pcstream.denoise.edges import edge_groups, manifold, sort_rows, unique_rows
 from pcstream.denoise.triangulate import count_edge_uses, edge_adjacency, local_fans, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -169,3 +170,44 @@ def test_against_pcl_gp3_on_bun0(shared, tmp_path):
     assert abs(ours["triangles"] / pcl["triangles"] - 1) <= 0.15
     assert abs(ours["median_edge"] / pcl["median_edge"] - 1) <= 0.10
     assert ours["non_manifold_edges"] <= pcl["non_manifold_edges"]
+
+
+def manifold_naive(triangles, votes, quality):
+    """Passes until no edge has more than two live triangles: on each over-used edge all
+    but the two best (most votes, then best quality) go, all edges at once."""
+    keep = [True] * len(triangles)
+    while True:
+        users = {}
+        for t, tri in enumerate(triangles):
+            if keep[t]:
+                a, b, c = sorted(int(x) for x in tri)
+                for e in ((a, b), (a, c), (b, c)):
+                    users.setdefault(e, []).append(t)
+        drop = {t for ts in users.values() if len(ts) > 2
+                for t in sorted(ts, key=lambda t: (-votes[t], -quality[t]))[2:]}
+        if not drop:
+            return np.array(keep)
+        for t in drop:
+            keep[t] = False
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_manifold_clean_up_matches_a_loop(seed):
+    rng = np.random.default_rng(seed)
+    triangles, _ = unique_rows(sort_rows(rng.integers(0, 15, size=(150, 3))), 15)
+    triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])]
+    votes, quality = rng.integers(1, 4, len(triangles)), rng.random(len(triangles))
+    keys, owner, starts = edge_groups(triangles)
+    keep = manifold(keys, owner, starts, votes, quality)
+    assert np.array_equal(keep, manifold_naive(triangles, votes, quality))
+    assert count_edge_uses(triangles[keep]).max() <= 2 < count_edge_uses(triangles).max()
+
+
+def test_fans_do_not_depend_on_point_order():
+    xyz = bumpy_surface(1500, 12)
+    normals = estimate_normals(xyz).normals
+    perm = np.random.default_rng(13).permutation(len(xyz))
+    base = triangulate(xyz, normals)
+    moved = triangulate(xyz[perm], normals[perm])
+    back = {tuple(t) for t in np.sort(perm[moved.triangles], axis=1).tolist()}
+    assert back == {tuple(t) for t in base.triangles.tolist()}

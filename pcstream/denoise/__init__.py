@@ -4,9 +4,12 @@ Stage declarations live in :mod:`pcstream.denoise.stage` (imported by the engine
 """
 from __future__ import annotations
 
+from pcstream._callable import make_package_callable
 from pcstream.denoise.outliers import radius_outlier, sor
 from pcstream.denoise.threshold import Histograms, ThresholdFit, Thresholds
 from pcstream.denoise.tpdn import DenoiseResult, denoise, tpdn_partial
+
+make_package_callable(__name__, denoise)
 
 __all__ = ["denoise", "tpdn_partial", "DenoiseResult", "Histograms", "Thresholds", "ThresholdFit", "sor",
            "radius_outlier"]

@@ -22,8 +22,9 @@ def fit_to_dict(fit: ThresholdFit) -> dict[str, Any]:
     return {"edges": fit.edges.tolist(), "counts": fit.counts.tolist(), "range": [fit.lo, fit.hi],
             "degree": fit.degree, "coefficients": fit.coefficients.tolist(),
             "aic": {str(d): (None if not np.isfinite(a) else float(a)) for d, a in zip(DEGREES, fit.aics)},
-            "mode": fit.mode, "threshold": fit.threshold, "spread": fit.spread,
-            "soft_centre": fit.threshold + fit.spread, "fallback": fit.fallback}
+            "mode": fit.mode, "inflection": None if fit.fallback else fit.threshold, "threshold": fit.threshold,
+            "spread": fit.spread, "soft_centre": fit.threshold + fit.spread, "fallback": fit.fallback,
+            "samples": int(fit.counts.sum())}
 
 
 def thresholds_to_dict(thresholds: Thresholds) -> dict[str, Any]:
@@ -32,8 +33,15 @@ def thresholds_to_dict(thresholds: Thresholds) -> dict[str, Any]:
             for name, fit in zip(Thresholds._fields, thresholds)}
 
 
+def _best(fit: ThresholdFit) -> int:
+    """The degree the AIC would choose."""
+    return DEGREES[int(np.argmin(fit.aics))]
+
+
 def write_explanation(thresholds: Thresholds, prefix: PathLikeStr, *, title: str = "TPDn") -> tuple[Path, Path]:
-    """Write ``<prefix>.json`` and ``<prefix>.png``; returns both paths."""
+    """Write ``<prefix>.json`` (per feature: histogram, polynomial, AICs, mode, inflection,
+    threshold, soft-threshold centre) and ``<prefix>.png`` (histograms with the fitted
+    polynomial and those three lines); returns both paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -41,25 +49,30 @@ def write_explanation(thresholds: Thresholds, prefix: PathLikeStr, *, title: str
 
     base = Path(prefix)
     base.parent.mkdir(parents=True, exist_ok=True)
-    json_path, png_path = base.with_suffix(".json"), base.with_suffix(".png")
+    # appended, not with_suffix: a prefix like "frame_142255.814212" keeps its dot
+    json_path, png_path = base.with_name(base.name + ".json"), base.with_name(base.name + ".png")
     json_path.write_text(json.dumps(thresholds_to_dict(thresholds), indent=1))
-    fig, axes = plt.subplots(1, len(Thresholds._fields), figsize=(11, 4))
+    fig, axes = plt.subplots(1, len(Thresholds._fields), figsize=(12, 4.5))
     for ax, name, fit in zip(np.atleast_1d(axes), Thresholds._fields, thresholds):
         ax.set_xlabel(_UNITS[name])
+        ax.set_ylabel("points per bin")
         if fit is None:
             ax.set_title(f"{name}: not fitted (too few samples)")
             continue
         centres = 0.5 * (fit.edges[:-1] + fit.edges[1:])
-        ax.bar(centres, fit.counts, width=np.diff(fit.edges), color="0.8", label="histogram")
+        ax.bar(centres, fit.counts, width=np.diff(fit.edges), color="0.8", label=f"histogram ({len(fit.counts)} bins)")
         if fit.degree:
             poly = np.polynomial.Polynomial(fit.coefficients, domain=[fit.lo, fit.hi])
             x = np.linspace(fit.lo, fit.hi, 400)
-            ax.plot(x, poly(x), color="C0", label=f"degree {fit.degree} (min AIC)")
-        for value, style, label in ((fit.mode, ":", "mode"), (fit.threshold, "--", "inflection"),
-                                    (fit.threshold + fit.spread, "-", "soft-threshold centre")):
-            ax.axvline(value, color="C3", linestyle=style, label=f"{label} {value:.3g}")
-        ax.set_title(f"{name}{' (fallback: mode + 2 MAD)' if fit.fallback else ''}")
-        ax.legend(fontsize=7)
+            ax.plot(x, poly(x), color="C0", label=f"degree-{fit.degree} fit (min AIC)" if fit.degree == _best(fit)
+                    else f"degree-{fit.degree} fit (forced)")
+        marks = [(fit.mode, ":", "mode"), (fit.threshold, "--", "mode + 2 MAD (no inflection)" if fit.fallback
+                                             else "inflection f'' = 0"), (fit.threshold + fit.spread, "-", "p = 0.5")]
+        for value, style, label in marks:
+            ax.axvline(value, color="C3", linestyle=style, label=f"{label}: {value:.3g}")
+        ax.set_ylim(bottom=0, top=1.15 * fit.counts.max())
+        ax.set_title(f"{name}: {fit.counts.sum():,} points, noise probability 0.5 at {fit.threshold + fit.spread:.3g}")
+        ax.legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)

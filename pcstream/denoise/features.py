@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
-from pcstream.denoise.normals import Neighbours
+from pcstream.denoise.normals import Neighbours, offsets
 
 __all__ = ["UMBRELLA", "TriangleFeatures", "PointFeatures", "triangle_features", "point_features",
            "per_point_median"]
@@ -76,9 +76,11 @@ def per_point_median(n_points: int, triangles: IntArray, values: FloatArray, *, 
     """(N,) median of per-triangle ``values`` ((T,)) over each point's incident triangles
     ((T, 3) ``triangles``); ``empty`` where a point has none."""
     owner = triangles.ravel()
-    vals = np.repeat(values, 3)
-    order = np.lexsort((vals, owner))
-    vals = vals[order]
+    _, rank = np.unique(values, return_inverse=True)  # equal values, equal rank
+    rank = rank.reshape(-1)
+    # one integer sort by (owner, value rank) instead of a two-key lexsort
+    order = np.argsort(owner * (int(rank.max(initial=0)) + 1) + np.repeat(rank, 3))
+    vals = np.repeat(values, 3)[order]
     count = np.bincount(owner, minlength=n_points)
     start = np.cumsum(count) - count
     has = count > 0
@@ -88,10 +90,11 @@ def per_point_median(n_points: int, triangles: IntArray, values: FloatArray, *, 
 
 
 def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours, triangles: IntArray,
-                   features: TriangleFeatures, *, spacing: float) -> PointFeatures:
+                   features: TriangleFeatures, *, spacing: float, rel: FloatArray | None = None) -> PointFeatures:
     """Per-point features of ``xyz``: (N, 3) float64 with unit ``normals`` (N, 3), its kNN
     (at least ``UMBRELLA`` columns), the triangulation's (T, 3) ``triangles`` and the
-    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²))."""
+    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²)). ``rel``
+    may pass ``offsets(xyz, neighbours)`` when it is already at hand."""
     n = len(xyz)
     valid = neighbours.idx >= 0
     first = valid[:, :UMBRELLA]
@@ -100,20 +103,21 @@ def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours,
     radius = np.where(count > 0, total / np.maximum(count, 1), np.inf)
     with np.errstate(divide="ignore"):
         size = 2.0 * np.log2(radius / spacing)
-    safe = np.maximum(neighbours.idx, 0)
-    rel = xyz[:, None, :] - xyz[safe]
-    length = np.linalg.norm(rel, axis=2)
-    sine = np.abs(np.einsum("nkj,nkj->nk", rel, normals[safe])) / np.where(length > 0, length, 1.0)
-    elevation = _row_median(sine, valid & (length > 0))
+    rel = offsets(xyz, neighbours) if rel is None else rel
+    length = neighbours.dist
+    used = valid & (length > 0)
+    along = np.abs(np.einsum("nkj,nkj->nk", rel, normals[np.maximum(neighbours.idx, 0)]))
+    elevation = _row_median(np.divide(along, length, out=np.zeros_like(along), where=used), used)
     angle = per_point_median(n, triangles, features.dihedral, empty=90.0)
     return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n))
 
 
 def _row_median(values: FloatArray, valid: np.ndarray) -> FloatArray:
     """(N,) median of each row's valid entries of (N, K) ``values``; 0 for an empty row."""
+    if len(values) == 0:
+        return np.empty(0)
     count = valid.sum(axis=1)
     ordered = np.sort(np.where(valid, values, np.inf), axis=1)
-    rows = np.arange(len(values))
     lo = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[:, None], axis=1)[:, 0]
     hi = np.take_along_axis(ordered, np.minimum(count // 2, values.shape[1] - 1)[:, None], axis=1)[:, 0]
-    return np.where(count > 0, 0.5 * (lo + hi), 0.0) if len(rows) else np.empty(0)
+    return np.where(count > 0, 0.5 * (lo + hi), 0.0)

@@ -1,4 +1,4 @@
-"""k-nearest neighbours and PCA normals: the first step of TPDn.
+"""k-nearest neighbours, a cache-friendly point order and PCA normals: the first step of TPDn.
 
 Letters: N points, K neighbours. "No neighbour" is index ``-1`` with distance ``inf``.
 """
@@ -11,11 +11,15 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
 
-__all__ = ["Neighbours", "Normals", "NORMAL_K", "knn", "estimate_normals", "tangent_basis"]
+__all__ = ["Neighbours", "Normals", "NORMAL_K", "knn", "spatial_order", "offsets", "estimate_normals",
+           "normals_from_offsets", "tangent_basis"]
 
 #: neighbours per PCA normal (the point itself is added, so 17 points per covariance);
 #: 16 is PCL's and Open3D's usual order of magnitude and what ``pcl_normal_estimation -k 16`` uses.
 NORMAL_K = 16
+#: a closed-form eigenvector is used when the cross product it comes from is at least this
+#: fraction of λ_max²: its error is then below ~1e-11; other rows go to LAPACK.
+_WELL_CONDITIONED = 1e-3
 
 
 class Neighbours(NamedTuple):
@@ -46,6 +50,7 @@ def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 
 
     Self is removed by index, not by distance, so exact duplicates count as neighbours at
     distance 0. ``tree`` may pass a prebuilt ``cKDTree(xyz)``; ``workers``: query threads.
+    Querying points in :func:`spatial_order` is about twice as fast on large clouds.
     """
     xyz = as_points("xyz", xyz)
     if k < 1:
@@ -57,34 +62,121 @@ def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 
     dist, idx = tree.query(xyz, k=k + 1, workers=workers)
     dist = np.asarray(dist, dtype=np.float64).reshape(n, k + 1)
     idx = np.asarray(idx, dtype=np.int64).reshape(n, k + 1)
-    is_self = idx == np.arange(n)[:, None]
-    # With more than k duplicates self may be missing from the k + 1 answers: drop the last.
-    is_self[~is_self.any(axis=1), -1] = True
-    order = np.argsort(is_self, axis=1, kind="stable")[:, :k]
-    dist = np.take_along_axis(dist, order, axis=1)
-    idx = np.take_along_axis(idx, order, axis=1)
+    if (idx[:, 0] == np.arange(n)).all():  # no exact duplicates: self comes first
+        dist, idx = dist[:, 1:], idx[:, 1:]
+    else:
+        is_self = idx == np.arange(n)[:, None]
+        # With more than k duplicates self may be missing from the k + 1 answers: drop the last.
+        is_self[~is_self.any(axis=1), -1] = True
+        order = np.argsort(is_self, axis=1, kind="stable")[:, :k]
+        dist = np.take_along_axis(dist, order, axis=1)
+        idx = np.take_along_axis(idx, order, axis=1)
     idx[idx >= n] = -1
-    return Neighbours(dist, idx)
+    return Neighbours(np.ascontiguousarray(dist), np.ascontiguousarray(idx))
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Interleave two zero bits after each of the low 21 bits of uint64 ``v``."""
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def spatial_order(xyz: FloatArray) -> IntArray:
+    """(N,) int64 permutation of ``xyz`` ((N, 3) float64) along a Z-order (Morton) curve of
+    2^21 cells per axis, rows with equal coordinates adjacent (ties in a cell: by x, y, z).
+
+    Neighbours are then close in memory, which halves k-d tree queries and gathers on
+    large clouds; TPDn's decisions do not depend on point order.
+    """
+    pts = as_points("xyz", xyz)
+    if len(pts) == 0:
+        return np.empty(0, dtype=np.int64)
+    low = pts.min(axis=0)
+    extent = float((pts.max(axis=0) - low).max())
+    scale = (2**21 - 1) / extent if extent > 0 else 0.0
+    cells = np.minimum((pts - low) * scale, 2**21 - 1).astype(np.uint64)
+    code = _spread_bits(cells[:, 0]) | (_spread_bits(cells[:, 1]) << np.uint64(1)) | (
+        _spread_bits(cells[:, 2]) << np.uint64(2))
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    tie = np.flatnonzero(sorted_code[1:] == sorted_code[:-1])
+    if len(tie):  # whole runs of equal cells, re-sorted by coordinates (they stay in place)
+        members = np.unique(np.concatenate([tie, tie + 1]))
+        sub = order[members]
+        order[members] = sub[np.lexsort((pts[sub, 2], pts[sub, 1], pts[sub, 0], sorted_code[members]))]
+    return order
+
+
+def offsets(xyz: FloatArray, neighbours: Neighbours) -> FloatArray:
+    """(N, K, 3) float64 vectors from each point of ``xyz`` to its neighbours (0 for padding)."""
+    rel = xyz[np.maximum(neighbours.idx, 0)] - xyz[:, None, :]
+    rel[neighbours.idx < 0] = 0.0
+    return rel
 
 
 def estimate_normals(xyz: FloatArray, *, neighbours: Neighbours | None = None) -> Normals:
-    """PCA normals of ``xyz``: (N, 3) float64, from each point and its ``NORMAL_K`` neighbours.
-
-    The covariance of the point and its neighbours (padding skipped) is decomposed for all
-    points at once with ``np.linalg.eigh`` on an (N, 3, 3) stack.
-    """
+    """PCA normals of ``xyz``: (N, 3) float64, from each point and its ``NORMAL_K`` neighbours
+    (``neighbours`` may pass ``knn(xyz, k=NORMAL_K)``; padding is skipped)."""
     xyz = as_points("xyz", xyz)
     nb = knn(xyz, k=NORMAL_K) if neighbours is None else neighbours
-    valid = np.concatenate([np.ones((len(xyz), 1), dtype=bool), nb.idx >= 0], axis=1)
-    members = np.concatenate([np.arange(len(xyz))[:, None], np.maximum(nb.idx, 0)], axis=1)
-    pts = xyz[members] * valid[..., None]
-    count = valid.sum(axis=1)[:, None]
-    centred = (pts - pts.sum(axis=1, keepdims=True) / count[..., None]) * valid[..., None]
-    cov = np.einsum("nki,nkj->nij", centred, centred) / count[..., None]
-    eigval, eigvec = np.linalg.eigh(cov)
-    total = eigval.sum(axis=1)
-    curvature = np.divide(np.maximum(eigval[:, 0], 0.0), total, out=np.zeros(len(xyz)), where=total > 0)
-    return Normals(np.ascontiguousarray(eigvec[:, :, 0]), curvature)
+    return normals_from_offsets(offsets(xyz, nb), nb.idx >= 0)
+
+
+def normals_from_offsets(rel: FloatArray, valid: np.ndarray) -> Normals:
+    """PCA normals from (N, K, 3) offsets to each point's neighbours ((N, K) ``valid``; the
+    point itself, offset 0, is always a member). Offsets keep the covariance local, so it
+    loses no precision far from the origin.
+
+    The smallest eigenpair comes in closed form (trigonometric eigenvalues, the eigenvector
+    as the best cross product of two rows of C − λ0·I); ill-conditioned rows (near-equal
+    eigenvalues, no spread) go to ``np.linalg.eigh``.
+    """
+    n = len(rel)
+    count = (1 + valid.sum(axis=1)).astype(np.float64)
+    mean = rel.sum(axis=1) / count[:, None]
+    cov = np.matmul(rel.transpose(0, 2, 1), rel) / count[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    lam, normals, ok = _smallest_eigenpair(cov)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        eigval, eigvec = np.linalg.eigh(cov[bad])
+        lam[bad], normals[bad] = eigval[:, 0], eigvec[:, :, 0]
+    total = np.trace(cov, axis1=1, axis2=2)
+    curvature = np.divide(np.maximum(lam, 0.0), total, out=np.zeros(n), where=total > 0)
+    return Normals(np.ascontiguousarray(normals), curvature)
+
+
+def _smallest_eigenpair(cov: FloatArray) -> tuple[FloatArray, FloatArray, np.ndarray]:
+    """(N,) smallest eigenvalue, (N, 3) its unit eigenvector and (N,) bool "trustworthy" of
+    a stack of symmetric (N, 3, 3) matrices. The eigenvalue returned is the Rayleigh
+    quotient of the eigenvector (exact to rounding even where the trigonometric one is not)."""
+    a00, a11, a22 = (np.ascontiguousarray(cov[:, i, i]) for i in range(3))
+    a01, a02, a12 = (np.ascontiguousarray(cov[:, i, j]) for i, j in ((0, 1), (0, 2), (1, 2)))
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
+    det = b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.clip(det / (2.0 * p * p * p), -1.0, 1.0)
+    phi = np.arccos(np.where(p > 0, r, 0.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    m00, m11, m22 = a00 - lam, a11 - lam, a22 - lam
+    crosses = np.stack([  # the three cross products of rows of C - lam I
+        a01 * a12 - a02 * m11, a02 * a01 - m00 * a12, m00 * m11 - a01 * a01,
+        a01 * m22 - a02 * a12, a02 * a02 - m00 * m22, m00 * a12 - a01 * a02,
+        m11 * m22 - a12 * a12, a12 * a02 - a01 * m22, a01 * a12 - m11 * a02]).reshape(3, 3, -1)
+    norm2 = (crosses * crosses).sum(axis=1)
+    best = np.argmax(norm2, axis=0)
+    cols = np.arange(len(cov))
+    vec = crosses[best, :, cols]
+    length = np.sqrt(norm2[best, cols])
+    lam_max = q + 2.0 * p * np.cos(phi)
+    ok = (p > 0) & (length >= _WELL_CONDITIONED * lam_max * lam_max)
+    vec /= np.where(ok, length, 1.0)[:, None]
+    x, y, z = vec[:, 0], vec[:, 1], vec[:, 2]
+    rayleigh = a00 * x * x + a11 * y * y + a22 * z * z + 2.0 * (a01 * x * y + a02 * x * z + a12 * y * z)
+    return rayleigh, vec, ok
 
 
 def tangent_basis(normals: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -17,9 +17,10 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
 * radius: the search radius, ``radius`` spacings (≤ 10) → 10 s.
 
 bytes_per_point: tracemalloc peak on 100 000 points (camel, random sampling, σ 1 % + 5 %
-outliers), plus ~10 % for the k-d tree (C++ memory tracemalloc does not see): TPDn 2 911,
-SOR(20) 336, SOR(50) 816, radius 32 bytes per point. TPDn's (B, K) fan arrays are built
-in chunks of 65 536 points, so its figure falls somewhat for larger tiles.
+outliers), plus ~10 % for the k-d tree (C++ memory tracemalloc does not see): TPDn 2 558
+(2 911 before its one-query, flat-fan rewrite), SOR(20) 336, SOR(50) 816, radius 32 bytes
+per point. TPDn's (B, K) fan arrays are built in chunks of 65 536 points, so its figure
+falls somewhat for larger tiles.
 """
 from __future__ import annotations
 
@@ -40,8 +41,9 @@ def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageConte
 
 
 def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing,
-                     thin=bool(ctx.options.get("thin", False)), threads=ctx.threads)
+    degree = ctx.options.get("degree")
+    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing, thin=bool(ctx.options.get("thin", False)),
+                     degree=None if degree is None else int(degree), threads=ctx.threads)
     return StageResult(keep=result.keep, scores=result.scores)
 
 
@@ -50,7 +52,7 @@ TPDN = Stage(
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
     run=_tpdn_run,
     halo=lambda spacing: 20.0 * spacing,
-    bytes_per_point=3200.0,
+    bytes_per_point=2900.0,
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms),
 )
 

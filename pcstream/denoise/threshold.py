@@ -8,7 +8,8 @@ Freedman–Diaconis width 2·IQR·n^(-1/3) (IQR read off the cumulative counts),
 whole number of fine bins, but never fewer than ``MIN_BINS`` bins over the fitted range.
 
 Fit: counts against bin centres, ``np.polynomial.Polynomial.fit`` (x mapped to [-1, 1]) of
-degree 4, 5 and 6, AIC = n·ln(RSS/n) + 2(d+1), lowest AIC wins (ties: lower degree). The
+degree 4, 5 and 6, AIC = n·ln(RSS/n) + 2(d+1), lowest AIC wins (ties: lower degree), unless a
+degree is forced (the paper's Table 1 sensitivity study). The
 fitted range runs from the first occupied bin to the 99th percentile: the sparse far tail
 only makes the polynomial oscillate. Threshold: the smallest real root of f'' in the
 fitted range above the histogram mode at which f'' turns from negative to positive (the
@@ -26,7 +27,7 @@ from pcstream._typing import FloatArray, IntArray
 from pcstream.denoise.features import PointFeatures
 
 __all__ = ["EDGES", "DEGREES", "MIN_BINS", "MIN_SAMPLES", "Histograms", "ThresholdFit", "Thresholds", "histograms",
-           "merge_histograms", "fit_threshold", "fit_thresholds"]
+           "merge_histograms", "fit_threshold", "fit_thresholds", "check_degree"]
 
 log = logging.getLogger(__name__)
 
@@ -89,10 +90,16 @@ def merge_histograms(a: Histograms, b: Histograms) -> Histograms:
     return Histograms(*(x + y for x, y in zip(a, b)))
 
 
-def fit_thresholds(h: Histograms) -> Thresholds:
+def fit_thresholds(h: Histograms, *, degree: int | None = None) -> Thresholds:
     """Fit both features' merged histograms (see :func:`fit_threshold`)."""
-    return Thresholds(*(fit_threshold(counts, EDGES[name], name=name) if counts.sum() >= MIN_SAMPLES else None
-                        for name, counts in zip(Histograms._fields, h)))
+    return Thresholds(*(fit_threshold(counts, EDGES[name], name=name, degree=degree)
+                        if counts.sum() >= MIN_SAMPLES else None for name, counts in zip(Histograms._fields, h)))
+
+
+def check_degree(degree: int | None) -> None:
+    """ValueError unless ``degree`` is None (AIC choice) or one of ``DEGREES``."""
+    if degree is not None and degree not in DEGREES:
+        raise ValueError(f"degree: expected None (chosen by AIC) or one of {DEGREES}, got {degree!r}")
 
 
 def _quantile(counts: IntArray, edges: FloatArray, q: float) -> float:
@@ -117,12 +124,16 @@ def _coarse(counts: IntArray, edges: FloatArray) -> tuple[IntArray, FloatArray]:
     return merged, edges[lo:lo + n_bins * factor + 1:factor]
 
 
-def fit_threshold(counts: IntArray, edges: FloatArray, *, name: str = "feature") -> ThresholdFit:
+def fit_threshold(counts: IntArray, edges: FloatArray, *, name: str = "feature",
+                  degree: int | None = None) -> ThresholdFit:
     """Threshold of one feature from its fine histogram ((B,) counts over (B+1,) edges).
 
-    Needs at least one count; see the module docstring for the rules. With fewer bins
-    than a degree-4 fit needs, no polynomial is fitted (degree 0) and the fallback is used.
+    Needs at least one count; see the module docstring for the rules. ``degree`` forces
+    one of ``DEGREES`` instead of the AIC choice (the AICs of all are still reported).
+    With fewer bins than the degree needs, no polynomial is fitted (degree 0) and the
+    fallback is used.
     """
+    check_degree(degree)
     counts = np.asarray(counts, dtype=np.int64)
     edges = np.asarray(edges, dtype=np.float64)
     if counts.ndim != 1 or edges.shape != (len(counts) + 1,):
@@ -135,16 +146,16 @@ def fit_threshold(counts: IntArray, edges: FloatArray, *, name: str = "feature")
     mode = float(x[int(np.argmax(coarse))])
     fits: list[np.polynomial.Polynomial | None] = []
     aics = []
-    for degree in DEGREES:
-        if len(x) <= degree + 1:
+    for d in DEGREES:
+        if len(x) <= d + 1:
             fits.append(None)
             aics.append(np.inf)
             continue
-        poly = np.polynomial.Polynomial.fit(x, coarse.astype(np.float64), degree, domain=[lo, hi])
+        poly = np.polynomial.Polynomial.fit(x, coarse.astype(np.float64), d, domain=[lo, hi])
         rss = max(float(np.sum((poly(x) - coarse) ** 2)), 1e-300)
         fits.append(poly)
-        aics.append(len(x) * np.log(rss / len(x)) + 2 * (degree + 1))
-    best = int(np.argmin(aics))
+        aics.append(len(x) * np.log(rss / len(x)) + 2 * (d + 1))
+    best = int(np.argmin(aics)) if degree is None else DEGREES.index(degree)
     chosen = fits[best]
     threshold = None if chosen is None else _inflection(chosen, mode, hi)
     fallback = threshold is None

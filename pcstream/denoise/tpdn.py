@@ -1,10 +1,13 @@
 """TPDn: the parameter-free triangulation-based denoiser (pure numpy/scipy).
 
 Pipeline, all on a locally centred float64 copy (translation, scale and rotation
-invariant): exact duplicates merged (they share their representative's decision), kNN
-(``NORMAL_K``) → PCA normals → local GP3-style triangulation (every triangle proposed by at
-least one of its vertices, so every point with a fan has features; mu·r with r the
-umbrella radius instead of PCL's d1, which is unstable on randomly sampled points) →
+invariant): points put in Z-order (``spatial_order``: neighbours near in memory, about
+twice as fast on large clouds; decisions do not depend on point order), exact duplicates
+merged (they share their representative's decision), one kNN query (``NORMAL_K``) whose
+offsets feed the PCA normals, the fans and the features → PCA normals → local GP3-style
+triangulation (every triangle proposed by at least one of its vertices, so every point
+with a fan has features; mu·r with r the umbrella radius instead of PCL's d1, which is
+unstable on randomly sampled points) →
 per-point features (``features``) → histograms → thresholds (``threshold``) → soft mask.
 
 Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ one standard
@@ -32,8 +35,9 @@ from scipy.special import expit
 
 from pcstream._typing import BoolArray, FloatArray, IntArray, as_points
 from pcstream.denoise.features import UMBRELLA, PointFeatures, point_features, triangle_features
-from pcstream.denoise.normals import NORMAL_K, Neighbours, estimate_normals, knn
-from pcstream.denoise.threshold import EDGES, Histograms, ThresholdFit, Thresholds, fit_thresholds, histograms
+from pcstream.denoise.normals import NORMAL_K, knn, normals_from_offsets, offsets, spatial_order
+from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresholds, check_degree, fit_thresholds,
+                                       histograms)
 from pcstream.denoise.triangulate import Triangulation, triangulate
 
 __all__ = ["DenoiseResult", "Analysis", "MIN_POINTS", "analyse", "reference_spacing", "tpdn_partial",
@@ -43,7 +47,7 @@ log = logging.getLogger(__name__)
 
 MIN_POINTS = NORMAL_K + 1  # fewer distinct points than one neighbourhood: nothing to judge
 _SIN_SURFACE = np.sin(np.radians(45.0))
-_FAN_NEIGHBOURS = 16  # a point's 2-D Delaunay ring lies well inside its 16 nearest
+_FAN_NEIGHBOURS = NORMAL_K  # a point's 2-D Delaunay ring lies well inside its 16 nearest
 
 
 class DenoiseResult(NamedTuple):
@@ -82,10 +86,23 @@ def _validated(xyz: object) -> FloatArray:
 def reference_spacing(xyz: FloatArray) -> float:
     """The median distance from each distinct point of ``xyz`` ((N, 3) float64) to its
     nearest neighbour: the scale that makes TPDn's patch size scale-free (0 if undefined)."""
-    pts = np.unique(_validated(xyz), axis=0)
+    pts, _ = _distinct(_validated(xyz))
     if len(pts) < 2:
         return 0.0
-    return float(np.median(knn(pts - pts.mean(axis=0), k=1).dist[:, 0]))
+    return float(np.median(knn(pts, k=1).dist[:, 0]))
+
+
+def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray]:
+    """The distinct rows of (N, 3) ``pts``, centred and in :func:`spatial_order`, and the
+    (N,) int64 row of each input point among them."""
+    centred = pts - pts.mean(axis=0) if len(pts) else pts
+    order = spatial_order(centred)
+    ordered = centred[order]
+    first = np.ones(len(pts), dtype=bool)
+    first[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)  # equal rows are adjacent in the order
+    inverse = np.empty(len(pts), dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return ordered[first], inverse
 
 
 def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) -> Analysis:
@@ -93,25 +110,19 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     spacing (coordinate units, default :func:`reference_spacing` of ``xyz``); ``threads``
     for the k-d tree queries."""
     pts = _validated(xyz)
-    unique = pts - pts.mean(axis=0) if len(pts) else pts
-    inverse = np.arange(len(pts), dtype=np.int64)
-    wide = knn(unique, k=min(_FAN_NEIGHBOURS, max(len(unique) - 1, 1)), workers=threads) if len(pts) > 1 else None
-    if wide is not None and (wide.dist[:, 0] == 0).any():  # merge exact duplicates, then search again
-        unique, inverse = np.unique(unique, axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1).astype(np.int64)
-        wide = knn(unique, k=min(_FAN_NEIGHBOURS, max(len(unique) - 1, 1)), workers=threads)
-    if wide is None or len(unique) < MIN_POINTS:
+    unique, inverse = _distinct(pts)
+    if len(unique) < MIN_POINTS:
         return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
-    nb = Neighbours(wide.dist[:, :NORMAL_K], wide.idx[:, :NORMAL_K])
+    nb = knn(unique, k=_FAN_NEIGHBOURS, workers=threads)  # the one query: normals, fans, features
     spacing = float(np.median(nb.dist[:, 0])) if spacing is None else float(spacing)
     if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
         return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
-    normals = estimate_normals(unique, neighbours=nb)
+    rel = offsets(unique, nb)
+    normals = normals_from_offsets(rel, nb.idx >= 0).normals
     radius = nb.dist[:, :UMBRELLA].mean(axis=1)
-    tri = triangulate(unique, normals.normals, neighbours=wide, spacing=radius, min_votes=1,
-                      max_neighbours=_FAN_NEIGHBOURS)
-    feats = point_features(unique, normals.normals, nb, tri.triangles,
-                           triangle_features(unique, tri.triangles, tri.adjacency), spacing=spacing)
+    tri = triangulate(unique, normals, neighbours=nb, spacing=radius, min_votes=1, max_neighbours=_FAN_NEIGHBOURS)
+    feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
+                           spacing=spacing, rel=rel)
     protection = np.clip(1.0 - feats.elevation / _SIN_SURFACE, 0.0, 1.0)
     expanded = PointFeatures(feats.angle[inverse], feats.size[inverse], feats.elevation[inverse],
                              feats.triangles[inverse])
@@ -136,18 +147,20 @@ def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
 
 
 def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray | None = None,
-            spacing: float | None = None, thin: bool = False, threads: int = 1) -> DenoiseResult:
+            spacing: float | None = None, thin: bool = False, degree: int | None = None,
+            threads: int = 1) -> DenoiseResult:
     """TPDn on ``xyz``: (N, 3) float64 → which points to keep (an exact subset: index your
     own arrays with ``keep``).
 
     stat: globally merged histograms (the engine's two-pass statistic); default: this
     cloud's own, over ``core`` ((N,) bool, default all). spacing: the dataset's reference
     spacing (default: this cloud's). thin: also thin flat, redundant regions (see
-    ``_redundant``; off by default). threads: for the
-    k-d tree queries.
+    ``_redundant``; off by default). degree: force the threshold polynomials' degree (4, 5
+    or 6; default None: chosen by AIC). threads: for the k-d tree queries.
     Degenerate input (fewer than ``MIN_POINTS`` distinct points, no spread) keeps every
     point with a logged warning; NaN/inf rows are a ValueError naming their count.
     """
+    check_degree(degree)
     analysis = analyse(xyz, spacing=spacing, threads=threads)
     n = len(analysis.inverse)
     if analysis.features is None:
@@ -156,7 +169,7 @@ def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray 
                         n, len(analysis.unique), MIN_POINTS)
         return DenoiseResult(np.ones(n, dtype=bool), np.zeros(n), None)
     feats = analysis.features
-    thresholds = fit_thresholds(histograms(feats, core) if stat is None else stat)
+    thresholds = fit_thresholds(histograms(feats, core) if stat is None else stat, degree=degree)
     p_size = noise_probability(feats.size, thresholds.size)
     p_angle = noise_probability(feats.angle, thresholds.angle) * (1.0 - analysis.protection)
     if thresholds.size is not None:  # the fusion: normal variation counts where the patch is stretched

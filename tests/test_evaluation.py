@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pcstream.errors import InputError
-from pcstream.evaluate import METRIC_KEYS, evaluate, format_table, per_point_distances
+from pcstream.evaluation import METRIC_KEYS, evaluate, format_table, per_point_distances
 from pcstream.meshio import load_mesh, normalize_mesh, save_mesh
 from pcstream.metrics import cd, cd_l1, emd, fps, hd, nn_distances, nnd_cv, p2f, p2f_distances, vnnd
 from pcstream.parts import procedural_part

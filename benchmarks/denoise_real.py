@@ -1,0 +1,152 @@
+"""TPDn on real data without ground truth: the residual on a known plane, and LiDAR classes.
+
+* Scans (``../shared/data/scans``, read with ``pcstream.io.open_reader(path, drop_nan=True)``):
+  the stereo scan ``table_scene_mug_stereo_textured.pcd`` and the RGB-D frame
+  ``frame_20121214T142255.814212.pcd``. The dominant plane (the table; the floor or wall
+  in the frame) is found once on the input by Open3D's RANSAC ``segment_plane``
+  (seeded, 1 000 iterations, inlier distance ``BAND``), and the RMS distance to it of the
+  points within ``BAND`` is compared before and after TPDn (same plane, same band), as is
+  a least-squares refit on the kept band points. A side view (in-plane axis against the
+  signed distance) shows what TPDn removed: ``benchmarks/results/denoise_real_<scan>.png``,
+  and TPDn's fitted histograms: ``denoise_real_<scan>_explain.png`` / ``.json``.
+* LiDAR (``../shared/data/las``): ``file_with_both_wkt_and_geotiff_vlrs.las`` and
+  ``las_with_several_extra_byte_bloc.laz``: the fraction removed per ASPRS class; the
+  target is at most 3 % of ground (2) and building (6) points.
+
+Quality numbers do not depend on load, so this runs any time. JSON to
+``benchmarks/results/denoise_real.json``.
+
+    python benchmarks/denoise_real.py [--only scans|las]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pcstream.denoise.explain import write_explanation
+from pcstream.denoise.tpdn import denoise
+from pcstream.io import PointChunk, open_reader
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+RESULTS = Path(__file__).resolve().parent / "results"
+SCANS = ("table_scene_mug_stereo_textured.pcd", "frame_20121214T142255.814212.pcd")
+LIDAR = ("file_with_both_wkt_and_geotiff_vlrs.las", "las_with_several_extra_byte_bloc.laz")
+BAND = 0.02  # metres: 5-9 sigma of the scans' documented 2.3 mm / 4 mm plane noise
+ASPRS = {1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation", 5: "high vegetation",
+         6: "building", 7: "low point (noise)", 9: "water", 17: "bridge deck"}
+
+
+def load(path: Path, **options: object) -> PointChunk:
+    with open_reader(path, **options) as reader:
+        return PointChunk.concat(reader.chunks(), reader.header.dims)
+
+
+def dominant_plane(xyz: np.ndarray) -> np.ndarray:
+    """(4,) unit plane (a, b, c, d), a x + b y + c z + d = 0, by seeded Open3D RANSAC."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(0)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    plane, _ = cloud.segment_plane(distance_threshold=BAND / 2, ransac_n=3, num_iterations=1000)
+    plane = np.asarray(plane, dtype=np.float64)
+    return plane / np.linalg.norm(plane[:3])
+
+
+def rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values * values))) if len(values) else float("nan")
+
+
+def refit_rms(points: np.ndarray) -> float:
+    """RMS distance of ``points`` to their own least-squares plane."""
+    centred = points - points.mean(axis=0)
+    return float(np.linalg.svd(centred, full_matrices=False)[1][-1] / np.sqrt(len(points)))
+
+
+def scan(name: str) -> dict[str, Any]:
+    xyz = load(DATA / "scans" / name, drop_nan=True).xyz
+    res = denoise(xyz, threads=2)
+    plane = dominant_plane(xyz)
+    signed = xyz @ plane[:3] + plane[3]
+    band = np.abs(signed) < BAND
+    write_explanation(res.thresholds, RESULTS / f"denoise_real_{Path(name).stem}_explain", title=f"TPDn on {name}")
+    picture(name, xyz, plane, signed, res.keep)
+    return {"points": len(xyz), "removed": float((~res.keep).mean()), "plane": plane.tolist(), "band_m": BAND,
+            "band_points": int(band.sum()), "band_removed": float((~res.keep[band]).mean()),
+            "rms_before_m": rms(signed[band]), "rms_after_m": rms(signed[band & res.keep]),
+            "refit_rms_before_m": refit_rms(xyz[band]), "refit_rms_after_m": refit_rms(xyz[band & res.keep]),
+            "removed_off_band": float((~res.keep[~band]).mean())}
+
+
+def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, keep: np.ndarray) -> Path:
+    """Side views before / after: an in-plane axis against the signed distance (cm)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    centred = xyz - xyz.mean(axis=0)
+    in_plane = centred - np.outer(centred @ plane[:3], plane[:3])
+    axis = np.linalg.svd(in_plane[:: max(len(xyz) // 20_000, 1)], full_matrices=False)[2][0]
+    along, dist_cm = in_plane @ axis, 100 * signed
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharex=True, sharey=True)
+    axes[0].scatter(along[keep], dist_cm[keep], s=0.2, c="0.3", label=f"kept ({keep.sum():,})", rasterized=True)
+    axes[0].scatter(along[~keep], dist_cm[~keep], s=0.6, c="C3", label=f"removed ({(~keep).sum():,})",
+                    rasterized=True)
+    axes[0].set_title(f"before: all {len(xyz):,} points, TPDn's removals in red")
+    axes[1].scatter(along[keep], dist_cm[keep], s=0.2, c="0.3", rasterized=True)
+    axes[1].set_title("after TPDn")
+    for ax in axes:
+        ax.axhspan(-100 * BAND, 100 * BAND, color="C0", alpha=0.08, label=f"±{100 * BAND:g} cm band")
+        ax.set_xlabel("position along the plane's main axis (m)")
+        ax.set_ylim(*np.percentile(dist_cm, [0.5, 99.5]) + [-2, 2])
+    axes[0].set_ylabel("signed distance to the RANSAC plane (cm)")
+    axes[0].legend(loc="upper right", markerscale=12, fontsize=8)
+    fig.suptitle(name)
+    fig.tight_layout()
+    path = RESULTS / f"denoise_real_{Path(name).stem}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def lidar(name: str) -> dict[str, Any]:
+    chunk = load(DATA / "las" / name)
+    res = denoise(chunk.xyz, threads=2)
+    classes = np.asarray(chunk.attrs["classification"])
+    per_class = {str(int(c)): {"name": ASPRS.get(int(c), "other"), "points": int((classes == c).sum()),
+                               "removed": float((~res.keep[classes == c]).mean())} for c in np.unique(classes)}
+    within = all(per_class[c]["removed"] <= 0.03 for c in ("2", "6") if c in per_class)
+    return {"points": len(chunk), "removed": float((~res.keep).mean()), "classes": per_class,
+            "ground_and_building_within_3pct": within}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", choices=["scans", "las"])
+    args = parser.parse_args()
+    RESULTS.mkdir(exist_ok=True)
+    result: dict[str, Any] = {}
+    if args.only != "las":
+        result["scans"] = {name: scan(name) for name in SCANS}
+        for name, r in result["scans"].items():
+            print(f"{name}: {r['points']:,} points, removed {100 * r['removed']:.2f} %; plane band ±{BAND} m: "
+                  f"{r['band_points']:,} points, {100 * r['band_removed']:.2f} % removed, RMS "
+                  f"{1000 * r['rms_before_m']:.3f} -> {1000 * r['rms_after_m']:.3f} mm (refit "
+                  f"{1000 * r['refit_rms_before_m']:.3f} -> {1000 * r['refit_rms_after_m']:.3f} mm); "
+                  f"off-band removed {100 * r['removed_off_band']:.2f} %")
+    if args.only != "scans":
+        result["las"] = {name: lidar(name) for name in LIDAR}
+        for name, r in result["las"].items():
+            print(f"{name}: {r['points']:,} points, removed {100 * r['removed']:.2f} %")
+            for c, v in r["classes"].items():
+                print(f"   class {c:>3} {v['name']:18} {v['points']:8,} points  removed {100 * v['removed']:6.2f} %")
+    if args.only is None:
+        (RESULTS / "denoise_real.json").write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
