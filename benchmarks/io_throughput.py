@@ -2,7 +2,7 @@
 
 Builds the input by replicating ../shared/data/las/las_with_several_extra_byte_bloc.laz
 (697 721 points, LAS 1.4 point format 8 with extra bytes) side by side, then times each
-read and write in its own child process (chunks of 1 M points) and records its peak RSS.
+read (chunks of 500 k points) and write (1 M) in its own child process and records its peak RSS.
 Peak RSS is also measured at a quarter of the size, to show it does not grow with the file.
 
     python benchmarks/io_throughput.py [--copies 8] [--force]
@@ -23,7 +23,7 @@ READ = """
 import time, pcstream
 t = time.perf_counter(); n = 0
 with pcstream.open({path!r}) as r:
-    for c in r.chunks(1_000_000):
+    for c in r.chunks(500_000):
         n += len(c)
 RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
 """
