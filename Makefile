@@ -10,8 +10,8 @@ setup:
 demo: setup
 	mkdir -p out
 	$(VENV)/bin/pcstream info $(EXAMPLE)
-	$(VENV)/bin/pcstream convert $(EXAMPLE) -o out/part_scan.ply
-	$(VENV)/bin/pcstream info out/part_scan.ply
+	$(VENV)/bin/pcstream run $(EXAMPLE) -o out/part_scan_dense.laz --report out/run.json
+	$(VENV)/bin/pcstream info out/part_scan_dense.laz
 
 test:
 	bash scripts/test.sh

@@ -18,4 +18,5 @@ trap 'rm -rf "$smoke"' EXIT
   "$venv/bin/pcstream" convert -q "$here/examples/data/part_scan.laz" -o part_scan.ply
   "$venv/bin/pcstream" info part_scan.ply >/dev/null )
 
+"$venv/bin/mypy" --ignore-missing-imports "$here/pcstream"
 PCSTREAM_EXPECT_INSTALLED=1 "$venv/bin/pytest" "$@"

@@ -233,7 +233,7 @@ def _write_sorted(spill: Path, group: zarr.Group, rows: IntArray, runs: _Runs, i
                                  chunks=(chunk, itemsize), compressors=None, config={"write_empty_chunks": True})
     slab_rows = max(slab_bytes // itemsize // chunk * chunk, min(slab_bytes // itemsize, chunk), 1)
     slab = np.empty((min(slab_rows, max(total, 1)), itemsize), np.uint8)
-    view = memoryview(slab.reshape(-1))
+    view = memoryview(slab.reshape(-1))  # type: ignore[arg-type]  # numpy arrays are buffers
     done = fill = 0
     with open(spill, "rb", buffering=0) as fh:
         for start, length in zip(*(a.tolist() for a in runs.in_tile_order())):
