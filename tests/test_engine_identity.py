@@ -189,3 +189,12 @@ def test_every_option_is_declared_with_help_and_flag() -> None:
 
     for f in option_fields():
         assert f.metadata["help"] and f.metadata["flag"].startswith("--") and "fingerprint" in f.metadata
+
+
+def test_geometric_stages_refuse_geographic_coordinates(shared, tmp_path: Path) -> None:
+    src = shared("las", "epsg_4326.las")
+    with pytest.raises(InputError, match="geographic"):
+        run(src, tmp_path / "out.las", stages=("sor",), scheduler="sync", quiet=True)
+    assert not (tmp_path / "out.las").exists()
+    run(src, tmp_path / "same.las", stages=("none",), scheduler="sync", quiet=True)  # identity needs no metres
+    assert (tmp_path / "same.las").exists()

@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pyproj
+
 import numpy as np
 
 from pcstream.engine.options import RunOptions
@@ -35,8 +37,27 @@ LAS_LEGACY_MAX = 2**32 - 1
 GENERATED_RATIO = 4  # output points per input point assumed for a generating stage (PU-Net x4)
 
 
+def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
+    """Stages with spatial neighbourhoods need metric coordinates, not degrees.
+
+    Refused: coordinates within ±180 / ±90 whose CRS is geographic or absent. A geographic
+    CRS over coordinates far outside that range (lone-star.laz: EPSG 4326 on UTM metres) is
+    a mislabelled file and goes through; the LAS reader warns about it.
+    """
+    spatial = [s.name for s in stages if s.halo(1.0) > 0]
+    in_degrees = abs(sv.lo[0]) <= 180 and abs(sv.hi[0]) <= 180 and abs(sv.lo[1]) <= 90 and abs(sv.hi[1]) <= 90
+    if not spatial or not in_degrees:
+        return
+    wkt = sv.headers[0].crs_wkt
+    if wkt is None or pyproj.CRS.from_wkt(wkt).is_geographic:
+        raise InputError(f"{sv.paths[0]}: coordinates look geographic (degrees), which stage(s) "
+                         f"{', '.join(spatial)} cannot measure distances in; reproject to a projected CRS "
+                         "(e.g. UTM) first")
+
+
 def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
     """Refuse, before any work, a request the inputs or the output format cannot meet."""
+    _refuse_geographic(sv, stages)
     dims = sv.dims
     needs = {"classify": "classification", "withhold": "withheld"}.get(opts.noise_action)
     if needs and needs not in dims:
