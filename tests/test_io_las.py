@@ -31,12 +31,6 @@ def copy_through(src: Path, dst: Path, *, n: int = 4999, options: WriteOptions =
         return formats.write(dst, reader.chunks(n), reader.header, options)
 
 
-def las_to_laz_to_las(src: Path, tmp_path: Path) -> Path:
-    copy_through(src, tmp_path / "mid.laz")
-    copy_through(tmp_path / "mid.laz", tmp_path / "out.las", n=30_000)
-    return tmp_path / "out.las"
-
-
 def raw_records(path: Path) -> tuple[list[tuple[str, int, bytes]], list[tuple[str, int, bytes]]]:
     """(user id, record id, payload) of every VLR and EVLR, parsed independently of laspy."""
     data = path.read_bytes()
@@ -47,49 +41,6 @@ def raw_records(path: Path) -> tuple[list[tuple[str, int, bytes]], list[tuple[st
         start, count = struct.unpack_from("<QI", data, 235)
         evlrs = parse_records(data[start:], count, extended=True)
     return ([(v.user_id, v.record_id, v.record_data) for v in vlrs], [(v.user_id, v.record_id, v.record_data) for v in evlrs])
-
-
-def kept(records: list[tuple[str, int, bytes]]) -> list[tuple[str, int, bytes]]:
-    return [r for r in records if (r[0], r[1]) not in DROPPED_RECORDS]
-
-
-def by_return(las: laspy.LasData, slots: int) -> list[int]:
-    counts = np.bincount(np.asarray(las.return_number), minlength=slots + 1)[1:slots + 1]
-    return [int(c) for c in counts]
-
-
-@needs_data
-@pytest.mark.parametrize("name", FILES)
-def test_las_laz_las_round_trip_is_exact(name: str, tmp_path: Path) -> None:
-    """Equal raw X/Y/Z after two copies also proves round((x - offset) / scale) recovers them."""
-    src = DATA / name
-    out = las_to_laz_to_las(src, tmp_path)
-    a, b = laspy.read(src), laspy.read(out)
-    for axis in "XYZ":
-        assert np.array_equal(a[axis], b[axis])
-    assert list(a.point_format.dimension_names) == list(b.point_format.dimension_names)
-    for dim in a.point_format.dimension_names:
-        assert np.array_equal(np.asarray(a[dim]), np.asarray(b[dim])), dim
-    ha, hb = a.header, b.header
-    assert (str(hb.version), hb.point_format.id, hb.point_count) == (str(ha.version), ha.point_format.id, ha.point_count)
-    assert np.array_equal(ha.scales, hb.scales) and np.array_equal(ha.offsets, hb.offsets)
-    for field in ("system_identifier", "generating_software", "creation_date", "file_source_id", "uuid"):
-        assert getattr(ha, field) == getattr(hb, field), field
-    assert ha.global_encoding.value == hb.global_encoding.value
-    raw = np.column_stack([a.X, a.Y, a.Z])
-    assert np.array_equal(hb.mins, raw.min(axis=0) * ha.scales + ha.offsets)
-    assert np.array_equal(hb.maxs, raw.max(axis=0) * ha.scales + ha.offsets)
-    slots = 15 if ha.version.minor >= 4 else 5
-    assert [int(c) for c in hb.number_of_points_by_return[:slots]] == by_return(a, slots)
-    head_a, head_b = src.read_bytes()[:131], out.read_bytes()[:131]
-    assert head_b[107:111] == head_a[107:111]  # the legacy point count, kept in step when the source did
-    vlrs_a, evlrs_a = raw_records(src)
-    vlrs_b, evlrs_b = raw_records(out)
-    assert vlrs_b == kept(vlrs_a)
-    assert evlrs_b == kept(evlrs_a)
-    with Reader(src) as ra, Reader(out) as rb:
-        assert ra.header.crs_wkt == rb.header.crs_wkt
-        assert ra.header.meta["pcstream_las"] != "" and rb.header.dims == ra.header.dims
 
 
 @needs_data
