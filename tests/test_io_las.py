@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from pcstream.errors import InputError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions, formats
 from pcstream.io.las import Reader, Writer, decode_las_meta, encode_las_meta
-from pcstream.io.las_meta import DROPPED_RECORDS, HeaderFixes, choose_quantisation, fix_header, parse_records
+from pcstream.io.las_meta import HeaderFixes, choose_quantisation, fix_header, parse_records
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "las"
 FILES = sorted(p.name for p in DATA.glob("*.la[sz]")) if DATA.is_dir() else []
