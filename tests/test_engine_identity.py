@@ -198,3 +198,17 @@ def test_geometric_stages_refuse_geographic_coordinates(shared, tmp_path: Path) 
     assert not (tmp_path / "out.las").exists()
     run(src, tmp_path / "same.las", stages=("none",), scheduler="sync", quiet=True)  # identity needs no metres
     assert (tmp_path / "same.las").exists()
+
+
+def test_plan_does_not_shatter_a_small_dense_cloud() -> None:
+    """When no grid fits the budget, the plan takes the least halo-bound one, not the finest.
+
+    The bundled example at 1 GiB with the default stages once planned 1 104 tiles of median
+    4 points each (+4 025 % halo).
+    """
+    from pcstream.engine.plan import make_plan
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "data" / "part_scan.laz"
+    options = RunOptions(memory="1GiB", stages=("tpdn", "punet"))
+    plan = make_plan(survey([str(example)]), [get_stage(s) for s in options.stages], options)
+    assert len(plan.tasks) < 500

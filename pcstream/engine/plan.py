@@ -322,12 +322,18 @@ def _fit_grid(sv: Survey, stages: list[Stage], target: float, rows_max: float,
     spacing = sample.spacing() or sv.spacing
     halo = float(sum(stage.halo(spacing) for stage in stages))
     fine = dataclasses.replace(fine, halo=halo_widths(halo, h0.scale))
+    options = []
     for factor in (4, 2, 1):
         grid = fine.coarsen(factor) if factor > 1 else fine
         coarse = coarse_counts(fine, counts, factor) if factor > 1 else counts
-        if coarse.max() * (1 + _box_halo_fraction(grid)) <= rows_max:
+        rows = coarse.max() * (1 + _box_halo_fraction(grid))
+        if rows <= rows_max:
             return grid, coarse, spacing
-    return fine, counts, spacing
+        options.append((rows, grid, coarse))
+    # nothing fits: finer tiles only add halo, so take the grid whose largest tile (with its
+    # halo) is smallest; tasks then split that tile by index
+    _, grid, coarse = min(options, key=lambda option: option[0])
+    return grid, coarse, spacing
 
 
 class _CentreSample:
