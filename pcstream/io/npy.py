@@ -19,7 +19,7 @@ import numpy as np
 from pcstream.errors import InputError
 from pcstream.io import base
 from pcstream.io.points import CloudHeader, PointChunk
-from pcstream.io.precision import XyzEncoder
+from pcstream.io.precision import PatchingWriter, XyzEncoder, xyz_records
 
 __all__ = ["Reader", "Writer", "npy_header"]
 
@@ -109,7 +109,7 @@ class Reader(base.Reader):
                 yield PointChunk(xyz, {k: part[k].astype(dt.base) for k, dt in self.header.dims.items()})
 
 
-class Writer(base.Writer):
+class Writer(PatchingWriter):
     """Streaming writer of a 1-D structured .npy array."""
 
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
@@ -130,19 +130,11 @@ class Writer(base.Writer):
 
     def _write(self, chunk: PointChunk) -> None:
         attrs = chunk.attrs
-        records = np.empty(len(chunk), dtype=self._dtype)
-        xyz = self.encoder.encode(chunk.xyz)
-        for i, c in enumerate("xyz"):
-            records[c] = xyz[:, i]
+        records = xyz_records(self._dtype, self.encoder.encode(chunk.xyz))
         for name, values in attrs.items():
             records[name] = values
         self._file.write(records.tobytes())
         self.count += len(chunk)
 
-    def _finish(self) -> None:
-        self._file.seek(0)
-        self._file.write(npy_header(self._dtype, self.count, length=len(self._header)))
-        self._file.close()
-
-    def _discard(self) -> None:
-        self._file.close()
+    def _header_patches(self) -> list[tuple[int, bytes]]:
+        return [(0, npy_header(self._dtype, self.count, length=len(self._header)))]

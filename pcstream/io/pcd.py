@@ -27,7 +27,7 @@ import numpy as np
 from pcstream.errors import InputError
 from pcstream.io import base
 from pcstream.io.points import CloudHeader, PointChunk
-from pcstream.io.precision import XyzEncoder, decode_text, encode_text, format_origin, parse_origin
+from pcstream.io.precision import PatchingWriter, XyzEncoder, decode_text, encode_text, format_origin, parse_origin, xyz_records
 from pcstream.io.text import count_data_lines, iter_rows
 
 __all__ = ["Reader", "Writer"]
@@ -274,7 +274,7 @@ def _pcd_type(dtype: np.dtype) -> tuple[str, int] | None:
     return None
 
 
-class Writer(base.Writer):
+class Writer(PatchingWriter):
     """Streaming PCD writer (DATA binary)."""
 
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
@@ -337,10 +337,7 @@ class Writer(base.Writer):
 
     def _write(self, chunk: PointChunk) -> None:
         attrs = chunk.attrs
-        records = np.zeros(len(chunk), dtype=self._dtype)
-        xyz = self.encoder.encode(chunk.xyz)
-        for i, c in enumerate("xyz"):
-            records[c] = xyz[:, i]
+        records = xyz_records(self._dtype, self.encoder.encode(chunk.xyz))
         if self._packed:
             bits = (attrs["red"].astype(np.uint32) << 16) | (attrs["green"].astype(np.uint32) << 8) | attrs["blue"]
             if self._packed == "rgba":
@@ -351,17 +348,9 @@ class Writer(base.Writer):
         self._file.write(records.tobytes())
         self.count += len(chunk)
 
-    def _finish(self) -> None:
+    def _header_patches(self) -> list[tuple[int, bytes]]:
         width, height = self.like.meta.get("width"), self.like.meta.get("height")
         if not (isinstance(width, int) and isinstance(height, int) and width * height == self.count):
             width, height = self.count, 1
-        for key, value in (("WIDTH", width), ("HEIGHT", height), ("POINTS", self.count)):
-            self._file.seek(self._patch[key])
-            self._file.write(str(value).encode("ascii"))
-        if self._origin_at is not None:
-            self._file.seek(self._origin_at)
-            self._file.write(format_origin(self.encoder.origin).encode("ascii"))
-        self._file.close()
-
-    def _discard(self) -> None:
-        self._file.close()
+        return [(self._patch[key], str(value).encode("ascii"))
+                for key, value in (("WIDTH", width), ("HEIGHT", height), ("POINTS", self.count))]

@@ -24,8 +24,9 @@ import numpy as np
 from pcstream.errors import InputError
 from pcstream.io import base
 from pcstream.io.points import CloudHeader, PointChunk
-from pcstream.io.precision import (XyzEncoder, attribute_layout, decode_text, describe_dims,
-                                   encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
+from pcstream.io.precision import (PatchingWriter, XyzEncoder, attribute_layout, decode_text, describe_dims,
+                                   encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin,
+                                   xyz_records)
 from pcstream.io.text import count_data_lines, iter_rows
 
 __all__ = ["Reader", "Writer", "PLY_TYPES"]
@@ -175,7 +176,7 @@ def _stored_type(dtype: np.dtype) -> str | None:
     return _WRITE_TYPES.get(f"{dtype.kind}{dtype.itemsize}")
 
 
-class Writer(base.Writer):
+class Writer(PatchingWriter):
     """Streaming binary little-endian PLY writer (vertices only)."""
 
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
@@ -209,10 +210,7 @@ class Writer(base.Writer):
 
     def _write(self, chunk: PointChunk) -> None:
         attrs = chunk.attrs
-        records = np.empty(len(chunk), dtype=self._dtype)
-        xyz = self.encoder.encode(chunk.xyz)
-        for i, c in enumerate("xyz"):
-            records[c] = xyz[:, i]
+        records = xyz_records(self._dtype, self.encoder.encode(chunk.xyz))
         for name, values in attrs.items():
             if values.dtype.kind in "iu" and values.dtype.itemsize == 8 and (
                     np.any(values > _EXACT_DOUBLE) or np.any(values < -_EXACT_DOUBLE)):
@@ -224,13 +222,5 @@ class Writer(base.Writer):
         self._file.write(records.tobytes())
         self.count += len(chunk)
 
-    def _finish(self) -> None:
-        self._file.seek(self._count_at)
-        self._file.write(str(self.count).encode("ascii"))
-        if self._origin_at is not None:
-            self._file.seek(self._origin_at)
-            self._file.write(format_origin(self.encoder.origin).encode("ascii"))
-        self._file.close()
-
-    def _discard(self) -> None:
-        self._file.close()
+    def _header_patches(self) -> list[tuple[int, bytes]]:
+        return [(self._count_at, str(self.count).encode("ascii"))]

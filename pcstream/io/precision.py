@@ -19,6 +19,7 @@ carried as one base64 token (:func:`encode_text`).
 from __future__ import annotations
 
 import base64
+from typing import BinaryIO
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -26,10 +27,10 @@ import numpy as np
 
 from pcstream._typing import FloatArray
 from pcstream.errors import InputError
-from pcstream.io.base import WriteOptions
-from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.base import WriteOptions, Writer
+from pcstream.io.points import CloudHeader
 
-__all__ = ["ORIGIN_WIDTH", "XyzEncoder", "attribute_layout", "decode_text", "describe_dims",
+__all__ = ["ORIGIN_WIDTH", "PatchingWriter", "xyz_records", "XyzEncoder", "attribute_layout", "decode_text", "describe_dims",
            "encode_text", "finite_range", "flat_columns", "float32_problem", "format_origin", "group_columns",
            "parse_dims", "parse_origin"]
 
@@ -205,3 +206,39 @@ def encode_text(text: str) -> str:
 def decode_text(token: str) -> str:
     """The text :func:`encode_text` encoded; ``ValueError`` when malformed."""
     return base64.b64decode(token.encode("ascii"), validate=True).decode("utf-8")
+
+
+def xyz_records(dtype: np.dtype, xyz: FloatArray) -> np.ndarray:
+    """``(N,)`` records of the structured ``dtype`` with fields x/y/z filled from ``xyz: (N, 3)``."""
+    records = np.zeros(len(xyz), dtype=dtype)
+    for i, axis in enumerate("xyz"):
+        records[axis] = xyz[:, i]
+    return records
+
+
+class PatchingWriter(Writer):
+    """A writer of one binary file whose header holds fixed-width blanks filled in at close.
+
+    Subclasses open ``_file``, set ``encoder``, and return their blanks (counts) from
+    :meth:`_header_patches` as ``(offset, bytes)``; the recorded origin of ``offset_auto``
+    (at ``_origin_at``, when the format has room for it) is patched here.
+    """
+
+    _file: BinaryIO
+    encoder: "XyzEncoder"
+    _origin_at: int | None = None
+
+    def _header_patches(self) -> list[tuple[int, bytes]]:
+        return []
+
+    def _finish(self) -> None:
+        patches = self._header_patches()
+        if self._origin_at is not None:
+            patches.append((self._origin_at, format_origin(self.encoder.origin).encode("ascii")))
+        for offset, data in patches:
+            self._file.seek(offset)
+            self._file.write(data)
+        self._file.close()
+
+    def _discard(self) -> None:
+        self._file.close()

@@ -25,7 +25,7 @@ from pcstream.errors import FormatError, InputError
 from pcstream.io import base
 from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader, PointChunk
-from pcstream.io.precision import (XyzEncoder, attribute_layout, decode_text, describe_dims,
+from pcstream.io.precision import (PatchingWriter, XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
 
 __all__ = ["Reader", "Writer", "count_data_lines", "iter_rows", "xyz_decimals"]
@@ -227,7 +227,7 @@ def _format(values: np.ndarray, decimals: int | None) -> list[str]:
     return list(map(repr, values.tolist()))
 
 
-class Writer(base.Writer):
+class Writer(PatchingWriter):
     """Streaming text writer: comment lines, a names line, one point per line."""
 
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
@@ -269,11 +269,4 @@ class Writer(base.Writer):
             self._file.write(("\n".join(map(self.delimiter.join, zip(*columns))) + "\n").encode("utf-8"))
         self.count += len(chunk)
 
-    def _finish(self) -> None:
-        if self._origin_at is not None:
-            self._file.seek(self._origin_at)
-            self._file.write(format_origin(self.encoder.origin).encode("ascii"))
-        self._file.close()
 
-    def _discard(self) -> None:
-        self._file.close()
