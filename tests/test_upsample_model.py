@@ -127,3 +127,14 @@ def test_registry_builds_punet_and_refuses_unknown_names():
     assert get_upsampler("punet").patch_size == 256
     with pytest.raises(InputError, match="unknown upsampler"):
         get_upsampler("nope")
+
+
+def test_head_predicts_offsets_from_the_expanded_input_point():
+    model = PUNet(3)
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.zero_()
+    x = cloud(2, 2, 64)
+    out = model(x)
+    for i in range(3):
+        assert torch.equal(out[:, i * 64:(i + 1) * 64], x)

@@ -8,6 +8,13 @@ concat with xyz and the level-1 features, r separate expansion branches 259→25
 concatenated along the point axis (branch-major: output index = i·N + n), and a
 coordinate head 128→64→3. ReLU after every layer but the last; no batch norm.
 
+One departure: the head predicts an **offset** from the input point each output point
+is expanded from (output i·N + n = xyz[n] + head(...)), not absolute coordinates; its last
+layer starts at a tenth of the default init. Same parameters (814 307 for r = 4). An
+untrained residual model starts at the input's own Chamfer distance (validation CD
+0.0038, unit-sphere patch units) and passes below it within 50 CPU steps, where the
+absolute-coordinate model was still at twice the input's CD after 1 100 steps.
+
 The 1×1 convolutions are ``nn.Linear`` layers on channel-last tensors (same parameters,
 one GEMM each). Level 1 takes all N points as centres: FPS of N out of N points is a
 permutation, and the result does not depend on the centres' order.
@@ -81,6 +88,10 @@ class PUNet(nn.Module):
         concat = 3 + SA_WIDTHS[0][-1] + FP_WIDTH * len(self.fp)
         self.expansion = nn.ModuleList(mlp((concat, *EXPANSION_WIDTHS)) for _ in range(ratio))
         self.head = mlp((EXPANSION_WIDTHS[-1], HEAD_WIDTH, 3), last_relu=False)
+        last = cast(nn.Linear, self.head[-1])
+        with torch.no_grad():
+            last.weight.mul_(0.1)
+            last.bias.zero_()
 
     def forward(self, xyz: torch.Tensor) -> torch.Tensor:
         n = xyz.shape[1]
@@ -96,4 +107,4 @@ class PUNet(nn.Module):
         up = [fp(three_nn_interpolate(xyz, lx, f)) for fp, lx, f in zip(self.fp, level_xyz[1:], features[1:])]
         concat = torch.cat([*reversed(up), features[0], xyz], dim=-1)
         expanded = torch.cat([branch(concat) for branch in self.expansion], dim=1)
-        return self.head(expanded)
+        return self.head(expanded) + xyz.repeat(1, self.ratio, 1)
