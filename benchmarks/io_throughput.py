@@ -5,6 +5,15 @@ Builds the input by replicating ../shared/data/las/las_with_several_extra_byte_b
 read (chunks of 500 k points) and write (1 M) in its own child process and records its peak RSS.
 Peak RSS is also measured at a quarter of the size, to show it does not grow with the file.
 
+Two read rows per format, because LAS and binary PLY chunks are lazy: ``xyz`` is decoded
+when the chunk is made, every other attribute is a deferred column decoded (all of the
+chunk's columns together, in one pass) the first time any is accessed
+(:mod:`pcstream.io.points`). ``read`` is open + every chunk as returned, ``xyz`` included,
+attributes untouched: what a pass needing only coordinates costs (the read targets refer to
+it). ``read+attrs`` also accesses every attribute of every chunk, so each is decoded into its
+own array: what a user gets with everything. Each child opens the file once before the clock
+starts, so module imports (laspy, pyproj: ~0.2 s) are not counted; the file is in the page cache.
+
     python benchmarks/io_throughput.py [--copies 8] [--force]
 """
 from __future__ import annotations
@@ -21,20 +30,27 @@ SOURCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "las_
 
 READ = """
 import time, pcstream
+pcstream.open({path!r}).close()
 t = time.perf_counter(); n = 0
 with pcstream.open({path!r}) as r:
     for c in r.chunks(500_000):
         n += len(c)
+        if {attrs!r}:
+            for values in c.attrs.values():
+                pass
 RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
 """
 
-# One 1 M-point chunk is held and written repeatedly, so the timing is the writer's alone.
+# One 1 M-point chunk, its attributes decoded, is held and written repeatedly, so the timing
+# is the writer's alone.
 WRITE = """
 import time, pcstream
 from pcstream.io import open_writer
 with pcstream.open({src!r}) as r:
     header, total = r.header, r.count
     chunk = next(r.chunks(1_000_000))
+for values in chunk.attrs.values():
+    pass
 t = time.perf_counter()
 with open_writer({dst!r}, header) as w:
     for start in range(0, total, len(chunk)):
@@ -49,9 +65,10 @@ def measure(workdir: Path, copies: int) -> list[dict[str, object]]:
     rows: list[dict[str, object]] = []
     for fmt in ("las", "laz", "ply", "parquet"):
         target = workdir / f"out_{copies}.{fmt}"
-        written = run_measured(WRITE.format(src=str(base), dst=str(target)))
-        read = run_measured(READ.format(path=str(target)))
-        for op, result in (("write", written), ("read", read)):
+        results = {"write": run_measured(WRITE.format(src=str(base), dst=str(target)))}
+        for op, attrs in (("read", False), ("read+attrs", True)):
+            results[op] = run_measured(READ.format(path=str(target), attrs=attrs))
+        for op, result in results.items():
             rows.append({"format": fmt, "op": op, "points": result["points"],
                          "Mpts/s": result["points"] / result["seconds"] / 1e6,
                          "peak RSS MiB": result["peak_rss_mib"], "copies": copies})
@@ -69,9 +86,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         rows = measure(Path(tmp), args.copies)
         small = measure(Path(tmp), max(1, args.copies // 4))
-    reads = [r for r in rows if r["op"] == "read"]
+    reads = [r for r in rows if r["op"] != "write"]
     for row in reads:
-        twin = next(s for s in small if s["format"] == row["format"] and s["op"] == "read")
+        twin = next(s for s in small if s["format"] == row["format"] and s["op"] == row["op"])
         row["peak RSS MiB at 1/4 size"] = twin["peak RSS MiB"]
     print(table(rows, ["format", "op", "points", "Mpts/s", "peak RSS MiB", "peak RSS MiB at 1/4 size"]))
     print(save("io_throughput", rows + small, load))

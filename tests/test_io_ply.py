@@ -275,3 +275,65 @@ def test_foreign_split_columns_stay_separate(tmp_path):
                      b"property uchar n_0\nproperty uchar n_1\nend_header\n1 2 3 4 5\n")
     chunk, header = read(path)
     assert header.dims == {"n_0": np.uint8, "n_1": np.uint8} and chunk.attrs["n_1"].tolist() == [5]
+
+
+# --- deferred columns and memory-mapped chunks ------------------------------------------------
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_columns_stay_deferred_and_exact_after_close_and_later_chunks(tmp_path, fmt):
+    table = vertex_table(203, seed=7)
+    path = tmp_path / "v.ply"
+    path.write_bytes(ply_bytes(table, fmt, before=2))
+    with open_reader(path) as reader:
+        parts = list(reader.chunks(50))
+    assert all(p.attrs.deferred() == [name for name, _ in PROPS[3:]] for p in parts)
+    check_table(parts[0], table[:50])  # the first chunk, decoded after every later one was read
+    check_table(PointChunk.concat(parts), table)
+
+
+# (property names, PLY types): x, y, z as consecutive doubles after another property (the one-copy
+# path), then as doubles out of order and as mixed types (the per-axis path)
+LAYOUTS = [(("i", "x", "y", "z", "c"), ("uchar", "double", "double", "double", "short")),
+           (("x", "z", "y", "c"), ("double", "double", "double", "uchar")),
+           (("c", "x", "y", "z"), ("ushort", "float", "int", "double"))]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_xyz_of_any_layout_matches_a_struct_twin(tmp_path, layout, order):
+    names, kinds = layout
+    rng = np.random.default_rng(3)
+    fmt = {"<": "binary_little_endian", ">": "binary_big_endian"}[order]
+    rows = [tuple(float(rng.normal() * 1e5) if PLY_TYPES[k][0] == "f" else int(rng.integers(0, 100))
+                  for k in kinds) for _ in range(77)]
+    packing = order + "".join(STRUCT[PLY_TYPES[k]] for k in kinds)
+    head = f"ply\nformat {fmt} 1.0\nelement vertex 77\n" + "".join(f"property {k} {n}\n" for n, k in zip(names, kinds))
+    path = tmp_path / "l.ply"
+    path.write_bytes((head + "end_header\n").encode() + b"".join(struct.pack(packing, *r) for r in rows))
+    twin = [struct.unpack(packing, struct.pack(packing, *r)) for r in rows]  # values as stored
+    with open_reader(path) as reader:
+        chunk = PointChunk.concat(reader.chunks(20))
+    assert chunk.xyz.tolist() == [[float(r[names.index(a)]) for a in "xyz"] for r in twin]
+    assert chunk.attrs["c"].tolist() == [r[names.index("c")] for r in twin]
+    assert chunk.attrs["c"].dtype == np.dtype(PLY_TYPES[kinds[names.index("c")]])
+
+
+def test_binary_chunk_maps_only_its_own_vertices_and_outlives_a_replaced_file(tmp_path):
+    import mmap
+    import os
+
+    table = vertex_table(500, seed=2)
+    path = tmp_path / "v.ply"
+    path.write_bytes(ply_bytes(table, "binary_little_endian", before=3))
+    with open_reader(path) as reader:
+        parts = list(reader.chunks(200))
+    source = parts[1].attrs._data["s"].source
+    base = source
+    while isinstance(base, np.ndarray):
+        base = base.base
+    assert isinstance(base, mmap.mmap) and len(base) <= 200 * table.itemsize + mmap.ALLOCATIONGRANULARITY
+    assert not source.flags.writeable
+    os.replace(tmp_path / "v.ply", tmp_path / "moved.ply")
+    path.write_bytes(ply_bytes(vertex_table(500, seed=3), "binary_little_endian"))  # a new file at the old name
+    check_table(parts[1], table[200:400])
+    check_table(PointChunk.concat(parts), table)

@@ -2,7 +2,8 @@
 
 The reader yields ``xyz = X * scale + offset`` (float64) and every dimension of the point
 format under laspy's name and dtype (bit fields as ``uint8`` sub-fields; a scaled extra-bytes
-dimension as its scaled float64 value). Its header carries the source's LAS header as the
+dimension as its scaled float64 value), those as deferred columns decoded on first access
+(:mod:`pcstream.io.las_points`; :mod:`pcstream.io.points` says what a chunk keeps). Its header carries the source's LAS header as the
 opaque ``meta["pcstream_las"]`` string (see :mod:`pcstream.io.las_meta`).
 
 The writer reproduces that header when ``like.meta`` has it (same version, point format,
@@ -162,7 +163,8 @@ class Reader(base.Reader):
 
     def _records(self, n: int) -> Iterator[np.ndarray]:
         """Raw record arrays of at most ``n`` points: memory-mapped one chunk at a time from an
-        uncompressed file (no copy, and nothing stays mapped), decompressed by lazrs from a LAZ."""
+        uncompressed file (no copy; each map covers one chunk's records and lives as long as
+        that chunk's undecoded columns), decompressed by lazrs from a LAZ."""
         h = self._las.header
         if h.point_count == 0:
             return

@@ -1,17 +1,19 @@
 """Raw LAS point records → :class:`PointChunk`: the LAS reader's decoding step, fast and exact.
 
 A record array (laspy's structured dtype for the point format, memory-mapped from the file
-or decompressed) is decoded in blocks of :data:`BLOCK` points that stay in the CPU cache, so
-the record bytes come from memory once however many dimensions the format has: each block's
-``X, Y, Z`` go into a preallocated ``(N, 3) float64`` as ``X * scale + offset`` (the same two
-roundings as laspy's ``x``), and each field is copied into a contiguous array. Bit fields are
-then split with one shift and mask per sub-field on the contiguous byte; scaled extra-bytes
-dimensions are scaled. The per-axis range of the raw integers comes with the chunk, for the
-reader's header-bounds check.
+or decompressed) is decoded in two parts. ``xyz`` is built at once, in blocks of
+:data:`BLOCK` points that stay in the CPU cache: each block's raw ``X, Y, Z`` are cast into
+a preallocated ``(N, 3) float64``, their per-axis range is folded in (for the reader's
+header-bounds check), and the block becomes ``X * scale + offset`` in place (the same two
+roundings as laspy's ``x``). Every other dimension is a :class:`~pcstream.io.points.Deferred`
+column over a field view of the records, decoded when the chunk's attributes are first read
+(:class:`~pcstream.io.points.Columns`): copied out contiguous, split from its bit-field byte
+with one shift and mask, or scaled (extra bytes with a scale).
 """
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import laspy
@@ -19,12 +21,14 @@ import numpy as np
 from laspy.point.dims import COMPOSED_FIELDS
 
 from pcstream._typing import FloatArray
-from pcstream.io.points import PointChunk
+from pcstream.io.points import Columns, Deferred, PointChunk
 
-__all__ = ["BLOCK", "Decoded", "RecordDecoder", "raw_xyz", "sub_fields"]
+__all__ = ["BLOCK", "Decoded", "RecordDecoder", "raw_xyz", "sub_fields", "Copied", "BitField", "Scaled"]
 
-BLOCK = 1 << 14  # points per block: 16 Ki records of the widest formats are ~1 MiB
+BLOCK = 1 << 13  # points per block: 8 Ki coordinates (192 KiB) and their records stay in L2
+_ROW = 3 * 512  # raw coordinates per row of the range reduction: long rows vectorise, (N, 3) does not
 _XYZ = ("X", "Y", "Z")
+_INT32 = np.iinfo(np.int32)
 
 
 class Decoded(NamedTuple):
@@ -53,6 +57,38 @@ def raw_xyz(records: np.ndarray) -> np.ndarray:
     return records.view(view)["xyz"]
 
 
+@dataclass(frozen=True, eq=False)
+class Copied:
+    """Decoder of a plain field: ``source`` copied into ``out`` (same dtype)."""
+
+    def __call__(self, source: np.ndarray, out: np.ndarray) -> None:
+        np.copyto(out, source)
+
+
+@dataclass(frozen=True, eq=False)
+class BitField:
+    """Decoder of a bit sub-field: ``(byte >> shift) & mask`` of ``source: (N,) uint8`` into ``uint8``."""
+
+    shift: int
+    mask: int
+
+    def __call__(self, source: np.ndarray, out: np.ndarray) -> None:
+        np.right_shift(source, self.shift, out=out)
+        np.bitwise_and(out, self.mask, out=out)
+
+
+@dataclass(frozen=True, eq=False)
+class Scaled:
+    """Decoder of a scaled extra-bytes dimension: ``source * scales + offsets`` in ``float64``."""
+
+    scales: np.ndarray
+    offsets: np.ndarray
+
+    def __call__(self, source: np.ndarray, out: np.ndarray) -> None:
+        np.multiply(source, self.scales, out=out, dtype=np.float64)
+        np.add(out, self.offsets, out=out)
+
+
 class RecordDecoder:
     """Decodes record arrays of ``point_format`` quantised by ``scale``, ``offset`` (``(3,) float64``).
 
@@ -63,52 +99,54 @@ class RecordDecoder:
     def __init__(self, point_format: laspy.PointFormat, scale: FloatArray, offset: FloatArray) -> None:
         self.point_format = point_format
         self.scale, self.offset = np.asarray(scale, np.float64), np.asarray(offset, np.float64)
+        self._scale, self._offset = np.tile(self.scale, BLOCK), np.tile(self.offset, BLOCK)
         record = point_format.dtype()
         self.dims: dict[str, np.dtype] = {}
-        self._bits: dict[str, tuple[str, int, int]] = {}
-        self._scaled: dict[str, laspy.point.dims.DimensionInfo] = {}
+        self._columns: dict[str, tuple[str, Copied | BitField | Scaled]] = {}  # name → (record field, decoder)
         for dim in point_format.dimensions:
             if dim.name in _XYZ:
                 continue
             if dim.kind == laspy.DimensionKind.BitField:
-                self._bits[dim.name] = sub_fields(point_format.id)[dim.name]
+                composed, shift, mask = sub_fields(point_format.id)[dim.name]
+                self._columns[dim.name] = composed, BitField(shift, mask)
                 self.dims[dim.name] = np.dtype(np.uint8)
             elif not dim.is_standard and dim.is_scaled:
-                self._scaled[dim.name] = dim
+                self._columns[dim.name] = dim.name, Scaled(dim.scales, dim.offsets)
                 self.dims[dim.name] = np.dtype((np.float64, record[dim.name].shape))
             else:
+                self._columns[dim.name] = dim.name, Copied()
                 self.dims[dim.name] = record[dim.name]
 
     def decode(self, records: np.ndarray) -> Decoded:
-        """``records: (N,)`` of ``point_format.dtype()`` → the chunk and its raw X/Y/Z range."""
+        """``records: (N,)`` of ``point_format.dtype()`` → the chunk (``xyz`` decoded, every other
+        dimension deferred over a view of ``records``) and its raw X/Y/Z range."""
+        records = np.asarray(records)  # a plain view: np.memmap's subclass must not leak into columns
         n = len(records)
-        fields = {name: np.empty(n, records.dtype[name]) for name in records.dtype.names or () if name not in _XYZ}
         xyz = np.empty((n, 3))
         ints = raw_xyz(records)
-        scale, offset = np.tile(self.scale, BLOCK), np.tile(self.offset, BLOCK)
-        lo = np.full(3, np.iinfo(np.int32).max, dtype=np.int64)
-        hi = np.full(3, np.iinfo(np.int32).min, dtype=np.int64)
+        lo, hi = np.full(_ROW, float(_INT32.max)), np.full(_ROW, float(_INT32.min))
         for start in range(0, n, BLOCK):
-            part = records[start:start + BLOCK]
-            flat = xyz[start:start + BLOCK].reshape(-1)  # a C-contiguous view: the multiply runs on flat memory
-            flat.reshape(-1, 3)[...] = ints[start:start + BLOCK]
-            np.multiply(flat, scale[:flat.size], out=flat)
-            np.add(flat, offset[:flat.size], out=flat)
-            for axis, name in enumerate(_XYZ):
-                column = part[name]
-                lo[axis], hi[axis] = min(lo[axis], column.min()), max(hi[axis], column.max())
-            for name, out in fields.items():
-                out[start:start + BLOCK] = part[name]
-        return Decoded(PointChunk(xyz, self._attributes(fields)), lo, hi)
+            block, part = xyz[start:start + BLOCK], ints[start:start + BLOCK]
+            for axis in range(3):  # one axis at a time: twice as fast as casting (b, 3) rows
+                block[:, axis] = part[:, axis]
+            flat = block.reshape(-1)  # a C-contiguous view: the rest runs on flat memory
+            _fold_range(flat, lo, hi)
+            np.multiply(flat, self._scale[:flat.size], out=flat)
+            np.add(flat, self._offset[:flat.size], out=flat)
+        columns = Columns({name: Deferred(decode, records[field], self.dims[name])
+                           for name, (field, decode) in self._columns.items()})
+        raw_lo, raw_hi = lo.reshape(-1, 3).min(axis=0), hi.reshape(-1, 3).max(axis=0)
+        return Decoded(PointChunk(xyz, columns), raw_lo.astype(np.int64), raw_hi.astype(np.int64))
 
-    def _attributes(self, fields: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        attrs = {}
-        for name in self.dims:
-            if name in self._bits:
-                composed, shift, mask = self._bits[name]
-                attrs[name] = (fields[composed] >> shift) & mask
-            elif name in self._scaled:
-                attrs[name] = fields[name] * self._scaled[name].scales + self._scaled[name].offsets
-            else:
-                attrs[name] = fields[name]
-        return attrs
+
+def _fold_range(flat: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Fold ``flat: (3b,) float64`` (x, y, z interleaved) into the running per-slot minimum
+    ``lo`` and maximum ``hi``, ``(_ROW,) float64`` also interleaved."""
+    whole = flat.size - flat.size % _ROW
+    if whole:
+        rows = flat[:whole].reshape(-1, _ROW)
+        np.minimum(lo, np.minimum.reduce(rows, axis=0), out=lo)
+        np.maximum(hi, np.maximum.reduce(rows, axis=0), out=hi)
+    tail = flat[whole:]  # a multiple of 3 shorter than a row
+    np.minimum(lo[:tail.size], tail, out=lo[:tail.size])
+    np.maximum(hi[:tail.size], tail, out=hi[:tail.size])

@@ -2,8 +2,11 @@
 
 Reading: every scalar vertex property (char … double and the int8 … float64 aliases) other
 than x/y/z becomes an attribute with its dtype; other elements (faces, …) are skipped.
-Binary vertices are read ``chunk × record`` bytes at a time at the computed data offset;
-ascii vertex lines are parsed in chunks. A ``comment pcstream_dims`` line (written by
+Binary vertices are memory-mapped one chunk at a time at the computed data offset (either
+endianness); ascii vertex lines are parsed in chunks. ``xyz`` is built at once (float64);
+every other property is a deferred column over its field of the records, cast to its native
+dtype when the chunk's attributes are first read (:mod:`pcstream.io.points` says what a
+chunk keeps mapped until then). A ``comment pcstream_dims`` line (written by
 :class:`Writer`) restores dtypes PLY cannot say (bool, 64-bit integers) and groups
 ``name_0 … name_{k-1}`` properties into ``(N, k)`` attributes; ``comment pcstream_las``,
 ``pcstream_crs`` (base64 WKT) and ``pcstream_origin`` carry the LAS header, the CRS and an
@@ -16,20 +19,21 @@ float16 → float), the vertex count patched into a fixed-width field when the w
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from typing import BinaryIO, NamedTuple
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 
 from pcstream.errors import InputError
 from pcstream.io import base
-from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.points import CloudHeader, Columns, Deferred, PointChunk
 from pcstream.io.precision import (PatchingWriter, XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin,
                                    xyz_records)
 from pcstream.io.text import count_data_lines, iter_rows
 
-__all__ = ["Reader", "Writer", "PLY_TYPES"]
+__all__ = ["Reader", "Writer", "PLY_TYPES", "Cast", "Grouped"]
 
 PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
              "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
@@ -39,6 +43,7 @@ _WRITE_TYPES = {  # numpy kind + itemsize → PLY type (64-bit integers: exact u
     "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
     "f8": "double", "b1": "uchar", "f2": "float", "i8": "double", "u8": "double"}
 _COUNT_WIDTH = 20
+_BLOCK = 1 << 13  # vertices per block of the xyz copy: the block's records stay in L2
 _EXACT_DOUBLE = 2 ** 53
 
 
@@ -149,26 +154,76 @@ class Reader(base.Reader):
                            source=self.path, meta=meta)
 
     def _records(self, n: int) -> Iterator[np.ndarray]:
-        with open(self.path, "rb") as f:
-            f.seek(self._offset)
-            if self.ascii:
+        """Vertex record arrays of at most ``n`` rows: binary ones memory-mapped one chunk at a
+        time (no copy; a chunk maps only its own bytes), ascii ones parsed."""
+        if self.ascii:
+            with open(self.path, "rb") as f:
+                f.seek(self._offset)
                 yield from iter_rows(f, self._dtype, n, delimiter=None, first_line=self._first_line,
                                      limit=self.header.count, skip=self._skip, fail=self.fail)
-                return
-            f.seek(self._skip, os.SEEK_CUR)
+            return
+        with open(self.path, "rb") as f:
             for start in range(0, self.header.count, n):
                 rows = min(n, self.header.count - start)
-                buf = f.read(rows * self._dtype.itemsize)
-                if len(buf) < rows * self._dtype.itemsize:
-                    raise self.fail(f"truncated: vertex data ends after {start + len(buf) // self._dtype.itemsize} "
-                                    f"of {self.header.count} vertices")
-                yield np.frombuffer(buf, dtype=self._dtype)
+                try:
+                    records = np.memmap(f, dtype=self._dtype, mode="r", shape=(rows,),
+                                        offset=self._offset + self._skip + start * self._dtype.itemsize)
+                except ValueError:  # the file shrank since it was opened
+                    raise self.fail(f"truncated: vertex data ends before vertex {start + rows} "
+                                    f"of {self.header.count}") from None
+                yield np.asarray(records)  # a plain view: np.memmap's subclass must not leak into columns
 
     def _chunks(self, n: int) -> Iterator[PointChunk]:
         origin = self.header.meta.get("pcstream_origin")
         for rec in self._records(n):
-            xyz = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-            yield PointChunk(xyz if origin is None else xyz + origin, group_columns(rec, self.header.dims))
+            xyz = _xyz(rec)
+            if origin is not None:
+                xyz += origin
+            yield PointChunk(xyz, Columns({name: _deferred(rec, name, np.dtype(dt))
+                                           for name, dt in self.header.dims.items()}))
+
+
+def _xyz(rec: np.ndarray) -> np.ndarray:
+    """``(N, 3) float64`` from the x, y, z fields of ``rec: (N,)``: one 24-byte copy per vertex
+    when they are consecutive native doubles (what :class:`Writer` writes), else cast axis by
+    axis, block by block so each block's records are read from memory once."""
+    xyz = np.empty((len(rec), 3))
+    fields: Mapping[str, tuple[Any, ...]] = rec.dtype.fields or {}
+    start = fields["x"][1]
+    if all(fields[c][:2] == (np.dtype("=f8"), start + 8 * i) for i, c in enumerate("xyz")):
+        packed = np.dtype({"names": ["xyz"], "formats": ["V24"], "offsets": [start], "itemsize": rec.itemsize})
+        xyz.view("V24").reshape(-1)[...] = rec.view(packed)["xyz"]
+        return xyz
+    for first in range(0, len(rec), _BLOCK):
+        part, block = rec[first:first + _BLOCK], xyz[first:first + _BLOCK]
+        for axis, name in enumerate("xyz"):
+            block[:, axis] = part[name]
+    return xyz
+
+
+@dataclass(frozen=True, eq=False)
+class Cast:
+    """Decoder of a scalar property: ``source`` cast into ``out`` (native endian, any dtype, as ``astype``)."""
+
+    def __call__(self, source: np.ndarray, out: np.ndarray) -> None:
+        np.copyto(out, source, casting="unsafe")
+
+
+@dataclass(frozen=True, eq=False)
+class Grouped:
+    """Decoder of an ``(N, k)`` attribute ``name`` of ``dtype`` from its ``name_0 … name_{k-1}`` fields."""
+
+    name: str
+    dtype: np.dtype
+
+    def __call__(self, source: np.ndarray, out: np.ndarray) -> None:
+        out[...] = group_columns(source, {self.name: self.dtype})[self.name]
+
+
+def _deferred(rec: np.ndarray, name: str, dtype: np.dtype) -> Deferred:
+    if not dtype.shape:
+        return Deferred(Cast(), rec[name], dtype)
+    return Deferred(Grouped(name, dtype), rec[[column for column, _ in flat_columns({name: dtype})]], dtype)
 
 
 def _stored_type(dtype: np.dtype) -> str | None:
