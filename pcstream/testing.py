@@ -1,15 +1,19 @@
-"""Helpers for tests and benchmarks: large inputs built from real files."""
+"""Helpers for tests and benchmarks: large inputs built from real files, raw LAS records."""
 from __future__ import annotations
 
 import math
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
 
 from pcstream.io import DEFAULT_CHUNK_POINTS, open_reader, open_writer
+from pcstream.io.las_meta import parse_records
 
-__all__ = ["replicate"]
+__all__ = ["replicate", "crop", "las_records"]
+
+Records = list[tuple[str, int, bytes]]
 
 
 def replicate(src: str | os.PathLike[str], dst: str | os.PathLike[str], copies: int, *,
@@ -35,3 +39,42 @@ def replicate(src: str | os.PathLike[str], dst: str | os.PathLike[str], copies: 
                     chunk.xyz += shift
                     writer.write(chunk)
     return writer.count
+
+
+def crop(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, size: tuple[float, float] | None = None,
+         points: int | None = None) -> int:
+    """Write the points of LAS/LAZ ``src`` nearest its XY centre to ``dst`` (LAS), unchanged.
+
+    ``size``: (x, y) extent of a box centred on the median XY; or ``points``: that many
+    points, nearest the centre of the bounds in Chebyshev distance. Returns the count written.
+    """
+    import laspy
+
+    if (size is None) == (points is None):
+        raise ValueError("size, points: expected exactly one of them")
+    las = laspy.read(src)
+    xy = np.c_[las.x, las.y]
+    if size is not None:
+        offset = np.abs(xy - np.median(xy, axis=0))
+        keep = np.flatnonzero((offset[:, 0] < size[0] / 2) & (offset[:, 1] < size[1] / 2))
+    else:
+        centre = (xy.min(axis=0) + xy.max(axis=0)) / 2
+        keep = np.sort(np.argsort(np.abs(xy - centre).max(axis=1), kind="stable")[:points])
+    out = laspy.LasData(las.header)
+    out.points = las.points[keep]
+    out.write(dst)
+    return len(keep)
+
+
+def las_records(path: str | os.PathLike[str]) -> tuple[Records, Records]:
+    """(user id, record id, payload) of every VLR and EVLR of a LAS file, found from the
+    header bytes themselves (offsets 94 and 235 of the LAS 1.0–1.4 header), not by laspy."""
+    data = Path(path).read_bytes()
+    header_size, _, vlr_count = struct.unpack_from("<HII", data, 94)
+    vlrs = parse_records(data[header_size:], vlr_count, extended=False)
+    evlrs = []
+    if data[25] >= 4:
+        start, count = struct.unpack_from("<QI", data, 235)
+        evlrs = parse_records(data[start:], count, extended=True)
+    return ([(v.user_id, v.record_id, v.record_data) for v in vlrs],
+            [(v.user_id, v.record_id, v.record_data) for v in evlrs])

@@ -17,7 +17,8 @@ from hypothesis import strategies as st
 from pcstream.errors import InputError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions, formats
 from pcstream.io.las import Reader, Writer, decode_las_meta, encode_las_meta
-from pcstream.io.las_meta import HeaderFixes, choose_quantisation, fix_header, parse_records
+from pcstream.io.las_meta import HeaderFixes, choose_quantisation, fix_header
+from pcstream.testing import las_records
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "las"
 FILES = sorted(p.name for p in DATA.glob("*.la[sz]")) if DATA.is_dir() else []
@@ -29,18 +30,6 @@ needs_data = pytest.mark.skipif(not FILES, reason=f"shared test data missing: {D
 def copy_through(src: Path, dst: Path, *, n: int = 4999, options: WriteOptions = WriteOptions()) -> int:
     with Reader(src) as reader:
         return formats.write(dst, reader.chunks(n), reader.header, options)
-
-
-def raw_records(path: Path) -> tuple[list[tuple[str, int, bytes]], list[tuple[str, int, bytes]]]:
-    """(user id, record id, payload) of every VLR and EVLR, parsed independently of laspy."""
-    data = path.read_bytes()
-    header_size, _, vlr_count = struct.unpack_from("<HII", data, 94)
-    vlrs = parse_records(data[header_size:], vlr_count, extended=False)
-    evlrs = []
-    if data[25] >= 4:
-        start, count = struct.unpack_from("<QI", data, 235)
-        evlrs = parse_records(data[start:], count, extended=True)
-    return ([(v.user_id, v.record_id, v.record_data) for v in vlrs], [(v.user_id, v.record_id, v.record_data) for v in evlrs])
 
 
 @needs_data
@@ -137,7 +126,7 @@ def test_copc_is_read_as_laz_and_written_without_copc_records(tmp_path: Path) ->
     copy_through(DATA / "simple.copc.laz", tmp_path / "out.laz")
     with Reader(tmp_path / "out.laz") as reader:
         assert not reader.header.meta["copc"] and reader.count == 1065
-    vlrs, evlrs = raw_records(tmp_path / "out.laz")
+    vlrs, evlrs = las_records(tmp_path / "out.laz")
     assert not {(u, r) for u, r, _ in vlrs + evlrs} & {("copc", 1), ("copc", 1000)}
 
 

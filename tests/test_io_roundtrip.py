@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from pcstream.io import PointChunk, formats, open_reader
-from pcstream.io.las_meta import DROPPED_RECORDS, parse_records
+from pcstream.io.las_meta import DROPPED_RECORDS
+from pcstream.testing import Records, las_records
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "las"
 FILES = sorted(p.name for p in DATA.glob("*.la[sz]")) if DATA.is_dir() else []
@@ -29,7 +30,6 @@ PREFIX = 50_000
 
 pytestmark = pytest.mark.skipif(not FILES, reason=f"shared test data missing: {DATA}")
 
-Records = list[tuple[str, int, bytes]]
 
 
 def first(chunks: Iterable[PointChunk], limit: int) -> Iterator[PointChunk]:
@@ -51,18 +51,6 @@ def copy(src: Path, dst: Path, *, limit: int | None = None, like: Path | None = 
             with open_reader(like) as template:
                 header = template.header
         formats.write(dst, chunks if limit is None else first(chunks, limit), header)
-
-
-def records(path: Path) -> tuple[Records, Records]:
-    """(user id, record id, payload) of every VLR and EVLR, read from the bytes, not by laspy."""
-    data = path.read_bytes()
-    header_size, _, vlr_count = struct.unpack_from("<HII", data, 94)
-    vlrs = parse_records(data[header_size:], vlr_count, extended=False)
-    evlrs = []
-    if data[25] >= 4:
-        start, count = struct.unpack_from("<QI", data, 235)
-        evlrs = parse_records(data[start:], count, extended=True)
-    return [(v.user_id, v.record_id, v.record_data) for v in vlrs], [(v.user_id, v.record_id, v.record_data) for v in evlrs]
 
 
 def kept(found: Records) -> Records:
@@ -92,8 +80,8 @@ def assert_same_las(src: Path, out: Path, count: int) -> None:
     assert [int(c) for c in hb.number_of_points_by_return[:slots]] == [int(c) for c in by_return]
     legacy = struct.unpack_from("<I", src.read_bytes(), 107)[0]
     assert struct.unpack_from("<I", out.read_bytes(), 107)[0] == (count if legacy else 0)
-    vlrs_a, evlrs_a = records(src)
-    vlrs_b, evlrs_b = records(out)
+    vlrs_a, evlrs_a = las_records(src)
+    vlrs_b, evlrs_b = las_records(out)
     assert vlrs_b == kept(vlrs_a)
     assert evlrs_b == kept(evlrs_a)
     with open_reader(src) as ra, open_reader(out) as rb:
