@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,9 +44,8 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture
-def dask_cluster(tmp_path: Path) -> Iterator[str]:
-    """A `dask scheduler` and two one-thread `dask worker` processes; their address."""
+def _start_cluster(tmp_path: Path, *extra: str) -> tuple[str, list[subprocess.Popen], object]:
+    """A `dask scheduler` and two one-thread `dask worker` processes (``extra`` worker flags)."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     logs = open(tmp_path / "dask.log", "w")
@@ -53,20 +53,31 @@ def dask_cluster(tmp_path: Path) -> Iterator[str]:
                                "--no-dashboard"], stdout=logs, stderr=logs)]
     time.sleep(1.5)
     procs += [subprocess.Popen([str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
-                                "--local-directory", str(tmp_path / f"w{i}")], stdout=logs, stderr=logs)
+                                "--local-directory", str(tmp_path / f"w{i}"), *extra], stdout=logs, stderr=logs)
               for i in range(2)]
-    try:
-        from distributed import Client
+    from distributed import Client
 
-        with Client(address, timeout="20s", set_as_default=False) as client:
-            client.wait_for_workers(2, timeout=30)
+    with Client(address, timeout="20s", set_as_default=False) as client:
+        client.wait_for_workers(2, timeout=30)
+    return address, procs, logs
+
+
+def _stop_cluster(procs: list[subprocess.Popen], logs: object) -> None:
+    for proc in reversed(procs):
+        proc.terminate()
+    for proc in procs:
+        proc.wait(timeout=30)
+    logs.close()  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path: Path) -> Iterator[str]:
+    """A `dask scheduler` and two one-thread `dask worker` processes; their address."""
+    address, procs, logs = _start_cluster(tmp_path)
+    try:
         yield address
     finally:
-        for proc in reversed(procs):
-            proc.terminate()
-        for proc in procs:
-            proc.wait(timeout=30)
-        logs.close()
+        _stop_cluster(procs, logs)
 
 
 @pytest.mark.slow
@@ -113,3 +124,60 @@ def test_ctrl_c_stops_the_local_cluster_and_its_workers(tmp_path: Path, shared) 
     time.sleep(0.5)
     assert not [w for w in workers if w.is_running() and w.status() != psutil.STATUS_ZOMBIE]
     assert not (tmp_path / "o.las").exists()
+
+
+SLOW_STAGE = """
+import time
+import pcstream.stages as stages
+
+
+def _slow(xyz, attrs, ctx):
+    time.sleep(0.4)
+    return stages.StageResult()
+
+
+stages.SLOW = stages.Stage(name="slow", summary="identity, 0.4 s per tile (resilience test)", run=_slow,
+                           halo=lambda spacing: 0.0, bytes_per_point=0.0)
+stages.STAGE_MODULES["slow"] = "pcstream.stages:SLOW"
+"""
+
+
+def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    import pcstream.stages
+
+    preload = tmp_path / "slow_stage.py"
+    preload.write_text(SLOW_STAGE)
+    exec(compile(SLOW_STAGE, str(preload), "exec"), {})  # the same stage in this (client) process
+    monkeypatch.setattr(pcstream.stages, "STAGE_MODULES", dict(pcstream.stages.STAGE_MODULES))
+    pcstream.stages.STAGE_MODULES["slow"] = "pcstream.stages:SLOW"
+    src = shared("las", "autzen_trim.laz")
+    options = dict(stages=("slow",), tile_points=5_000, quiet=True, memory="1GiB")
+    address, procs, logs = _start_cluster(tmp_path, "--preload", str(preload))
+    try:
+        from distributed import Client
+
+        with Client(address, timeout="20s", set_as_default=False) as client:
+            victim = sorted(client.run(os.getpid).values())[0]
+        store = tmp_path / "store"
+        outcome: dict[str, object] = {}
+        worker = threading.Thread(target=lambda: outcome.update(report=run(
+            src, tmp_path / "remote.laz", scheduler=address, tile_store=str(store), **options)))
+        worker.start()
+        deadline = time.monotonic() + 60
+        while len(list(store.glob("results/tile-*/*.done.json"))) < 3:
+            assert time.monotonic() < deadline and worker.is_alive()
+            time.sleep(0.05)
+        os.kill(victim, signal.SIGKILL)
+        done_at_kill = len(list(store.glob("results/tile-*/*.done.json")))
+        worker.join(timeout=120)
+        assert not worker.is_alive() and "report" in outcome
+    finally:
+        _stop_cluster(procs, logs)
+    report = outcome["report"]
+    assert isinstance(report, dict) and report["tiles"]["tasks"] >= 16
+    assert done_at_kill < report["tiles"]["tasks"]  # killed mid-run, with tasks left to do
+    assert not psutil.pid_exists(victim) or psutil.Process(victim).status() == psutil.STATUS_ZOMBIE
+    local = run(src, tmp_path / "local.laz", scheduler="sync", **options)
+    assert report["output_points"] == local["output_points"] == 110_000
+    assert (tmp_path / "remote.laz").read_bytes() == (tmp_path / "local.laz").read_bytes()

@@ -1,14 +1,15 @@
 """The out-of-core engine: ``run(src, dst)`` processes a scan of any size under a memory budget.
 
 survey (headers, spacing) → plan (memory model, tile grid from a counting pass) → tile store
-(one streaming pass) → per-tile tasks on Dask (global statistics first, then the stages)
-→ stitcher → report. A rerun with the same tile store resumes: done tiles are skipped.
+(one streaming pass) → per-tile tasks on Dask (the exact reference spacing and the global
+statistics first, then the stages) → stitcher (+ scores file, explanations) → report. A rerun with the same tile store resumes: done tiles are skipped.
 """
 from __future__ import annotations
 
 import os
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,9 +18,11 @@ import pyproj
 import numpy as np
 
 from pcstream.engine.options import RunOptions
+from pcstream.engine.outputs import explain, write_scores
 from pcstream.engine.plan import Plan, Survey, make_plan, survey
 from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
+from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, run_task
@@ -107,14 +110,19 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
                               f"{int(plan.counts.sum()):,}: did an input change during the run?")
 
 
-def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str, opts: RunOptions) -> tuple[list[dict], int]:
-    """Global-statistic passes then the final pass over the tasks not yet done; task infos."""
+def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
+             opts: RunOptions) -> tuple[list[dict], int, TaskConfig]:
+    """Global-statistic passes (threshold_scope 'global'; skipped when every task is done and
+    nothing is to be explained) then the final pass over the tasks not yet done; task infos,
+    the number resumed and the config with the merged statistics."""
     stages = [get_stage(name) for name in cfg.stages]
     tasks = list(plan.tasks)
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
+    if any(stage.halo(1.0) > 0 for stage in stages):
+        cfg = replace(cfg, spacing=dataset_spacing(ex, cfg, tasks, key))
     for index, stage in enumerate(stages):
-        if stage.global_stat is None or not pending:
+        if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):
             continue
         partials = dict(ex.map(partial_task, tasks, cfg, index, keys=[f"{k}-stat{index}" for k in keys]))
         merged = partials[tasks[0]]
@@ -126,7 +134,7 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str, opts: RunOptio
         for _, info in ex.map(run_task, tasks, cfg, keys=keys):
             infos.append(info)
             bar.advance(1)
-    return infos, len(tasks) - len(pending)
+    return infos, len(tasks) - len(pending), cfg
 
 
 def _done(cfg: TaskConfig, task: Any) -> bool:
@@ -160,26 +168,39 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
         _tile(store, plan, fp, opts)
     clock["tiling"] = time.perf_counter()
     cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
-                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes)
+                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
     with executor(opts.scheduler, workers=plan.workers, threads=plan.threads, memory_limit=plan.memory_limit,
                   retries=opts.retries, store=store) as ex:
-        infos, resumed = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
+        infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
     clock["processing"] = time.perf_counter()
     counts = _stitch(store, plan, infos, dst, opts)
+    side = _side_outputs(store, plan, cfg, opts)
     clock["stitching"] = time.perf_counter()
     peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
-    attempts = sum(1 for _ in store.glob("results/tile-*/part-*-attempt-*.npy"))
+    attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
     report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,
-                          peaks=peaks, plan_text=plan.describe(), spacing=plan.spacing, halo=plan.halo, tasks=len(plan.tasks),
+                          peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo, tasks=len(plan.tasks),
                           resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
                           seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
                           config=opts.as_dict())
+    report.update(side)
     if opts.report:
         write_report(opts.report, report)
     if not opts.keep_tiles:
         shutil.rmtree(store)
     return report
+
+
+def _side_outputs(store: Path, plan: Plan, cfg: TaskConfig, opts: RunOptions) -> dict[str, Any]:
+    """The scores file and the explanations, when asked for; their paths for the report."""
+    out: dict[str, Any] = {}
+    if opts.scores:
+        rows = write_scores(TileStore.open(store), plan.tasks, opts.scores)
+        out["scores"] = {"path": opts.scores, "rows": rows}
+    if opts.explain:
+        out["explain"] = [str(p) for p in explain(opts.explain, cfg.stages, cfg.stats, cfg.stage_options)]
+    return out
 
 
 def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions) -> StitchCounts:

@@ -2,7 +2,8 @@
 
 Each field's metadata holds its help text, its CLI flag and whether it enters the resume
 fingerprint (options that change the tiles or the results do; where the output goes,
-progress and reporting do not). The CLI and TOML keys are generated from this declaration.
+progress and reporting do not; ``"presence"``: only whether it is set enters, as for the
+scores file, which the tasks must collect but may be written anywhere). The CLI and TOML keys are generated from this declaration.
 """
 from __future__ import annotations
 
@@ -17,12 +18,13 @@ from dask.utils import parse_bytes
 from pcstream.errors import InputError
 from pcstream.stages import stage_names
 
-__all__ = ["RunOptions", "NOISE_ACTIONS", "option_fields"]
+__all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields"]
 
 NOISE_ACTIONS = ("drop", "classify", "withhold")
+THRESHOLD_SCOPES = ("global", "tile")
 
 
-def _opt(default: Any, help: str, flag: str, *, fingerprint: bool, factory: bool = False) -> Any:
+def _opt(default: Any, help: str, flag: str, *, fingerprint: bool | str, factory: bool = False) -> Any:
     meta = {"help": help, "flag": flag, "fingerprint": fingerprint}
     if factory:
         return field(default_factory=default, metadata=meta)
@@ -67,6 +69,15 @@ class RunOptions:
                                    fingerprint=False)
     dedup_tolerance: float = _opt(0.25, "generated points closer than this fraction of the output spacing "
                                   "across a tile seam are merged", "--dedup-tolerance", fingerprint=True)
+    threshold_scope: str = _opt("global", "global: tiles share the merged statistic of a stage that has one "
+                                "(TPDn's thresholds, SOR's mean distance); tile: each tile fits its own",
+                                "--threshold-scope", fingerprint=True)
+    scores: str | None = _opt(None, "write the per-point scores of the first scoring stage (TPDn's noise "
+                              "probability) to this .npy or .parquet file: columns source (input file number), "
+                              "index (point index in that file), score, one row per scored input point in tile order",
+                              "--scores", fingerprint="presence")
+    explain: str | None = _opt(None, "write each global statistic's fitted thresholds to this directory "
+                               "(TPDn: tpdn.json and tpdn.png)", "--explain", fingerprint=False)
     retries: int = _opt(1, "times a failed tile task is retried", "--retries", fingerprint=False)
     report: str | None = _opt(None, "write a JSON report to this path", "--report", fingerprint=False)
     quiet: bool = _opt(False, "no progress bars", "--quiet", fingerprint=False)
@@ -112,6 +123,14 @@ class RunOptions:
             raise InputError(f"classes: expected ASPRS class numbers 0-255, got {self.classes}")
         if not 0 <= self.dedup_tolerance < 1:
             raise InputError(f"dedup_tolerance: expected a fraction in [0, 1), got {self.dedup_tolerance}")
+        if self.threshold_scope not in THRESHOLD_SCOPES:
+            raise InputError(f"threshold_scope: expected one of {', '.join(THRESHOLD_SCOPES)}, "
+                             f"got {self.threshold_scope!r}")
+        if self.scores is not None and not self.scores.endswith((".npy", ".parquet")):
+            raise InputError(f"scores: expected a .npy or .parquet path, got {self.scores!r}")
+        if self.explain is not None and self.threshold_scope != "global":
+            raise InputError("explain: the thresholds are fitted per tile with threshold_scope='tile'; "
+                             "explain needs threshold_scope='global'")
         if not isinstance(self.retries, int) or self.retries < 0:
             raise InputError(f"retries: expected a non-negative integer, got {self.retries!r}")
 
@@ -125,11 +144,12 @@ class RunOptions:
 
     def fingerprinted(self) -> dict[str, Any]:
         """The options that enter the resume fingerprint, as JSON-able values."""
-        out = {}
+        out: dict[str, Any] = {}
         for f in fields(self):
-            if f.metadata["fingerprint"]:
-                value = getattr(self, f.name)
-                out[f.name] = _jsonable(value)
+            if f.metadata["fingerprint"] == "presence":
+                out[f.name] = getattr(self, f.name) is not None
+            elif f.metadata["fingerprint"]:
+                out[f.name] = _jsonable(getattr(self, f.name))
         out["cpu_count"] = os.cpu_count()  # the plan depends on the cores when workers are not given
         return out
 

@@ -19,7 +19,6 @@ below were measured phase by phase and the fixed costs raised to 150 / 120 MiB.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass, field
@@ -32,7 +31,8 @@ from pcstream.errors import InputError
 from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.stages import Stage
-from pcstream.tiling.grid import TileGrid, coarse_counts, grid_for, halo_widths, tile_counts
+from pcstream.engine.tilesize import Candidate, candidate, candidates, choose, prefix_sums
+from pcstream.tiling.grid import TileGrid, cubic_grid, grid_for, halo_widths, tile_counts
 from pcstream.tiling.store import SLAB_BYTES, prefetched
 
 __all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
@@ -45,6 +45,7 @@ IMPORT_MIB = {"torch": 200, "open3d": 80}
 MIN_TILE_POINTS = 2_048
 SPACING_SAMPLE = 10_000
 SPACING_BLOCK = 200_000
+HIST_CELLS = 2**18  # cells of the counting pass's histogram (its counts and prefix sums: 4 MiB)
 READ_OVERHEAD_BYTES = 64  # the reader's own buffers per chunk point (laspy raw records, decoding)
 # Client bytes per row, measured (VmHWM) on replicated autzen_trim (63-byte rows): a read chunk
 # while tiling costs ~6 rows per point (the chunk being decoded ahead, the decoded arrays,
@@ -95,6 +96,7 @@ class Plan:
     survey: Survey
     grid: TileGrid
     counts: np.ndarray = field(repr=False)  # (T,) int64 owned points per tile
+    rows: np.ndarray = field(repr=False)  # (T,) int64 upper estimate of each tile's rows (core + halo)
     tasks: tuple[TaskSpec, ...]
     spacing: float
     halo: float
@@ -111,14 +113,12 @@ class Plan:
     @property
     def est_rows(self) -> int:
         """Upper estimate of rows (core + halo copies) of the largest task."""
-        return int(self.counts.max() * (1 + self.halo_fraction)) if len(self.counts) else 0
+        return int(self.rows.max(initial=0))
 
     @property
     def halo_fraction(self) -> float:
-        size = np.asarray(self.grid.size)
-        halo = np.asarray(self.grid.halo)
-        dims = 3 if self.grid.shape[2] > 1 else 2
-        return float(np.prod((size[:dims] + 2 * halo[:dims]) / size[:dims]) - 1)
+        """Halo copies per owned point, over the whole dataset (estimated)."""
+        return float(self.rows.sum() / max(int(self.counts.sum()), 1) - 1)
 
     @property
     def est_worker(self) -> int:
@@ -145,7 +145,7 @@ class Plan:
             f"{len(self.tasks)} tasks",
             f"points per tile: min {int(nonempty.min()) if len(nonempty) else 0:,}, "
             f"median {int(np.median(nonempty)) if len(nonempty) else 0:,}, max {int(self.counts.max()):,} "
-            f"(+{self.halo_fraction:.0%} halo)",
+            f"(+{self.halo_fraction:.0%} halo; largest task {self.est_rows:,} rows with its halo)",
             f"workers: {self.workers} process(es) x {self.threads} thread(s), {self.task_threads} "
             f"compute thread(s) per task",
             f"memory per worker: estimated {self.est_worker / MIB:,.0f} MiB (fixed {self.worker_fixed / MIB:,.0f}"
@@ -242,14 +242,18 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
               cluster: tuple[int, int] | None = None) -> Plan:
     """Plan a run of ``stages`` over the surveyed inputs under ``options.memory``.
 
-    Tile sizes come from the survey's first spacing guess; the halo from the spacing of a
-    centre sample taken in the counting pass (independent of how the data is cut in files).
+    The counting pass fills a fine histogram (a ``HIST_CELLS`` cubic grid, or with
+    ``tile_points`` that target refined 4 times) and measures the spacing on a centre sample
+    (independent of how the data is cut in files), which sets the halo. The grid and the
+    (workers, threads) are then chosen together by :func:`pcstream.engine.tilesize.choose`:
+    the least estimated makespan whose largest tile, halo rows included, fits a task's memory.
 
     cluster: (workers, threads) of a remote cluster (its processes are not ours to size).
     Reads the inputs once to count points per fine grid cell. Raises :class:`InputError`
     when the budget cannot hold one minimal tile.
     """
     cores = cores or os.cpu_count() or 1
+    h0 = sv.headers[0]
     budget = options.memory_bytes
     halo = float(sum(stage.halo(sv.spacing) for stage in stages))  # a first guess, for sizing tiles
     area = max(float(np.prod(np.subtract(sv.hi, sv.lo)[:2])), sv.spacing**2)
@@ -264,54 +268,54 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
     client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
     if cluster:
-        candidates = [cluster]
+        configs = [cluster]
     elif sync:
-        candidates = [(1, 1)]
+        configs = [(1, 1)]
     else:
-        candidates = _configs(cores, options.workers, options.threads)
-    best = None
+        configs = _configs(cores, options.workers, options.threads)
     min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
-    for w, t in candidates:
+    fits = []
+    for w, t in configs:
         per_task = (free - client_work - (0 if sync or cluster else w * worker_fixed)) / (w * t)
-        rows_max = per_task / task_bpp
-        if rows_max >= min_rows:
-            best = (w, t, rows_max)
-            break
-    if best is None:
+        if per_task / task_bpp >= min_rows:
+            fits.append((w, t, per_task / task_bpp))
+    if not fits:
         need = (client_fixed + client_work + (0 if sync else worker_fixed) + min_rows * task_bpp) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
-    workers, threads, rows_max = best
-    core_max = _core_points(rows_max, halo, density)
     if options.tile_points is not None:
+        workers, threads, rows_max = fits[0]
+        core_max = _core_points(rows_max, halo, density)
         if options.tile_points > core_max:
             raise InputError(f"tile_points: {options.tile_points:,} points per tile do not fit --memory "
                              f"{options.memory} (at most {int(core_max):,} here)")
-        target = float(options.tile_points)
+        fine = grid_for(np.asarray(sv.lo), np.asarray(sv.hi), count=sv.count, tile_points=options.tile_points,
+                        halo=0.0, scale=h0.scale, offset=h0.offset, refine=4)
     else:
-        target = min(core_max, max(MIN_TILE_POINTS * 4.0, sv.count / (4.0 * workers * threads)))
-    grid, counts, spacing = _fit_grid(sv, stages, target, rows_max, chunk_points)
+        fine = cubic_grid(np.asarray(sv.lo), np.asarray(sv.hi), cells=HIST_CELLS, scale=h0.scale, offset=h0.offset)
+    fine_counts, spacing = _count(sv, fine, chunk_points)
     halo = float(sum(stage.halo(spacing) for stage in stages))
-    tasks = _tasks(grid, counts, rows_max)
-    out_rows = int(counts.max() * (1 + _box_halo_fraction(grid)))
+    widths = halo_widths(halo, h0.scale)
+    if options.tile_points is not None:
+        chosen = _coarsest_fitting(fine, fine_counts, widths, rows_max)
+    else:
+        chosen, workers, threads, rows_max = choose(candidates(fine, fine_counts, widths), fits)
+    grid, counts, rows = chosen
+    tasks = _tasks(counts, rows, rows_max)
+    out_rows = int(rows.max(initial=0))
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
     task_bytes = out_rows * task_bpp
     # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
     client_bytes = int(client_fixed + client_work + (task_bytes if sync else 0))
     worker_bytes = int(worker_fixed + threads * rows_max * task_bpp)
-    return Plan(sv, grid, counts, tasks, spacing, halo,
+    return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 0 if sync else workers, threads, max(1, cores // (workers * threads)), chunk_points, task_bpp,
                 worker_fixed, client_bytes, 0 if sync else worker_bytes, budget)
 
 
-def _fit_grid(sv: Survey, stages: list[Stage], target: float, rows_max: float,
-              chunk_points: int) -> tuple[TileGrid, np.ndarray, float]:
-    """The coarsest of the target grid refined 1, 2 or 4 times whose tiles fit ``rows_max``,
-    its owned counts and the dataset's spacing, from one pass over the inputs."""
-    h0 = sv.headers[0]
-    fine = grid_for(np.asarray(sv.lo), np.asarray(sv.hi), count=sv.count, tile_points=max(int(target), 1),
-                    halo=0.0, scale=h0.scale, offset=h0.offset, refine=4)
+def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, float]:
+    """Owned points per cell of ``fine`` and the dataset's spacing, from one pass over the inputs."""
     counts = np.zeros(fine.count, np.int64)
     sample = _CentreSample(sv)
     for path in sv.paths:
@@ -319,21 +323,17 @@ def _fit_grid(sv: Survey, stages: list[Stage], target: float, rows_max: float,
             for chunk in prefetched(reader.chunks(chunk_points)):
                 counts += tile_counts(fine, fine.owner(chunk.xyz))
                 sample.add(chunk.xyz)
-    spacing = sample.spacing() or sv.spacing
-    halo = float(sum(stage.halo(spacing) for stage in stages))
-    fine = dataclasses.replace(fine, halo=halo_widths(halo, h0.scale))
-    options = []
-    for factor in (4, 2, 1):
-        grid = fine.coarsen(factor) if factor > 1 else fine
-        coarse = coarse_counts(fine, counts, factor) if factor > 1 else counts
-        rows = coarse.max() * (1 + _box_halo_fraction(grid))
-        if rows <= rows_max:
-            return grid, coarse, spacing
-        options.append((rows, grid, coarse))
-    # nothing fits: finer tiles only add halo, so take the grid whose largest tile (with its
-    # halo) is smallest; tasks then split that tile by index
-    _, grid, coarse = min(options, key=lambda option: option[0])
-    return grid, coarse, spacing
+    return counts, sample.spacing() or sv.spacing
+
+
+def _coarsest_fitting(fine: TileGrid, counts: np.ndarray, widths: tuple[float, float, float],
+                      rows_max: float) -> Candidate:
+    """The coarsest of ``fine`` coarsened 4, 2 or 1 times whose largest tile fits ``rows_max``;
+    when none does, the one whose largest tile is smallest (finer tiles only add halo)."""
+    prefix = prefix_sums(fine, counts)
+    options = [candidate(fine, prefix, (f, f, f if fine.dims == 3 else 1), widths) for f in (4, 2, 1)]
+    fitting = [c for c in options if c.rows.max(initial=0) <= rows_max]
+    return fitting[0] if fitting else min(options, key=lambda c: int(c.rows.max(initial=0)))
 
 
 class _CentreSample:
@@ -371,17 +371,10 @@ class _CentreSample:
         return spacing if spacing > 0 else None
 
 
-def _box_halo_fraction(grid: TileGrid) -> float:
-    size, halo = np.asarray(grid.size), np.asarray(grid.halo)
-    dims = 3 if grid.shape[2] > 1 else 2
-    return float(np.prod((size[:dims] + 2 * halo[:dims]) / size[:dims]) - 1)
-
-
-def _tasks(grid: TileGrid, counts: np.ndarray, rows_max: float) -> tuple[TaskSpec, ...]:
+def _tasks(counts: np.ndarray, rows: np.ndarray, rows_max: float) -> tuple[TaskSpec, ...]:
     """One task per non-empty tile; a tile still too dense is split by index into parts."""
-    frac = _box_halo_fraction(grid)
     out: list[TaskSpec] = []
     for tile in np.flatnonzero(counts):
-        parts = max(1, math.ceil(counts[tile] * (1 + frac) / rows_max))
+        parts = max(1, math.ceil(rows[tile] / rows_max))
         out.extend(TaskSpec(int(tile), p, parts) for p in range(parts))
     return tuple(out)

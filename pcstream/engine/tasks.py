@@ -27,7 +27,7 @@ from pcstream.errors import PcstreamError, ProcessingError
 from pcstream.stages import Stage, StageContext, StageResult, get_stage
 from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
 
-__all__ = ["TaskConfig", "apply_stages", "run_task", "partial_task", "vm_hwm"]
+__all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm"]
 
 NOISE_CLASSES = (7, 18)
 
@@ -45,6 +45,7 @@ class TaskConfig:
     high_noise: bool = False
     classes: tuple[int, ...] | None = None
     stats: tuple[Any, ...] = field(default=())  # merged global statistic per stage (None if none)
+    scores: bool = False  # keep the first scoring stage's scores of the core input points
 
     def with_stat(self, index: int, stat: Any) -> "TaskConfig":
         stats = list(self.stats) + [None] * (len(self.stages) - len(self.stats))
@@ -84,7 +85,7 @@ def vm_hwm() -> int:
     return int(match.group(1)) * 1024 if match else 0
 
 
-def _eligible(points: _Points, classes: tuple[int, ...] | None) -> np.ndarray:
+def eligible(points: _Points, classes: tuple[int, ...] | None) -> np.ndarray:
     """(N,) bool: points a stage may judge (not already noise or withheld, in ``classes``)."""
     ok = np.ones(len(points.gxyz), bool)
     cls = points.attrs.get("classification")
@@ -144,17 +145,34 @@ def _call(stage: Stage, xyz: np.ndarray, attrs: dict[str, np.ndarray], ctx: Stag
     return result
 
 
+SCORE_DTYPE = np.dtype([("source", "<u2"), ("index", "<i8"), ("score", "<f8")])
+
+
+def _scored(points: _Points, elig: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """(S,) SCORE_DTYPE records of the core input points among the ``elig`` ones, with their
+    ``scores: (E,) float64`` (E eligible points)."""
+    rows = np.flatnonzero(elig)
+    mine = points.core[rows] & (points.index[rows] >= 0)
+    out = np.empty(int(mine.sum()), SCORE_DTYPE)
+    out["source"], out["index"] = points.source[rows[mine]], points.index[rows[mine]]
+    out["score"] = np.asarray(scores, np.float64)[mine]
+    return out
+
+
 def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: np.ndarray, owns: Any,
-                 log: list[dict[str, Any]], where: str) -> _Points:
-    """Run ``stages`` in order on ``points``; appends one record per stage to ``log``."""
+                 log: list[dict[str, Any]], where: str, scored: list[np.ndarray] | None = None) -> _Points:
+    """Run ``stages`` in order on ``points``; appends one record per stage to ``log`` and, when
+    ``scored`` is given, the first scoring stage's :data:`SCORE_DTYPE` records to it."""
     for i, stage in enumerate(stages):
-        elig = _eligible(points, cfg.classes)
+        elig = eligible(points, cfg.classes)
         stat = cfg.stats[i] if i < len(cfg.stats) else None
         ctx = StageContext(core=points.core[elig], spacing=cfg.spacing, stat=stat,
                            options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
         start = time.perf_counter()
         result = _call(stage, points.local[elig], {k: v[elig] for k, v in points.attrs.items()}, ctx, where)
         entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0}
+        if scored is not None and not scored and result.scores is not None:
+            scored.append(_scored(points, elig, result.scores))
         gen = None
         if result.generated is not None and len(result.generated) and elig.any():
             gen = _generated(points, elig, np.asarray(result.generated, np.float64), origin, owns)
@@ -171,7 +189,7 @@ def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: 
     return points
 
 
-def _load(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.ndarray, Any]:
+def load_task(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.ndarray, Any]:
     """The tile's rows as a working set, its origin, and the core rule for generated points."""
     store = TileStore.open(cfg.store)
     data = store.load(spec.tile)
@@ -197,10 +215,10 @@ def _where(spec: TaskSpec) -> str:
 
 def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
     """The partial global statistic of stage ``stage_index`` on this task's core points."""
-    _, points, origin, owns = _load(cfg, spec)
+    _, points, origin, owns = load_task(cfg, spec)
     stages = [get_stage(name) for name in cfg.stages]
     points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], _where(spec))
-    elig = _eligible(points, cfg.classes)
+    elig = eligible(points, cfg.classes)
     stage = stages[stage_index]
     assert stage.global_stat is not None
     ctx = StageContext(core=points.core[elig], spacing=cfg.spacing,
@@ -214,12 +232,15 @@ def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
     done = read_marker(Path(cfg.store), spec.tile, spec.part)
     if done is not None:
         return {**done, "skipped": True}
-    store, points, origin, owns = _load(cfg, spec)
+    store, points, origin, owns = load_task(cfg, spec)
     log: list[dict[str, Any]] = []
+    scored: list[np.ndarray] | None = [] if cfg.scores else None
     n_core = int(points.core.sum())
-    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, _where(spec))
+    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, _where(spec),
+                          scored)
     kept = points.take(points.core)
     out = TileData(kept.gxyz, kept.attrs, np.zeros(len(kept.gxyz), bool), kept.source, kept.index)
     info = {"tile": spec.tile, "part": spec.part, "input": n_core, "stages": log, "vmhwm": vm_hwm()}
-    write_result(store.path, spec.tile, spec.part, out, info)
+    extra = {} if scored is None else {"scores": scored[0] if scored else np.empty(0, SCORE_DTYPE)}
+    write_result(store.path, spec.tile, spec.part, out, info, extra=extra)
     return {**info, "points": len(kept.gxyz), "skipped": False}

@@ -21,7 +21,7 @@ import numpy as np
 
 from pcstream._typing import FloatArray, IntArray, as_points
 
-__all__ = ["TileGrid", "HaloCopies", "grid_for", "halo_widths", "tile_counts", "coarse_counts"]
+__all__ = ["TileGrid", "HaloCopies", "grid_for", "cubic_grid", "halo_widths", "tile_counts", "coarse_counts"]
 
 
 class HaloCopies(NamedTuple):
@@ -152,11 +152,15 @@ class TileGrid:
         order = np.lexsort((tile, point))
         return own, HaloCopies(point[order], tile[order])
 
-    def coarsen(self, factor: int) -> "TileGrid":
-        """The grid whose tiles are ``factor`` tiles of this one per axis (same origin)."""
-        dims = 3 if self.shape[2] > 1 else 2
-        size = tuple(s * factor if a < dims else s for a, s in enumerate(self.size))
-        shape = tuple(-(-n // factor) for n in self.shape)
+    def coarsen(self, factor: int | tuple[int, int, int]) -> "TileGrid":
+        """The grid whose tiles are ``factor`` tiles of this one per axis (same origin).
+
+        An int coarsens the deciding axes alike; a (3,) tuple gives each axis its own factor
+        (a z factor of at least ``shape[2]`` makes the grid 2-D).
+        """
+        factors = _factors(self, factor)
+        size = tuple(s * f for s, f in zip(self.size, factors))
+        shape = tuple(-(-n // f) for n, f in zip(self.shape, factors))
         return TileGrid(self.origin, _vec(size), _ivec(shape), self.halo, self.scale, self.offset)
 
     def cell_of(self, tile: int) -> tuple[int, int, int]:
@@ -209,7 +213,28 @@ def grid_for(lo: FloatArray, hi: FloatArray, *, count: int, tile_points: int, ha
         side = _side(extent, active, tiles_wanted)
     shape = [max(1, math.ceil(extent[a] / side - 1e-9)) if a in active else 1 for a in range(3)]
     shape = [n * refine if a in active else 1 for a, n in enumerate(shape)]
-    halo3 = halo_widths(halo, scale)
+    return _grid_over(lo, hi, shape, halo_widths(halo, scale), scale, offset)
+
+
+def cubic_grid(lo: FloatArray, hi: FloatArray, *, cells: int, scale: FloatArray | None = None,
+               offset: FloatArray | None = None) -> TileGrid:
+    """A 3-D grid of about ``cells`` cubic cells over the box ``lo``-``hi`` ((3,) float64), no
+    halo: the fine histogram the planner coarsens into candidate tile grids (an axis shorter
+    than one cell gets one)."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if lo.shape != (3,) or hi.shape != (3,) or not (hi >= lo).all():
+        raise ValueError(f"lo, hi: expected (3,) corners with hi >= lo, got {lo} and {hi}")
+    if cells < 1:
+        raise ValueError(f"cells: expected >= 1, got {cells}")
+    extent = hi - lo
+    side = _side(extent, [0, 1, 2], float(cells))
+    shape = [max(1, math.ceil(extent[a] / side - 1e-9)) for a in range(3)]
+    return _grid_over(lo, hi, shape, (0.0, 0.0, 0.0), scale, offset)
+
+
+def _grid_over(lo: np.ndarray, hi: np.ndarray, shape: list[int], halo3: tuple[float, float, float],
+               scale: FloatArray | None, offset: FloatArray | None) -> TileGrid:
+    """``shape`` tiles over ``lo``-``hi``; edges in whole raw units when ``scale`` is given."""
     if scale is None:
         size = np.where(hi > lo, (hi - lo) / np.asarray(shape), 1.0)
         return TileGrid(_vec(lo), _vec(size), _ivec(shape), halo3)
@@ -258,10 +283,20 @@ def tile_counts(grid: TileGrid, owner: IntArray) -> IntArray:
     return np.bincount(owner, minlength=grid.count).astype(np.int64)
 
 
-def coarse_counts(grid: TileGrid, counts: IntArray, factor: int) -> IntArray:
+def coarse_counts(grid: TileGrid, counts: IntArray, factor: int | tuple[int, int, int]) -> IntArray:
     """(T',) int64 owned counts on ``grid.coarsen(factor)`` from ``counts: (T,)`` on ``grid``."""
     coarse = grid.coarsen(factor)
     cells = np.stack(np.unravel_index(np.arange(grid.count), grid.shape), axis=1)
-    dims = 3 if grid.shape[2] > 1 else 2
-    cells[:, :dims] //= factor
-    return np.bincount(coarse._ids(cells.T), weights=counts, minlength=coarse.count).astype(np.int64)
+    cells //= np.asarray(_factors(grid, factor))
+    return np.bincount(coarse._ids(cells[:, :coarse.dims].T), weights=counts,
+                       minlength=coarse.count).astype(np.int64)
+
+
+def _factors(grid: TileGrid, factor: int | tuple[int, int, int]) -> tuple[int, int, int]:
+    if isinstance(factor, tuple):
+        if len(factor) != 3 or any(int(f) < 1 for f in factor):
+            raise ValueError(f"factor: expected three positive integers, got {factor}")
+        return _ivec(factor)
+    if int(factor) < 1:
+        raise ValueError(f"factor: expected a positive integer, got {factor}")
+    return _ivec([factor if a < grid.dims else 1 for a in range(3)])

@@ -43,7 +43,7 @@ from pcstream.io.points import PointChunk
 from pcstream.tiling.grid import TileGrid
 
 __all__ = ["TileData", "TileStore", "create_store", "write_points", "write_result", "read_result", "read_marker",
-           "CHUNK_BYTES", "SLAB_BYTES"]
+           "read_extra", "CHUNK_BYTES", "SLAB_BYTES"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
 SLAB_BYTES = 16 * 2**20  # pass 2's write buffer (rounded down to whole Zarr chunks)
@@ -285,16 +285,20 @@ def _result_dtype(data: TileData) -> np.dtype:
     return np.dtype(fields)
 
 
-def write_result(path: Path, tile: int, part: int, data: TileData, info: dict[str, Any]) -> str:
+def write_result(path: Path, tile: int, part: int, data: TileData, info: dict[str, Any], *,
+                 extra: dict[str, np.ndarray] | None = None) -> str:
     """Write a task's result under a fresh attempt key, then its completion marker (last).
 
-    The result is one ``.npy`` file of records (xyz, source, index, attributes). Returns the
-    attempt key. A concurrent attempt of the same task writes its own key; the marker (an
-    atomic rename) names whichever finished last, both being complete.
+    The result is one ``.npy`` file of records (xyz, source, index, attributes); each
+    ``extra`` array goes beside it as ``<attempt>.<name>.npy`` (see :func:`read_extra`).
+    Returns the attempt key. A concurrent attempt of the same task writes its own key; the
+    marker (an atomic rename) names whichever finished last, both being complete.
     """
     attempt = f"part-{part:03d}-attempt-{uuid.uuid4().hex}.npy"
     directory = _tile_dir(path, tile)
     directory.mkdir(parents=True, exist_ok=True)
+    for name, values in (extra or {}).items():
+        np.save(directory / f"{attempt[:-4]}.{name}.npy", values)
     rec = np.empty(len(data.xyz), _result_dtype(data))
     rec["xyz"], rec["source"], rec["index"] = data.xyz, data.source, data.source_index
     for i, values in enumerate(data.attrs.values()):
@@ -325,3 +329,11 @@ def read_result(store: TileStore, tile: int, part: int) -> TileData:
     rec = np.load(_tile_dir(store.path, tile) / info["attempt"])
     attrs = {name: rec[f"c{i:03d}"] for i, name in enumerate(store.names)}
     return TileData(rec["xyz"], attrs, np.zeros(len(rec), bool), rec["source"], rec["index"])
+
+
+def read_extra(store: TileStore, tile: int, part: int, name: str) -> np.ndarray:
+    """The winning attempt's ``extra`` array ``name`` of (tile, part) (see :func:`write_result`)."""
+    info = read_marker(store.path, tile, part)
+    if info is None:
+        raise KeyError(f"tile {tile} part {part} has no completion marker")
+    return np.load(_tile_dir(store.path, tile) / f"{info['attempt'][:-4]}.{name}.npy")

@@ -1,0 +1,88 @@
+"""`pcstream denoise`: --scores (NPY and Parquet), --explain DIR, --threshold-scope global|tile."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+import pcstream.engine
+from pcstream.cli import main
+from pcstream.engine import run
+from pcstream.errors import InputError
+from pcstream.testing import crop
+
+LONE_STAR = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "lone-star.laz"
+STRIP = (2.0, 0.25)  # about 2 100 points of lone-star.laz
+COMMON = ["--scheduler", "sync", "--memory", "2GiB", "-q"]
+
+
+@pytest.fixture(scope="module")
+def strip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if not LONE_STAR.exists():
+        pytest.skip(f"shared test data missing: {LONE_STAR}")
+    path = tmp_path_factory.mktemp("denoise") / "strip.las"
+    crop(LONE_STAR, path, size=STRIP)
+    return path
+
+
+def test_scores_and_explanation_from_the_cli(tmp_path: Path, strip: Path) -> None:
+    out, scores, explain = tmp_path / "out.las", tmp_path / "scores.npy", tmp_path / "why"
+    assert main(["denoise", str(strip), "-o", str(out), "--tile-points", "300", "--scores", str(scores),
+                 "--explain", str(explain), "--report", str(tmp_path / "r.json"), *COMMON]) == 0
+    n = laspy.read(strip).header.point_count
+    rec = np.load(scores)
+    assert rec.dtype.names == ("source", "index", "score")
+    assert sorted(rec["index"].tolist()) == list(range(n)) and (rec["source"] == 0).all()
+    assert ((rec["score"] >= 0) & (rec["score"] <= 1)).all()
+    result = laspy.read(out)
+    assert result.header.point_count == int((rec["score"] < 0.5).sum())  # TPDn keeps score < 0.5
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["tiles"]["tasks"] >= 4 and report["scores"]["rows"] == n
+    fits = json.loads((explain / "tpdn.json").read_text())
+    assert set(fits) == {"angle", "size"} and (explain / "tpdn.png").stat().st_size > 0
+    assert n // 2 < fits["size"]["samples"] <= n  # the merged histogram: each point once (fitted range)
+
+
+def test_parquet_scores_equal_the_npy_ones(tmp_path: Path, strip: Path) -> None:
+    import pyarrow.parquet as pq
+
+    for name in ("s.npy", "s.parquet"):
+        run(strip, tmp_path / "o.las", stages=("tpdn",), tile_points=300, scheduler="sync", memory="2GiB",
+            quiet=True, scores=str(tmp_path / name))
+    table = pq.read_table(tmp_path / "s.parquet")
+    rec = np.load(tmp_path / "s.npy")
+    assert table.column_names == ["source", "index", "score"]
+    for name in rec.dtype.names:
+        assert np.array_equal(table.column(name).to_numpy(), rec[name])
+
+
+def _scores(src: Path, tmp: Path, scope: str, tile_points: int) -> np.ndarray:
+    path = tmp / f"{scope}-{tile_points}.npy"
+    run(src, tmp / "o.las", stages=("tpdn",), tile_points=tile_points, scheduler="sync", memory="2GiB",
+        quiet=True, scores=str(path), threshold_scope=scope)
+    rec = np.load(path)
+    return rec["score"][np.argsort(rec["index"])]
+
+
+def test_threshold_scope_tile_fits_each_tile_alone(tmp_path: Path, strip: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    # one tile: the merged statistic is that tile's own, so both scopes agree exactly
+    assert np.array_equal(_scores(strip, tmp_path, "global", 10**5), _scores(strip, tmp_path, "tile", 10**5))
+    global_scores = _scores(strip, tmp_path, "global", 300)
+
+    def no_partial(*args: object) -> None:
+        raise AssertionError("threshold_scope='tile' ran a global-statistic pass")
+
+    monkeypatch.setattr(pcstream.engine, "partial_task", no_partial)
+    tile_scores = _scores(strip, tmp_path, "tile", 300)
+    assert not np.array_equal(global_scores, tile_scores)
+
+
+def test_explain_needs_the_global_scope(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="explain"):
+        run("x.las", tmp_path / "o.las", explain=str(tmp_path), threshold_scope="tile")
+    with pytest.raises(InputError, match="scores"):
+        run("x.las", tmp_path / "o.las", scores=str(tmp_path / "s.csv"))
