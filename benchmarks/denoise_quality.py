@@ -12,6 +12,7 @@ points), inlier retention, CD, P2F mean and p95. JSON to
 ``benchmarks/results/denoise_quality.json`` and a printed table.
 
     python benchmarks/denoise_quality.py --quick          # 1 seed, 5 meshes
+    python benchmarks/denoise_quality.py                  # the full protocol: 21 meshes, 3 seeds
     python benchmarks/denoise_quality.py --all-meshes --seeds 1 --levels 'sigma1%+out5%' \
         --out benchmarks/results/denoise_quality_target.json
     python benchmarks/denoise_quality.py --table1 --quick   # degree 4/5/6 sensitivity (Table 1)
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -71,23 +73,30 @@ def score(case: synth.SynthCase, keep: np.ndarray) -> dict[str, float]:
 
 
 def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: list[str]) -> dict[str, Any]:
+    """Means per level, size and method; ``seconds_per_seed``: the wall time each seed took
+    over all meshes, sizes, levels and methods (so a full run's time can be planned)."""
     rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
+    seconds = dict.fromkeys(seeds, 0.0)
     for name in mesh_names:
         mesh = synth.load_mesh(MESHES / f"{name}.off")
         for size in sizes:
             for level in levels:
                 sigma, mode, outliers = LEVELS[level]
                 for seed in seeds:
+                    start = time.perf_counter()
                     case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode=mode,
                                            outlier_fraction=outliers, seed=seed, n_gt=8192)
                     for method, keep in methods(case.input_points).items():
                         rows[(level, size, method)].append(score(case, keep))
+                    seconds[seed] += time.perf_counter() - start
+        print(f"{name}: done, {sum(seconds.values()):.0f} s so far", flush=True)
     summary: dict[str, Any] = {}
     for (level, size, method), values in rows.items():
         summary.setdefault(f"{level} n={size}", {})[method] = {
             key: float(np.nanmean([v[key] for v in values])) if not all(np.isnan([v[key] for v in values]))
             else None for key in values[0]}
-    return {"meshes": mesh_names, "sizes": sizes, "seeds": seeds, "levels": levels, "results": summary}
+    return {"meshes": mesh_names, "sizes": sizes, "seeds": seeds, "levels": levels, "results": summary,
+            "seconds_per_seed": [seconds[seed] for seed in seeds]}
 
 
 def print_table(summary: dict[str, Any]) -> None:
@@ -164,6 +173,7 @@ def main() -> None:
     else:
         result = quality(names, args.sizes, seeds, args.levels) | {"quick": args.quick}
         print_table(result["results"])
+        print("seconds per seed: " + ", ".join(f"{s:.0f}" for s in result["seconds_per_seed"]))
         out = args.out or RESULTS
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pcstream.denoise.normals import (NORMAL_K, Neighbours, estimate_normals, knn, normals_from_offsets, spatial_order,
-                                      tangent_basis)
+from pcstream.denoise.normals import (NORMAL_K, Neighbours, estimate_normals, knn, normal_terms, normals_from_offsets,
+                                      offsets, spatial_order, tangent_basis)
 
 
 def knn_naive(xyz: np.ndarray, k: int) -> Neighbours:
@@ -148,3 +148,29 @@ def test_closed_form_normals_match_eigh_and_fall_back_when_ill_conditioned():
     clear = gap > 1e-2
     assert clear.sum() > 2500
     np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", res.normals, v[:, :, 0]))[clear], 1.0, atol=1e-10)
+
+
+def test_normal_terms_match_a_loop_and_are_zero_on_padding():
+    rng = np.random.default_rng(9)
+    xyz = rng.random((12, 3))
+    nb = knn(xyz, k=14)  # 11 real neighbours, 3 padding columns
+    normals = estimate_normals(xyz, neighbours=nb).normals
+    terms = normal_terms(offsets(xyz, nb), normals, nb)
+    for i in range(len(xyz)):
+        for c, j in enumerate(nb.idx[i]):
+            facing = abs(normals[i] @ normals[j]) if j >= 0 else 0.0
+            along = abs((xyz[j] - xyz[i]) @ normals[j]) if j >= 0 else 0.0
+            assert terms.facing[i, c] == pytest.approx(facing, abs=1e-15)
+            assert terms.along[i, c] == pytest.approx(along, abs=1e-15)
+    assert (nb.idx[:, -3:] == -1).all() and (terms.facing[:, -3:] == 0).all() and (terms.along[:, -3:] == 0).all()
+
+
+def test_threaded_blocks_give_the_same_normals(monkeypatch):
+    import pcstream.denoise.normals as module
+
+    rel = np.random.default_rng(10).normal(size=(1000, 16, 3)) * [1.0, 1.0, 0.05]
+    valid = np.ones((1000, 16), dtype=bool)
+    one = normals_from_offsets(rel, valid)
+    monkeypatch.setattr(module, "_BLOCK", 64)  # 16 blocks on two threads
+    two = normals_from_offsets(rel, valid, threads=2)
+    assert np.array_equal(one.normals, two.normals) and np.array_equal(one.curvature, two.curvature)

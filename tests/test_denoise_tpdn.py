@@ -213,7 +213,14 @@ def test_feature_aggregates_match_loops(noisy_sheet):
         rel = xyz[i] - xyz[nb.idx[i]]
         sines = np.abs(np.einsum("kj,kj->k", rel, normals[nb.idx[i]])) / np.linalg.norm(rel, axis=1)
         assert pf.elevation[i] == pytest.approx(np.median(sines))
-        assert pf.size[i] == pytest.approx(2 * np.log2(nb.dist[i, :6].mean() / 0.01))
+        corners = 0.0
+        for t in tri.triangles:
+            if i in t:
+                a, b = (xyz[j] - xyz[i] for j in t if j != i)
+                corners += np.arccos(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+        omega = min(max(1 - np.median(sines) / np.sin(np.radians(45)), 0.0), 1.0)
+        boundary = omega * np.log2(min(max(corners / (2 * np.pi), 0.5), 1.0))
+        assert pf.size[i] == pytest.approx(2 * np.log2(nb.dist[i, :6].mean() / 0.01) + boundary)
     assert np.array_equal(pf.angle, med)
 
 
@@ -239,3 +246,31 @@ def test_stage_passes_the_degree_option(noisy_sheet):
     expected, auto = denoise(noisy_sheet, spacing=ctx.spacing, degree=4), denoise(noisy_sheet, spacing=ctx.spacing)
     assert not np.array_equal(expected.scores, auto.scores)  # AIC picks 6 here, so 4 is a real change
     assert np.array_equal(TPDN.run(noisy_sheet, {}, ctx).scores, expected.scores)
+
+
+def test_coverage_is_one_inside_a_half_on_an_edge_a_quarter_at_a_corner():
+    from pcstream.denoise.features import coverage
+    from pcstream.denoise.triangulate import corner_cosines
+
+    g = np.stack(np.meshgrid(np.arange(3.0), np.arange(3.0), indexing="ij"), axis=-1).reshape(-1, 2)
+    xyz = np.column_stack([g, np.zeros(9)])  # point 3 * x + y; each unit square split by its diagonal
+    quads = [(3 * x + y, 3 * (x + 1) + y, 3 * (x + 1) + y + 1, 3 * x + y + 1) for x in range(2) for y in range(2)]
+    triangles = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    cov = coverage(9, triangles, corner_cosines(xyz, triangles))
+    np.testing.assert_allclose(cov[[4, 1, 3, 5, 7, 0, 2, 6, 8]], [1, .5, .5, .5, .5, .25, .25, .25, .25], atol=1e-12)
+    assert coverage(3, np.empty((0, 3), dtype=np.int64), np.empty((0, 3))).tolist() == [0, 0, 0]
+
+
+def test_boundary_points_of_a_flat_sheet_are_not_judged_sparse():
+    xyz = sheet(4000, 3)
+    a = analyse(xyz)
+    border = (np.minimum(xyz[:, :2], 1 - xyz[:, :2]).min(axis=1) < 0.01)
+    inner = np.median(a.features.size[~border])
+    assert abs(np.median(a.features.size[border]) - inner) < 0.3  # uncorrected: about +0.5 here (a half disc)
+    assert denoise(xyz).keep[border].mean() > 0.97
+
+
+def test_threads_must_be_positive_and_do_not_change_decisions(noisy_sheet):
+    with pytest.raises(ValueError, match="threads"):
+        denoise(noisy_sheet, threads=0)
+    assert np.array_equal(denoise(noisy_sheet, threads=2).scores, denoise(noisy_sheet).scores)

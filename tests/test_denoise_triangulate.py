@@ -211,3 +211,16 @@ def test_fans_do_not_depend_on_point_order():
     moved = triangulate(xyz[perm], normals[perm])
     back = {tuple(t) for t in np.sort(perm[moved.triangles], axis=1).tolist()}
     assert back == {tuple(t) for t in base.triangles.tolist()}
+
+
+def test_threads_and_batches_do_not_change_the_triangulation(monkeypatch):
+    import pcstream.denoise.triangulate as module
+
+    xyz = bumpy_surface(3000, 12)
+    nb = knn(xyz, k=NORMAL_K)
+    normals = estimate_normals(xyz, neighbours=nb).normals
+    base = triangulate(xyz, normals, neighbours=nb)
+    monkeypatch.setattr(module, "_CHUNK", 256)  # 12 batches, run on two threads
+    split = triangulate(xyz, normals, neighbours=nb, threads=2)
+    for a, b in zip(base, split):
+        assert np.array_equal(a, b)

@@ -30,9 +30,9 @@ def manifold(keys: IntArray, owner: IntArray, starts: IntArray, votes: IntArray,
     first = np.cumsum(lengths) - lengths
     entry = np.repeat(starts[over] - first, lengths) + np.arange(int(lengths.sum()))
     t = owner[entry]
-    _, rank = np.unique(-quality, return_inverse=True)  # dense: equal qualities, equal rank
+    _, rank = np.unique(-quality[t], return_inverse=True)  # dense: equal qualities, equal rank
     # one unique integer per entry, smaller is better: (fewer missing votes, quality, position)
-    key = ((3 - votes[t]) * (int(rank.max()) + 1) + rank.reshape(-1)[t]) * len(keys) + entry
+    key = ((3 - votes[t]) * (int(rank.max()) + 1) + rank.reshape(-1)) * len(keys) + entry
     best = np.repeat(np.minimum.reduceat(key, first), lengths)
     second = np.repeat(np.minimum.reduceat(np.where(key == best, np.iinfo(np.int64).max, key), first), lengths)
     keep[t[key > second]] = False

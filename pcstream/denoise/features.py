@@ -19,10 +19,17 @@ Per point:
   umbrella radius, the mean distance to its ``UMBRELLA`` nearest neighbours (the six
   around a point of a regular triangulation), and s the reference spacing of the whole
   dataset, never of the point's own neighbourhood: a point off the surface among other
-  outliers has a large r, but so do its neighbours;
+  outliers has a large r, but so do its neighbours. On a surface's boundary (a roof's
+  edge, a scan's border) the neighbours cover only part of the circle, so r spans a half
+  disc and is √2 too long: the size adds ω · log2(clip(c, 1/2, 1)), c the point's angular
+  coverage (the sum of its triangles' corner angles over 2π) and ω its in-surface
+  weight (see ``in_surface``): a point on its neighbours' tangent planes with a half-open
+  fan is a boundary point, while a point off the surface (ω = 0) keeps its raw size;
 * ``elevation``: sin of the median angle at which the point is seen above its neighbours'
   tangent planes: ~0 on a smooth surface and also ON a sharp crease (the point lies in both
-  planes), large for a point off the surface. Used to protect edges (see ``tpdn``).
+  planes), large for a point off the surface. Its in-surface weight
+  ω = clip(1 − elevation / sin 45°, 0, 1) (GP3's surface angle) protects edges (see
+  ``tpdn``) and boundaries (above).
 """
 from __future__ import annotations
 
@@ -31,12 +38,14 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
-from pcstream.denoise.normals import Neighbours, offsets
+from pcstream.denoise.normals import Neighbours, NormalTerms, normal_terms, offsets
+from pcstream.denoise.triangulate import corner_cosines
 
 __all__ = ["UMBRELLA", "TriangleFeatures", "PointFeatures", "triangle_features", "point_features",
-           "per_point_median"]
+           "per_point_median", "coverage", "in_surface"]
 
 UMBRELLA = 6
+_SIN_SURFACE = np.sin(np.radians(45.0))
 
 
 class TriangleFeatures(NamedTuple):
@@ -89,12 +98,28 @@ def per_point_median(n_points: int, triangles: IntArray, values: FloatArray, *, 
     return out
 
 
+def coverage(n_points: int, triangles: IntArray, cosines: FloatArray) -> FloatArray:
+    """(N,) float64 angular coverage of each point: the sum of the interior angles at it of
+    its incident (T, 3) ``triangles`` (corner cosines (T, 3) ``cosines``), over 2π; 1 inside
+    a closed fan, about 1/2 on a straight boundary, 0 for a point in no triangle."""
+    angles = np.arccos(np.clip(cosines, -1.0, 1.0)).ravel()
+    return np.bincount(triangles.ravel(), weights=angles, minlength=n_points) / (2.0 * np.pi)
+
+
+def in_surface(elevation: FloatArray) -> FloatArray:
+    """(N,) float64 weight ω = clip(1 − elevation / sin 45°, 0, 1): 1 for a point on its
+    neighbours' tangent planes, 0 for one seen above them at GP3's 45° surface angle or more."""
+    return np.clip(1.0 - elevation / _SIN_SURFACE, 0.0, 1.0)
+
+
 def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours, triangles: IntArray,
-                   features: TriangleFeatures, *, spacing: float, rel: FloatArray | None = None) -> PointFeatures:
+                   features: TriangleFeatures, *, spacing: float, terms: NormalTerms | None = None,
+                   cosines: FloatArray | None = None) -> PointFeatures:
     """Per-point features of ``xyz``: (N, 3) float64 with unit ``normals`` (N, 3), its kNN
     (at least ``UMBRELLA`` columns), the triangulation's (T, 3) ``triangles`` and the
-    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²)). ``rel``
-    may pass ``offsets(xyz, neighbours)`` when it is already at hand."""
+    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²)). ``terms``
+    may pass ``normal_terms(offsets(xyz, neighbours), normals, neighbours)`` and ``cosines``
+    the triangles' ``corner_cosines`` when already at hand."""
     n = len(xyz)
     valid = neighbours.idx >= 0
     first = valid[:, :UMBRELLA]
@@ -103,11 +128,12 @@ def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours,
     radius = np.where(count > 0, total / np.maximum(count, 1), np.inf)
     with np.errstate(divide="ignore"):
         size = 2.0 * np.log2(radius / spacing)
-    rel = offsets(xyz, neighbours) if rel is None else rel
+    along = (normal_terms(offsets(xyz, neighbours), normals, neighbours) if terms is None else terms).along
     length = neighbours.dist
     used = valid & (length > 0)
-    along = np.abs(np.einsum("nkj,nkj->nk", rel, normals[np.maximum(neighbours.idx, 0)]))
     elevation = _row_median(np.divide(along, length, out=np.zeros_like(along), where=used), used)
+    cosines = corner_cosines(xyz, triangles) if cosines is None else cosines
+    size += in_surface(elevation) * np.log2(np.clip(coverage(n, triangles, cosines), 0.5, 1.0))
     angle = per_point_median(n, triangles, features.dihedral, empty=90.0)
     return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n))
 

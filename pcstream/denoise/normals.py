@@ -4,6 +4,7 @@ Letters: N points, K neighbours. "No neighbour" is index ``-1`` with distance ``
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -11,12 +12,13 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
 
-__all__ = ["Neighbours", "Normals", "NORMAL_K", "knn", "spatial_order", "offsets", "estimate_normals",
-           "normals_from_offsets", "tangent_basis"]
+__all__ = ["Neighbours", "Normals", "NormalTerms", "NORMAL_K", "knn", "spatial_order", "offsets", "estimate_normals",
+           "normals_from_offsets", "normal_terms", "tangent_basis", "build_tree"]
 
 #: neighbours per PCA normal (the point itself is added, so 17 points per covariance);
 #: 16 is PCL's and Open3D's usual order of magnitude and what ``pcl_normal_estimation -k 16`` uses.
 NORMAL_K = 16
+_BLOCK = 65_536  # rows per parallel block of the normals
 #: a closed-form eigenvector is used when the cross product it comes from is at least this
 #: fraction of λ_max²: its error is then below ~1e-11; other rows go to LAPACK.
 _WELL_CONDITIONED = 1e-3
@@ -45,6 +47,18 @@ class Normals(NamedTuple):
     curvature: FloatArray
 
 
+class NormalTerms(NamedTuple):
+    """Each point's normal against its K neighbours' normals ``n_j``.
+
+    facing: (N, K) float64 |n_i · n_j| (GP3's surface-angle test); along: (N, K) float64
+    |offset_ij · n_j|, the height of point i above neighbour j's tangent plane (coordinate
+    units). Both 0 for padding.
+    """
+
+    facing: FloatArray
+    along: FloatArray
+
+
 def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 1) -> Neighbours:
     """k nearest neighbours of every point of ``xyz``: (N, 3) float64, self excluded.
 
@@ -58,7 +72,7 @@ def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 
     n = len(xyz)
     if n == 0:
         return Neighbours(np.empty((0, k)), np.empty((0, k), dtype=np.int64))
-    tree = cKDTree(xyz) if tree is None else tree
+    tree = build_tree(xyz) if tree is None else tree
     dist, idx = tree.query(xyz, k=k + 1, workers=workers)
     dist = np.asarray(dist, dtype=np.float64).reshape(n, k + 1)
     idx = np.asarray(idx, dtype=np.int64).reshape(n, k + 1)
@@ -75,6 +89,13 @@ def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 
     return Neighbours(np.ascontiguousarray(dist), np.ascontiguousarray(idx))
 
 
+def build_tree(xyz: FloatArray) -> cKDTree:
+    """A ``cKDTree`` over ``xyz`` (N, 3) float64, built by sliding midpoints without
+    shrinking nodes to their points: about half scipy's default build time, the same exact
+    queries."""
+    return cKDTree(xyz, balanced_tree=False, compact_nodes=False)
+
+
 def _spread_bits(v: np.ndarray) -> np.ndarray:
     """Interleave two zero bits after each of the low 21 bits of uint64 ``v``."""
     for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
@@ -85,7 +106,8 @@ def _spread_bits(v: np.ndarray) -> np.ndarray:
 
 def spatial_order(xyz: FloatArray) -> IntArray:
     """(N,) int64 permutation of ``xyz`` ((N, 3) float64) along a Z-order (Morton) curve of
-    2^21 cells per axis, rows with equal coordinates adjacent (ties in a cell: by x, y, z).
+    2^21 cells per axis, rows with equal coordinates adjacent (ties in a cell: by x, y, z,
+    then index).
 
     Neighbours are then close in memory, which halves k-d tree queries and gathers on
     large clouds; TPDn's decisions do not depend on point order.
@@ -99,21 +121,31 @@ def spatial_order(xyz: FloatArray) -> IntArray:
     cells = np.minimum((pts - low) * scale, 2**21 - 1).astype(np.uint64)
     code = _spread_bits(cells[:, 0]) | (_spread_bits(cells[:, 1]) << np.uint64(1)) | (
         _spread_bits(cells[:, 2]) << np.uint64(2))
-    order = np.argsort(code, kind="stable")
+    order = np.argsort(code)  # the unstable sort is 4x faster; ties are ordered below
     sorted_code = code[order]
     tie = np.flatnonzero(sorted_code[1:] == sorted_code[:-1])
-    if len(tie):  # whole runs of equal cells, re-sorted by coordinates (they stay in place)
+    if len(tie):  # whole runs of equal cells, re-sorted by coordinates, then index (they stay in place)
         members = np.unique(np.concatenate([tie, tie + 1]))
         sub = order[members]
-        order[members] = sub[np.lexsort((pts[sub, 2], pts[sub, 1], pts[sub, 0], sorted_code[members]))]
+        order[members] = sub[np.lexsort((sub, pts[sub, 2], pts[sub, 1], pts[sub, 0], sorted_code[members]))]
     return order
 
 
 def offsets(xyz: FloatArray, neighbours: Neighbours) -> FloatArray:
     """(N, K, 3) float64 vectors from each point of ``xyz`` to its neighbours (0 for padding)."""
     rel = xyz[np.maximum(neighbours.idx, 0)] - xyz[:, None, :]
-    rel[neighbours.idx < 0] = 0.0
+    padding = neighbours.idx < 0
+    if padding.any():
+        rel[padding] = 0.0
     return rel
+
+
+def normal_terms(rel: FloatArray, normals: FloatArray, neighbours: Neighbours) -> NormalTerms:
+    """:class:`NormalTerms` from (N, K, 3) ``offsets`` to the neighbours, unit (N, 3)
+    ``normals`` and the kNN (one gather of the neighbours' normals serves both)."""
+    near = normals[np.maximum(neighbours.idx, 0)]
+    near[neighbours.idx < 0] = 0.0
+    return NormalTerms(np.abs(np.einsum("nkj,nj->nk", near, normals)), np.abs(np.einsum("nkj,nkj->nk", rel, near)))
 
 
 def estimate_normals(xyz: FloatArray, *, neighbours: Neighbours | None = None) -> Normals:
@@ -124,35 +156,51 @@ def estimate_normals(xyz: FloatArray, *, neighbours: Neighbours | None = None) -
     return normals_from_offsets(offsets(xyz, nb), nb.idx >= 0)
 
 
-def normals_from_offsets(rel: FloatArray, valid: np.ndarray) -> Normals:
+def normals_from_offsets(rel: FloatArray, valid: np.ndarray, *, threads: int = 1) -> Normals:
     """PCA normals from (N, K, 3) offsets to each point's neighbours ((N, K) ``valid``; the
     point itself, offset 0, is always a member). Offsets keep the covariance local, so it
-    loses no precision far from the origin.
+    loses no precision far from the origin. ``threads``: blocks of ``_BLOCK`` rows run in
+    parallel (numpy releases the GIL in its loops; every row's bits are the same).
 
     The smallest eigenpair comes in closed form (trigonometric eigenvalues, the eigenvector
     as the best cross product of two rows of C − λ0·I); ill-conditioned rows (near-equal
     eigenvalues, no spread) go to ``np.linalg.eigh``.
     """
+    if threads <= 1 or len(rel) <= _BLOCK:
+        return _normals_block(rel, valid)
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        parts = list(pool.map(lambda s: _normals_block(rel[s:s + _BLOCK], valid[s:s + _BLOCK]),
+                              range(0, len(rel), _BLOCK)))
+    return Normals(*(np.concatenate(field) for field in zip(*parts)))
+
+
+def _normals_block(rel: FloatArray, valid: np.ndarray) -> Normals:
+    """:func:`normals_from_offsets` of one block of rows."""
     n = len(rel)
     count = (1 + valid.sum(axis=1)).astype(np.float64)
-    mean = rel.sum(axis=1) / count[:, None]
-    cov = np.matmul(rel.transpose(0, 2, 1), rel) / count[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    axes = [np.ascontiguousarray(rel[:, :, i]) for i in range(3)]
+    mean = [a.sum(axis=1) / count for a in axes]
+    # the six distinct covariance entries a00, a11, a22, a01, a02, a12, each a row dot product
+    cov = tuple(np.einsum("nk,nk->n", axes[i], axes[j]) / count - mean[i] * mean[j]
+                for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))
     lam, normals, ok = _smallest_eigenpair(cov)
     if not ok.all():
         bad = np.flatnonzero(~ok)
-        eigval, eigvec = np.linalg.eigh(cov[bad])
+        a00, a11, a22, a01, a02, a12 = (c[bad] for c in cov)
+        full = np.stack([a00, a01, a02, a01, a11, a12, a02, a12, a22], axis=1).reshape(-1, 3, 3)
+        eigval, eigvec = np.linalg.eigh(full)
         lam[bad], normals[bad] = eigval[:, 0], eigvec[:, :, 0]
-    total = np.trace(cov, axis1=1, axis2=2)
+    total = cov[0] + cov[1] + cov[2]
     curvature = np.divide(np.maximum(lam, 0.0), total, out=np.zeros(n), where=total > 0)
     return Normals(np.ascontiguousarray(normals), curvature)
 
 
-def _smallest_eigenpair(cov: FloatArray) -> tuple[FloatArray, FloatArray, np.ndarray]:
+def _smallest_eigenpair(cov: tuple[FloatArray, ...]) -> tuple[FloatArray, FloatArray, np.ndarray]:
     """(N,) smallest eigenvalue, (N, 3) its unit eigenvector and (N,) bool "trustworthy" of
-    a stack of symmetric (N, 3, 3) matrices. The eigenvalue returned is the Rayleigh
-    quotient of the eigenvector (exact to rounding even where the trigonometric one is not)."""
-    a00, a11, a22 = (np.ascontiguousarray(cov[:, i, i]) for i in range(3))
-    a01, a02, a12 = (np.ascontiguousarray(cov[:, i, j]) for i, j in ((0, 1), (0, 2), (1, 2)))
+    N symmetric 3×3 matrices given by their six (N,) entries a00, a11, a22, a01, a02, a12.
+    The eigenvalue returned is the Rayleigh quotient of the eigenvector (exact to rounding
+    even where the trigonometric one is not)."""
+    a00, a11, a22, a01, a02, a12 = cov
     q = (a00 + a11 + a22) / 3.0
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
     p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
@@ -168,7 +216,7 @@ def _smallest_eigenpair(cov: FloatArray) -> tuple[FloatArray, FloatArray, np.nda
         m11 * m22 - a12 * a12, a12 * a02 - a01 * m22, a01 * a12 - m11 * a02]).reshape(3, 3, -1)
     norm2 = (crosses * crosses).sum(axis=1)
     best = np.argmax(norm2, axis=0)
-    cols = np.arange(len(cov))
+    cols = np.arange(len(a00))
     vec = crosses[best, :, cols]
     length = np.sqrt(norm2[best, cols])
     lam_max = q + 2.0 * p * np.cos(phi)

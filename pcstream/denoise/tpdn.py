@@ -23,7 +23,7 @@ and not for points lying on their neighbours' tangent planes (retention weight �
 point on a sharp crease or corner lies on both planes and keeps ω ≈ 1 whatever its normal
 variation; a point seen more than GP3's 45° surface angle above them gets ω = 0).
 ``keep`` is p < 0.5. The patch-size term is never protected: an isolated point is far
-from everything wherever it is.
+from everything wherever it is (``features`` only corrects it on a surface's boundary).
 """
 from __future__ import annotations
 
@@ -34,8 +34,8 @@ import numpy as np
 from scipy.special import expit
 
 from pcstream._typing import BoolArray, FloatArray, IntArray, as_points
-from pcstream.denoise.features import UMBRELLA, PointFeatures, point_features, triangle_features
-from pcstream.denoise.normals import NORMAL_K, knn, normals_from_offsets, offsets, spatial_order
+from pcstream.denoise.features import UMBRELLA, PointFeatures, in_surface, point_features, triangle_features
+from pcstream.denoise.normals import NORMAL_K, knn, normal_terms, normals_from_offsets, offsets, spatial_order
 from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresholds, check_degree, fit_thresholds,
                                        histograms)
 from pcstream.denoise.triangulate import Triangulation, triangulate
@@ -46,7 +46,6 @@ __all__ = ["DenoiseResult", "Analysis", "MIN_POINTS", "analyse", "reference_spac
 log = logging.getLogger(__name__)
 
 MIN_POINTS = NORMAL_K + 1  # fewer distinct points than one neighbourhood: nothing to judge
-_SIN_SURFACE = np.sin(np.radians(45.0))
 _FAN_NEIGHBOURS = NORMAL_K  # a point's 2-D Delaunay ring lies well inside its 16 nearest
 
 
@@ -108,8 +107,10 @@ def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray]:
 def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) -> Analysis:
     """TPDn's features of ``xyz``: (N, 3) float64; ``spacing``: the dataset's reference
     spacing (coordinate units, default :func:`reference_spacing` of ``xyz``); ``threads``
-    for the k-d tree queries."""
+    for the k-d tree queries, the normals and the fans."""
     pts = _validated(xyz)
+    if threads < 1:
+        raise ValueError(f"threads: expected at least 1, got {threads}")
     unique, inverse = _distinct(pts)
     if len(unique) < MIN_POINTS:
         return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
@@ -118,12 +119,14 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
         return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
     rel = offsets(unique, nb)
-    normals = normals_from_offsets(rel, nb.idx >= 0).normals
+    normals = normals_from_offsets(rel, nb.idx >= 0, threads=threads).normals
+    terms = normal_terms(rel, normals, nb)
     radius = nb.dist[:, :UMBRELLA].mean(axis=1)
-    tri = triangulate(unique, normals, neighbours=nb, spacing=radius, min_votes=1, max_neighbours=_FAN_NEIGHBOURS)
+    tri = triangulate(unique, normals, neighbours=nb, spacing=radius, min_votes=1, max_neighbours=_FAN_NEIGHBOURS,
+                      rel=rel, terms=terms, threads=threads)
     feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
-                           spacing=spacing, rel=rel)
-    protection = np.clip(1.0 - feats.elevation / _SIN_SURFACE, 0.0, 1.0)
+                           spacing=spacing, terms=terms, cosines=tri.cosines)
+    protection = in_surface(feats.elevation)
     expanded = PointFeatures(feats.angle[inverse], feats.size[inverse], feats.elevation[inverse],
                              feats.triangles[inverse])
     return Analysis(expanded, protection[inverse], unique, inverse, tri)
@@ -156,7 +159,7 @@ def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray 
     cloud's own, over ``core`` ((N,) bool, default all). spacing: the dataset's reference
     spacing (default: this cloud's). thin: also thin flat, redundant regions (see
     ``_redundant``; off by default). degree: force the threshold polynomials' degree (4, 5
-    or 6; default None: chosen by AIC). threads: for the k-d tree queries.
+    or 6; default None: chosen by AIC). threads: for the k-d tree queries, the normals and the fans.
     Degenerate input (fewer than ``MIN_POINTS`` distinct points, no spread) keeps every
     point with a logged warning; NaN/inf rows are a ValueError naming their count.
     """
