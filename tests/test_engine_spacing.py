@@ -67,3 +67,14 @@ def test_tiled_tpdn_equals_untiled_with_the_exact_reference_spacing(tmp_path: Pa
     dist, _ = cKDTree(centred).query(centred, k=17)
     fits = dist[:, 16] <= 5 * report["spacing"]
     assert fits.mean() > 0.5 and agree[fits].all(), (fits.mean(), agree.mean(), agree[fits].mean())
+
+
+@pytest.mark.parametrize("stages,measured", [(("sor",), False), (("radius",), True)])
+def test_the_exact_spacing_pass_runs_only_for_stages_that_read_it(tmp_path: Path, scan: Path, stages: tuple[str, ...],
+                                                                   measured: bool) -> None:
+    import zarr
+
+    store = tmp_path / "tiles"
+    run(scan, tmp_path / "o.las", stages=stages, tile_points=4_000, scheduler="sync", memory="2GiB", quiet=True,
+        tile_store=str(store), keep_tiles=True)
+    assert ("reference_spacing" in zarr.open_group(str(store), mode="r").attrs) is measured

@@ -24,12 +24,15 @@ falls somewhat for larger tiles.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 from pcstream._typing import FloatArray
 from pcstream.denoise.outliers import radius_outlier, sor_means
-from pcstream.denoise.threshold import Histograms, merge_histograms
+from pcstream.denoise.explain import write_explanation
+from pcstream.denoise.threshold import Histograms, fit_thresholds, merge_histograms
 from pcstream.denoise.tpdn import denoise, tpdn_partial
 from pcstream.stages import GlobalStat, Stage, StageContext, StageResult
 
@@ -47,13 +50,19 @@ def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) 
     return StageResult(keep=result.keep, scores=result.scores)
 
 
+def _tpdn_explain(stat: Histograms, options: Mapping[str, Any], prefix: Path) -> list[Path]:
+    degree = options.get("degree")
+    return list(write_explanation(fit_thresholds(stat, degree=None if degree is None else int(degree)), prefix))
+
+
 TPDN = Stage(
     name="tpdn",
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
     run=_tpdn_run,
     halo=lambda spacing: 20.0 * spacing,
     bytes_per_point=2900.0,
-    global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms),
+    global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain),
+    uses_spacing=True,
 )
 
 
@@ -115,4 +124,5 @@ RADIUS = Stage(
     run=_radius_run,
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=100.0,
+    uses_spacing=True,
 )

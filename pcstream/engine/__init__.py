@@ -119,7 +119,7 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
     tasks = list(plan.tasks)
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
-    if any(stage.halo(1.0) > 0 for stage in stages):
+    if any(stage.uses_spacing for stage in stages):
         cfg = replace(cfg, spacing=dataset_spacing(ex, cfg, tasks, key))
     for index, stage in enumerate(stages):
         if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):

@@ -7,13 +7,13 @@ judged and have no row), columns ``source`` (uint16 input file number, in the or
 ``(source, index)`` to align with the input). ``.npy``: a structured array; ``.parquet``:
 one row group per task. Streamed from the tasks' results, one task at a time.
 
-Explanations (``--explain DIR``): for each stage with a global statistic that this module
-can explain, the fit of the merged statistic written as ``DIR/<stage>.json`` and ``.png``.
+Explanations (``--explain DIR``): for each stage whose global statistic declares
+``explain``, the fit of the merged statistic written as ``DIR/<stage>.json`` and ``.png``.
 """
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +21,10 @@ import numpy as np
 
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.tasks import SCORE_DTYPE
+from pcstream.stages import get_stage
 from pcstream.tiling.store import TileStore, read_extra
 
-__all__ = ["write_scores", "explain", "EXPLAINERS"]
+__all__ = ["write_scores", "explain"]
 
 
 def _npy(path: Path, parts: Sequence[np.ndarray] | Any, total: int) -> None:
@@ -59,24 +60,13 @@ def write_scores(store: TileStore, tasks: Sequence[TaskSpec], dst: str | os.Path
     return total
 
 
-def _explain_tpdn(stat: Any, options: dict[str, Any], prefix: Path) -> list[Path]:
-    from pcstream.denoise.explain import write_explanation
-    from pcstream.denoise.threshold import fit_thresholds
-
-    degree = options.get("degree")
-    return list(write_explanation(fit_thresholds(stat, degree=None if degree is None else int(degree)), prefix))
-
-
-# stage name -> explain(merged statistic, stage options, path prefix) -> files written
-EXPLAINERS: dict[str, Callable[[Any, dict[str, Any], Path], list[Path]]] = {"tpdn": _explain_tpdn}
-
-
 def explain(directory: str | os.PathLike[str], stages: Sequence[str], stats: Sequence[Any],
             options: dict[str, dict[str, Any]]) -> list[Path]:
     """Write the explanation of each merged statistic in ``stats`` (one per stage, None where
-    a stage has none) whose stage has an explainer; the files written."""
+    a stage has none) whose statistic declares ``explain``; the files written."""
     out: list[Path] = []
     for name, stat in zip(stages, stats):
-        if stat is not None and name in EXPLAINERS:
-            out += EXPLAINERS[name](stat, options.get(name, {}), Path(directory) / name)
+        declared = get_stage(name).global_stat
+        if stat is not None and declared is not None and declared.explain is not None:
+            out += declared.explain(stat, options.get(name, {}), Path(directory) / name)
     return out

@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Generic, NamedTuple, TypeVar
 
 import numpy as np
@@ -63,11 +64,13 @@ class GlobalStat(Generic[S]):
 
     partial(xyz, attrs, ctx) -> S from one tile (the stage restricts itself to ctx.core);
     merge(a, b) -> S associative, applied in tile order; the result reaches the stage's
-    ``run`` as ``ctx.stat``.
+    ``run`` as ``ctx.stat``. explain(merged, options, prefix) -> files, optional: writes a
+    human-readable account of the merged statistic (``--explain``) at path ``prefix`` + suffixes.
     """
 
     partial: Callable[[FloatArray, dict[str, np.ndarray], StageContext], S]
     merge: Callable[[S, S], S]
+    explain: Callable[[S, Mapping[str, Any], Path], list[Path]] | None = None
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,8 @@ class Stage:
     core point for its answer there to equal the untiled answer.
     bytes_per_point: peak working memory per input point (for the memory plan).
     imports: heavy modules a worker must import to run it (for the fixed cost per process).
+    uses_spacing: the stage reads ``ctx.spacing``, so the engine measures the dataset's exact
+    median spacing before running it (an extra pass over the tiles).
     """
 
     name: str
@@ -89,6 +94,7 @@ class Stage:
     imports: tuple[str, ...] = ()
     global_stat: GlobalStat[Any] | None = None
     generates: bool = False
+    uses_spacing: bool = False
 
 
 def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
