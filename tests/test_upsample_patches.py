@@ -17,11 +17,13 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 from torch import nn
 
+from pcstream.errors import InputError
 from pcstream.stages import StageContext, get_stage
 from pcstream.upsample import generate, upsample
-from pcstream.upsample.infer import default_weights
-from pcstream.upsample.patches import Merged, make_patches, merge, pick, voxel_seeds, voxel_seeds_at
-from pcstream.upsample.registry import Upsampler, register
+from pcstream.upsample.infer import BATCH_PATCHES, batch_size, default_weights, load_model
+from pcstream.upsample.ops import farthest_point_sample, gather_points, group
+from pcstream.upsample.patches import Merged, _voxel_groups, make_patches, merge, pick, voxel_seeds, voxel_seeds_at
+from pcstream.upsample.registry import Upsampler, build_model, register
 
 
 class Replicate(nn.Module):
@@ -72,6 +74,64 @@ def sphere(n: int, seed: int = 0) -> np.ndarray:
 def test_voxel_seeds_match_naive(seed, n, size):
     xyz = np.random.default_rng(seed).uniform(-1, 1, (n, 3))
     np.testing.assert_array_equal(voxel_seeds_at(xyz, size), voxel_seeds_naive(xyz, size))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 200), size=st.floats(0.02, 2.0))
+def test_voxel_groups_are_the_labels_of_unique_rows(seed, n, size):
+    xyz = np.random.default_rng(seed).uniform(-1, 1, (n, 3))
+    labels, count = _voxel_groups(xyz, size)
+    _, want = np.unique(np.floor((xyz - xyz.min(0)) / size).astype(np.int64), axis=0, return_inverse=True)
+    assert np.array_equal(labels, want.reshape(-1)) and count == want.max() + 1
+
+
+def fps_direct(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """The per-pick form: distances to the last pick recomputed at every step."""
+    b, n, _ = xyz.shape
+    idx = torch.zeros(b, m, dtype=torch.int64)
+    nearest = torch.full((b, n), float("inf"))
+    last = torch.zeros(b, dtype=torch.int64)
+    for i in range(1, m):
+        torch.minimum(nearest, ((xyz - xyz[torch.arange(b), last].unsqueeze(1)) ** 2).sum(-1), out=nearest)
+        last = nearest.argmax(1)
+        idx[:, i] = last
+    return idx
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), b=st.integers(1, 4), n=st.integers(2, 300), m=st.integers(0, 64))
+def test_fps_equals_the_per_pick_form_bitwise(seed, b, n, m):
+    xyz = torch.from_numpy(np.random.default_rng(seed).normal(size=(b, n, 3))).float()
+    assert torch.equal(farthest_point_sample(xyz, min(m, n)), fps_direct(xyz, min(m, n)))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), b=st.integers(1, 3), n=st.integers(1, 50), m=st.integers(1, 20),
+       k=st.integers(1, 8), c=st.integers(1, 9))
+def test_gathers_equal_torch_gather(seed, b, n, m, k, c):
+    gen = torch.Generator().manual_seed(seed)
+    values, idx = torch.randn(b, n, c, generator=gen), torch.randint(0, n, (b, m, k), generator=gen)
+    flat = idx.reshape(b, m * k)
+    want = torch.gather(values, 1, flat.unsqueeze(-1).expand(-1, -1, c))
+    assert torch.equal(gather_points(values, flat), want)
+    assert torch.equal(group(values, idx), want.reshape(b, m, k, c))
+
+
+def test_batch_size_is_capped_on_the_cpu_and_split_over_workers():
+    assert batch_size(256, workers=2, memory_mb=512.0, device="cpu") == BATCH_PATCHES
+    assert batch_size(256, workers=1, memory_mb=512.0, device="cuda") == 65  # 512 MiB / (32 kB × 256)
+    assert batch_size(256, workers=2, memory_mb=24.0, device="cpu") == 1
+
+
+def test_weights_load_from_a_state_dict_or_a_training_checkpoint(tmp_path):
+    state = build_model("punet").state_dict()
+    torch.save(state, tmp_path / "state.pt")
+    torch.save({"model": state, "step": 3, "config": {"lr": 1e-3}}, tmp_path / "checkpoint.pt")
+    a, b = load_model(str(tmp_path / "state.pt")), load_model(str(tmp_path / "checkpoint.pt"))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    torch.save({"model": {"bogus": torch.zeros(1)}}, tmp_path / "bad.pt")
+    with pytest.raises(InputError, match="bad.pt"):
+        load_model(str(tmp_path / "bad.pt"))
 
 
 @pytest.mark.parametrize("cloud", [plane(20_000), sphere(20_000)], ids=["plane", "sphere"])
@@ -185,6 +245,7 @@ def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):
         pytest.skip(str(err))
     a = generate(crop, 4.0, threads=2)
     assert a.tobytes() == generate(crop, 4.0, threads=2).tobytes()
+    assert a.tobytes() == generate(crop, 4.0, threads=1).tobytes()  # single-threaded ops in every worker
     dist, _ = cKDTree(crop).query(a)
     spacing = np.median(cKDTree(crop).query(crop, k=2)[0][:, 1])
     assert a.shape == (15_000, 3) and np.percentile(dist, 95) < 3 * spacing

@@ -9,7 +9,8 @@ real point. Ratios above 4 reapply the model to the ×4 cloud.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache, partial
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,12 +26,20 @@ from pcstream.upsample.registry import build_model, get_upsampler
 if TYPE_CHECKING:
     from torch import nn
 
-__all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_PATCH_POINT"]
+__all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_PATCH_POINT", "BATCH_PATCHES",
+           "batch_size"]
 
 # Peak inference memory per patch input point (the activations of one forward): the
 # max-RSS growth of a fresh process over one forward at batch 32 or 64 × 256 points was
 # 24–25 kB per point; rounded up for the allocator's slack.
 BYTES_PER_PATCH_POINT = 32_000
+# Patches per forward. The grouped set-abstraction activations are ~2 MB per patch per
+# layer: at 8 patches they stay in cache, at 64 every ReLU and GEMM streams from memory
+# (one thread, CPU time per patch: 26 ms at 4–8 patches, 45 ms at 64). Two threads then
+# work on separate batches with single-threaded ops instead of splitting every op, which
+# avoids a barrier per op (the forward has ~2 000, most of them small): on a loaded
+# 2-core machine that was 2.2× faster in wall time, with bitwise-equal outputs.
+BATCH_PATCHES = 8
 
 
 def default_weights(name: str = "punet") -> Path:
@@ -45,14 +54,19 @@ def default_weights(name: str = "punet") -> Path:
 
 @lru_cache(maxsize=4)
 def load_model(weights: str, *, name: str = "punet", device: str = "cpu") -> nn.Module:
-    """The model ``name`` with the float32 state dict at ``weights``, in eval mode (cached)."""
+    """The model ``name`` with the float32 state dict at ``weights``, in eval mode (cached).
+
+    ``weights`` is a state dict file or a training checkpoint holding one under ``"model"``.
+    """
     import torch
 
     model = build_model(name)
     try:
         state = torch.load(weights, map_location=device, weights_only=True)
+        if isinstance(state, dict) and isinstance(state.get("model"), dict):
+            state = state["model"]
         model.load_state_dict(state)
-    except (OSError, RuntimeError, KeyError) as err:
+    except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as err:
         raise InputError(f"{weights}: not a {name} state dict ({err})") from err
     return model.to(device).eval()
 
@@ -76,20 +90,46 @@ def _check(xyz: object, ratio: float, target_count: int | None, threads: int | N
     return xyz, total
 
 
+def batch_size(k: int, *, workers: int, memory_mb: float, device: str) -> int:
+    """Patches of ``k`` points per forward: the memory budget split over the workers, on the
+    CPU at most ``BATCH_PATCHES``."""
+    budget = max(1, int(memory_mb * 2**20 // (BYTES_PER_PATCH_POINT * k * workers)))
+    return min(BATCH_PATCHES, budget) if device == "cpu" else budget
+
+
+def _forward(model: nn.Module, device: str, chunk: np.ndarray) -> np.ndarray:
+    import torch
+
+    with torch.inference_mode():  # thread-local: entered in the worker thread
+        return model(torch.from_numpy(chunk).to(device)).cpu().numpy()
+
+
 def _model_pass(xyz: FloatArray, *, model: nn.Module, device: str, memory_mb: float, patch_size: int) -> Merged:
-    """One ×r pass: the merged outputs of all patches (see :func:`patches.merge`)."""
+    """One ×r pass: the merged outputs of all patches (see :func:`patches.merge`).
+
+    On the CPU, the torch thread count becomes that many worker threads, each running
+    batches of at most ``BATCH_PATCHES`` patches with single-threaded ops (see there); the
+    k-d tree queries use as many threads.
+    """
     import torch
 
     k = min(patch_size, len(xyz) - len(xyz) % 8)
     seeds = voxel_seeds(xyz, max(1, math.ceil(SEEDS_PER_POINT * len(xyz))))
-    patches = make_patches(xyz, seeds, k=k, tree=cKDTree(xyz))
-    batch = max(1, int(memory_mb * 2**20 // (BYTES_PER_PATCH_POINT * k)))
-    outputs = []
-    with torch.inference_mode():
-        for start in range(0, len(seeds), batch):
-            chunk = torch.from_numpy(patches.points[start:start + batch]).to(device)
-            outputs.append(model(chunk).cpu().numpy())
-    return merge(np.concatenate(outputs), patches, xyz[seeds])
+    threads = torch.get_num_threads()
+    workers = threads if device == "cpu" else 1
+    patches = make_patches(xyz, seeds, k=k, tree=cKDTree(xyz), workers=threads)
+    batch = batch_size(k, workers=workers, memory_mb=memory_mb, device=device)
+    chunks = [patches.points[start:start + batch] for start in range(0, len(seeds), batch)]
+    if workers == 1:
+        outputs = [_forward(model, device, chunk) for chunk in chunks]
+    else:
+        torch.set_num_threads(1)
+        try:
+            with ThreadPoolExecutor(workers) as pool:
+                outputs = list(pool.map(partial(_forward, model, device), chunks))
+        finally:
+            torch.set_num_threads(threads)
+    return merge(np.concatenate(outputs), patches, xyz[seeds], workers=threads)
 
 
 def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
@@ -98,8 +138,9 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = 
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
     target_count defaults to round(ratio·N). Deterministic for fixed inputs and threads.
-    memory_mb bounds the activations of one inference batch; threads sets
-    ``torch.set_num_threads`` (default: leave torch's setting).
+    memory_mb bounds the activations of the inference batches in flight; threads sets
+    ``torch.set_num_threads`` (default: leave torch's setting), which on the CPU is the
+    number of inference worker threads. device "auto": CUDA when available, else the CPU.
     """
     xyz, total = _check(xyz, ratio, target_count, threads, memory_mb)
     want = total - len(xyz)
@@ -109,6 +150,8 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = 
 
     if threads is not None:
         torch.set_num_threads(threads)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
     up = get_upsampler(model)
     merged = _model_pass(xyz, model=net, device=device, memory_mb=memory_mb, patch_size=up.patch_size)

@@ -16,19 +16,22 @@ __all__ = ["farthest_point_sample", "ball_query", "knn", "gather_points", "group
 def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
     """xyz: (B, N, 3) → (B, M) int64 indices of M farthest points, starting from index 0.
 
-    Each iteration is vectorised over the batch; the loop runs over the M picks.
+    The (B, N, N) squared distances are computed once, with the same arithmetic as a
+    per-pick difference, so each of the M − 1 sequential picks is a row lookup, a minimum
+    and an argmax over the batch (a third of the small ops per pick of the direct form).
     """
     b, n, _ = xyz.shape
-    idx = torch.zeros(b, m, dtype=torch.int64, device=xyz.device)
-    nearest = torch.full((b, n), float("inf"), dtype=xyz.dtype, device=xyz.device)
-    rows = torch.arange(b, device=xyz.device)
-    last = torch.zeros(b, dtype=torch.int64, device=xyz.device)
-    for i in range(1, m):
-        d = ((xyz - xyz[rows, last].unsqueeze(1)) ** 2).sum(-1)
-        torch.minimum(nearest, d, out=nearest)
-        last = nearest.argmax(1)
-        idx[:, i] = last
-    return idx
+    dist = (xyz[..., 0, None] - xyz[:, None, :, 0]) ** 2
+    for d in (1, 2):  # summed per coordinate, in order: (B, N, N) temporaries only
+        dist += (xyz[..., d, None] - xyz[:, None, :, d]) ** 2
+    dist = dist.reshape(b * n, n)
+    base = torch.arange(b, device=xyz.device) * n
+    nearest = dist[base].clone()
+    picks = [torch.zeros(b, dtype=torch.int64, device=xyz.device)]
+    for _ in range(1, m):
+        picks.append(nearest.argmax(1))
+        torch.minimum(nearest, dist.index_select(0, base + picks[-1]), out=nearest)
+    return torch.stack(picks, 1)[:, :m]
 
 
 @torch.no_grad()
@@ -60,8 +63,14 @@ def knn(query: torch.Tensor, xyz: torch.Tensor, k: int) -> tuple[torch.Tensor, t
 
 
 def gather_points(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """values: (B, N, C), idx: (B, M) → (B, M, C)."""
-    return torch.gather(values, 1, idx.unsqueeze(-1).expand(-1, -1, values.shape[-1]))
+    """values: (B, N, C), idx: (B, M) → (B, M, C).
+
+    One ``index_select`` of whole rows of the flattened (B·N, C) values: the same copy as
+    ``torch.gather`` with an expanded index, without reading an index per element.
+    """
+    b, n, c = values.shape
+    flat = (idx + torch.arange(b, device=idx.device).unsqueeze(1) * n).reshape(-1)
+    return values.reshape(b * n, c).index_select(0, flat).reshape(b, idx.shape[1], c)
 
 
 def group(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -1,8 +1,10 @@
 """The engine's ``punet`` stage: PU-Net ×4 on a tile, returning only generated points.
 
-Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path, default the
-shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations per inference batch,
-default 512), seed (0), model (a registered upsampler name, "punet"). torch is imported only when a tile actually runs.
+Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path or training
+checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
+the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
+"punet"). The tile's thread share is the number of inference workers. torch is imported
+only when a tile actually runs.
 
 Halo: a core point's generated neighbours come from the patch of a seed within about one
 Voronoi-cell radius of it (a cell holds ~256/3 points: radius √(85/π)·s ≈ 5.2·s on a
