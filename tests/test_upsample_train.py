@@ -124,7 +124,7 @@ def test_learning_rate_steps_down():
 def tiny_config(tmp_path: Path, steps: int) -> Path:
     text = (ROOT / "configs" / "train_punet.toml").read_text()
     cfg = tmp_path / "tiny.toml"
-    replace = {"steps": steps, "warmup_steps": 2, "batch": 2, "emd_items": 1, "val_every": 2, "val_patches": 2,
+    replace = {"steps": steps, "warmup_steps": 2, "batch": 2, "emd_batch": 1, "val_every": 2, "val_patches": 2,
                "parts": 2, "val_parts": 1, "part_patches": 3, "part_densities": "[2048]", "checkpoint_minutes": 0,
                "out_dir": '"out"', "log_csv": '"loss.csv"', "weights_dir": '"weights"'}
     lines = []

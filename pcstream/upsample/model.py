@@ -44,7 +44,7 @@ def mlp(widths: tuple[int, ...], *, last_relu: bool = True) -> nn.Sequential:
     for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
         layers.append(nn.Linear(a, b))
         if last_relu or i < len(widths) - 2:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -70,8 +70,10 @@ class SetAbstraction(nn.Module):
         if features is not None:
             points = points + features @ first.weight[:, 3:].T
         offset = centres @ w_xyz.T - first.bias
-        hidden = self.mlp[1:](group(points, idx) - offset.unsqueeze(2))
-        return hidden.max(dim=2).values
+        # The last ReLU commutes with the max-pool (ReLU is monotone): applied after it,
+        # on K times fewer values.
+        hidden = self.mlp[1:-1](group(points, idx) - offset.unsqueeze(2))
+        return self.mlp[-1](hidden.max(dim=2).values)
 
 
 class PUNet(nn.Module):

@@ -6,10 +6,13 @@ and at the end) and the patch cache. The loss curve goes to ``[train] log_csv`` 
 beside it. A rerun with the same config resumes from the checkpoint (``--no-resume`` starts
 over); ``--export`` writes the shipped weights and card from the checkpoint and exits.
 
-Loss: ``fidelity_weight·F + repulsion_weight·repulsion`` where F is Chamfer for the first
-``warmup_steps`` steps (the exact EMD assignment is ~100× slower on an untrained, collapsed
-output) and EMD afterwards, on the first ``emd_items`` items of each (random) batch only,
-an unbiased estimate of the batch mean that bounds the assignment cost per step.
+Loss: ``fidelity_weight·F + repulsion_weight·repulsion`` where F is Chamfer on batches of
+``batch`` patches for the first ``warmup_steps`` steps (the exact EMD assignment is ~100×
+slower on an untrained, collapsed output) and EMD afterwards on smaller batches of
+``emd_batch`` patches, which bounds the assignment cost per step. Both terms always see the
+same patches: repulsion alone on a patch pushes its points apart and off the surface (a
+first run that took EMD on 8 of 32 patches and repulsion on all 32 lost half its NND-CV
+and P2F gains within 200 steps).
 Adam (betas 0.9, 0.999, no weight decay) with step decay ``lr·decay^(step // decay_every)``,
 computed from the config so that a resumed run follows an edited schedule.
 """
@@ -70,11 +73,14 @@ def validation_cd(model: torch.nn.Module, val: PatchSet, *, count: int, seed: in
     return float(np.mean(scores))
 
 
+def _warming_up(step: int, t: Mapping[str, Any]) -> bool:
+    return step < int(t["warmup_steps"])
+
+
 def _fidelity(step: int, t: Mapping[str, Any], pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, str]:
-    if step < int(t["warmup_steps"]):
+    if _warming_up(step, t):
         return chamfer(pred, gt), "chamfer"
-    k = int(t["emd_items"])
-    return emd(pred[:k], gt[:k], workers=int(t["threads"])), "emd"
+    return emd(pred, gt, workers=int(t["threads"])), "emd"
 
 
 def _save(path: Path, state: dict[str, Any]) -> None:
@@ -152,7 +158,8 @@ def _loop(cfg: Mapping[str, Any], model: torch.nn.Module, opt: torch.optim.Optim
     while step < steps:
         tic = time.monotonic()
         model.train()
-        inputs, target = sample_batch(train_set.gt, rng, batch=int(t["batch"]),
+        batch = int(t["batch"] if _warming_up(step, t) else t["emd_batch"])
+        inputs, target = sample_batch(train_set.gt, rng, batch=batch,
                                       scale=tuple(t["scale"]), jitter=float(t["jitter"]),
                                       jitter_clip=float(t["jitter_clip"]))
         pred = model(inputs)
