@@ -13,12 +13,29 @@ from typing import Any
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def busy_cores(seconds: float = 3.0) -> float:
+    """Cores busy (user + system + nice time, from /proc/stat) over the next ``seconds``."""
+    def sample() -> tuple[int, int]:
+        with open("/proc/stat") as fh:
+            fields = [int(v) for v in fh.readline().split()[1:]]
+        return sum(fields[:3]), sum(fields)
+
+    busy0, total0 = sample()
+    time.sleep(seconds)
+    busy1, total1 = sample()
+    return (busy1 - busy0) / max(total1 - total0, 1) * (os.cpu_count() or 1)
+
+
 def require_quiet_machine(force: bool, limit: float = 0.5) -> float:
-    """Refuse to record timings while the machine is loaded (1-minute load average > limit)."""
+    """Refuse to record timings while another job runs: the 1-minute load average above
+    ``limit`` and, since that average lags a just-finished benchmark by minutes, the cores
+    measured busy over 3 s above ``limit / 5`` too. Returns the load average."""
     load = os.getloadavg()[0]
     if load > limit and not force:
-        sys.exit(f"load average {load:.2f} > {limit}: another job is running (training?); "
-                 "stop it or pass --force to record anyway (the results will say so)")
+        busy = busy_cores()
+        if busy > limit / 5:
+            sys.exit(f"load average {load:.2f} > {limit} and {busy:.2f} cores busy now: another job is running "
+                     "(training?); stop it or pass --force to record anyway (the results will say so)")
     return load
 
 
