@@ -5,6 +5,11 @@ original points); ``upsample`` returns the input followed by the generated point
 ``ratio·N`` (or ``target_count``) in all. PU-Net itself outputs r·N points that replace
 its input; keeping the measured input points and adding generated ones never moves a
 real point. Ratios above 4 reapply the model to the ×4 cloud.
+
+With ``region`` (a tile's core rows) only the patches whose Voronoi cells serve region
+points run (:func:`patches.region_cells`): seeds and patch neighbours still come from all
+N points, so a kept cell gets the same patch as without ``region``, and the count is
+(ratio − 1) × the points in the kept cells, the density it would have without ``region``.
 """
 from __future__ import annotations
 
@@ -18,9 +23,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcstream._typing import FloatArray, PathLikeStr, as_points
+from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
-from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, voxel_seeds
+from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsample.registry import build_model, get_upsampler
 
 if TYPE_CHECKING:
@@ -72,8 +77,14 @@ def load_model(weights: str, *, name: str = "punet", device: str = "cpu") -> nn.
 
 
 def _check(xyz: object, ratio: float, target_count: int | None, threads: int | None,
-           memory_mb: float) -> tuple[FloatArray, int]:
+           memory_mb: float, region: object) -> tuple[FloatArray, int, BoolArray | None]:
     xyz = as_points("xyz", xyz)
+    if region is not None:
+        region = np.asarray(region)
+        if region.dtype != np.bool_ or region.shape != (len(xyz),):
+            raise ValueError(f"region: expected ({len(xyz)},) bool, got {region.shape} {region.dtype}")
+        if target_count is not None:
+            raise ValueError("target_count: cannot be combined with region (the count follows the region)")
     if not np.isfinite(xyz).all():
         raise ValueError("xyz: coordinates must be finite")
     if len(xyz) < 8:
@@ -87,7 +98,7 @@ def _check(xyz: object, ratio: float, target_count: int | None, threads: int | N
         raise ValueError(f"target_count: expected ≥ the {len(xyz)} input points, got {total}")
     if threads is not None and threads < 1:
         raise ValueError(f"threads: expected ≥ 1, got {threads}")
-    return xyz, total
+    return xyz, total, region
 
 
 def batch_size(k: int, *, workers: int, memory_mb: float, device: str) -> int:
@@ -104,8 +115,10 @@ def _forward(model: nn.Module, device: str, chunk: np.ndarray) -> np.ndarray:
         return model(torch.from_numpy(chunk).to(device)).cpu().numpy()
 
 
-def _model_pass(xyz: FloatArray, *, model: nn.Module, device: str, memory_mb: float, patch_size: int) -> Merged:
-    """One ×r pass: the merged outputs of all patches (see :func:`patches.merge`).
+def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, device: str, memory_mb: float,
+                patch_size: int) -> tuple[Merged, int]:
+    """One ×r pass: the merged outputs of the patches of the cells serving ``region`` (all
+    cells when None; see :func:`patches.merge`), and the number of points in those cells.
 
     On the CPU, the torch thread count becomes that many worker threads, each running
     batches of at most ``BATCH_PATCHES`` patches with single-threaded ops (see there); the
@@ -117,9 +130,14 @@ def _model_pass(xyz: FloatArray, *, model: nn.Module, device: str, memory_mb: fl
     seeds = voxel_seeds(xyz, max(1, math.ceil(SEEDS_PER_POINT * len(xyz))))
     threads = torch.get_num_threads()
     workers = threads if device == "cpu" else 1
-    patches = make_patches(xyz, seeds, k=k, tree=cKDTree(xyz), workers=threads)
+    if region is None:
+        kept, served = np.arange(len(seeds)), len(xyz)
+    else:
+        cells = region_cells(xyz, seeds, region, workers=threads)
+        kept, served = cells.kept, int(cells.served.sum())
+    patches = make_patches(xyz, seeds[kept], k=k, tree=cKDTree(xyz), workers=threads)
     batch = batch_size(k, workers=workers, memory_mb=memory_mb, device=device)
-    chunks = [patches.points[start:start + batch] for start in range(0, len(seeds), batch)]
+    chunks = [patches.points[start:start + batch] for start in range(0, len(kept), batch)]
     if workers == 1:
         outputs = [_forward(model, device, chunk) for chunk in chunks]
     else:
@@ -129,22 +147,24 @@ def _model_pass(xyz: FloatArray, *, model: nn.Module, device: str, memory_mb: fl
                 outputs = list(pool.map(partial(_forward, model, device), chunks))
         finally:
             torch.set_num_threads(threads)
-    return merge(np.concatenate(outputs), patches, xyz[seeds], workers=threads)
+    return merge(np.concatenate(outputs), patches, xyz[seeds], cells=kept, workers=threads), served
 
 
-def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
-             weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
-             memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
+def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = None,
+             target_count: int | None = None, device: str = "cpu", weights: PathLikeStr | None = None,
+             threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
-    target_count defaults to round(ratio·N). Deterministic for fixed inputs and threads.
+    target_count defaults to round(ratio·N). region: (N,) bool, the points whose
+    surroundings are wanted (a tile's core): only the cells serving them are upsampled, to
+    round((ratio − 1)·R) points per pass, R the points in those cells; refused with
+    target_count. Deterministic for fixed inputs and threads.
     memory_mb bounds the activations of the inference batches in flight; threads sets
     ``torch.set_num_threads`` (default: leave torch's setting), which on the CPU is the
     number of inference worker threads. device "auto": CUDA when available, else the CPU.
     """
-    xyz, total = _check(xyz, ratio, target_count, threads, memory_mb)
-    want = total - len(xyz)
-    if want == 0:
+    xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region)
+    if total == len(xyz) or (region is not None and not region.any()):
         return np.empty((0, 3), dtype=np.float64)
     import torch
 
@@ -154,12 +174,20 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
     up = get_upsampler(model)
-    merged = _model_pass(xyz, model=net, device=device, memory_mb=memory_mb, patch_size=up.patch_size)
-    first = pick(merged, min(want, (up.ratio - 1) * len(xyz)), seed=seed)
+    merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
+                                 patch_size=up.patch_size)
+    want = total - len(xyz) if region is None else round((ratio - 1) * served)
+    first = pick(merged, min(want, (up.ratio - 1) * served), seed=seed)
     if len(first) == want:
         return first
-    rest = generate(np.concatenate([xyz, first]), target_count=total, device=device, weights=weights,
-                    seed=seed + 1, memory_mb=memory_mb, model=model)
+    grown = np.concatenate([xyz, first])
+    again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model)
+    if region is None:
+        rest = again(grown, target_count=total)
+    else:  # a new point is in the region when its nearest input point is
+        _, nearest = cKDTree(xyz).query(first)
+        rest = again(grown, max(1.0, ratio * served / (served + len(first))),
+                     region=np.concatenate([region, region[nearest]]))
     return np.concatenate([first, rest])
 
 

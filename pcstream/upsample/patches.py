@@ -4,7 +4,8 @@ Seeds: one per occupied voxel of a grid sized so that about ``seed_count`` voxel
 occupied (O(N log N), unlike FPS over a whole tile). Patches: the K nearest neighbours of
 each seed, normalised to the unit sphere. Merge: a patch keeps only the outputs inside
 its seed's Voronoi cell (nearest seed == its seed), so every region is produced by exactly
-one patch; :func:`pick` then thins or tops up to the wanted count.
+one patch; :func:`pick` then thins or tops up to the wanted count. :func:`region_cells`
+picks the cells worth running when only part of the cloud (a tile's core) is wanted.
 """
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray
 
-__all__ = ["Patches", "Merged", "voxel_seeds", "voxel_seeds_at", "make_patches", "merge", "pick",
-           "SEEDS_PER_POINT"]
+__all__ = ["Patches", "Merged", "Cells", "voxel_seeds", "voxel_seeds_at", "region_cells", "make_patches", "merge",
+           "pick", "SEEDS_PER_POINT"]
 
 SEEDS_PER_POINT = 3.0 / 256.0  # PU-GAN's patch_num_ratio = 3 for 256-point patches
 
@@ -36,6 +37,14 @@ class Merged(NamedTuple):
 
     own: FloatArray
     spare: FloatArray
+
+
+class Cells(NamedTuple):
+    """kept: (S',) int64 sorted positions in ``seeds`` of the cells that serve a region;
+    served: (N,) bool, the points whose nearest seed is a kept one."""
+
+    kept: IntArray
+    served: np.ndarray
 
 
 def _voxel_groups(xyz: FloatArray, size: float) -> tuple[IntArray, int]:
@@ -92,6 +101,22 @@ def voxel_seeds_at(xyz: FloatArray, size: float) -> IntArray:
     return np.sort(order[first])
 
 
+def region_cells(xyz: FloatArray, seeds: IntArray, region: np.ndarray, *, workers: int = 1) -> Cells:
+    """xyz: (N, 3) float64, seeds: (S,) int64 indices, region: (N,) bool → the cells to run.
+
+    Kept: the nearest and the second-nearest seed of every region point. The nearest seed's
+    cell holds the point; the second-nearest's cell is the one across the nearest boundary,
+    whose outputs can land next to the point where the region ends inside a cell of no
+    region point. ``workers``: threads of the query.
+    """
+    seed_tree = cKDTree(xyz[seeds])
+    k = min(2, len(seeds))
+    _, near = seed_tree.query(xyz[region], k=k, workers=workers)
+    kept = np.unique(np.asarray(near, dtype=np.int64))
+    _, owner = seed_tree.query(xyz, workers=workers)
+    return Cells(kept, np.isin(owner, kept))
+
+
 def make_patches(xyz: FloatArray, seeds: IntArray, *, k: int, tree: cKDTree | None = None,
                  workers: int = 1) -> Patches:
     """xyz: (N, 3) float64, seeds: (S,) → the K-NN patch of each seed, unit-sphere normalised.
@@ -108,16 +133,19 @@ def make_patches(xyz: FloatArray, seeds: IntArray, *, k: int, tree: cKDTree | No
     return Patches((pts / scale[:, None, None]).astype(np.float32), centre, scale, seeds)
 
 
-def merge(outputs: np.ndarray, patches: Patches, seed_xyz: FloatArray, *, workers: int = 1) -> Merged:
+def merge(outputs: np.ndarray, patches: Patches, seed_xyz: FloatArray, *, cells: IntArray | None = None,
+          workers: int = 1) -> Merged:
     """outputs: (S, M, 3) unit-sphere model outputs → de-normalised, split by cell ownership.
 
-    seed_xyz: (S, 3) float64 seed coordinates, in the patches' order; ``workers``: threads
-    of the nearest-seed query.
+    seed_xyz: (C, 3) float64 coordinates of all the seeds that split space into cells;
+    cells: (S,) int64 each patch's cell (its row in ``seed_xyz``), default ``arange(S)``
+    (C = S, patches in the seeds' order). ``workers``: threads of the nearest-seed query.
     """
+    cells = np.arange(len(outputs)) if cells is None else cells
     world = outputs.astype(np.float64) * patches.scale[:, None, None] + patches.centre[:, None]
     flat = world.reshape(-1, 3)
     _, owner = cKDTree(seed_xyz).query(flat, workers=workers)
-    mine = owner == np.repeat(np.arange(len(seed_xyz)), outputs.shape[1])
+    mine = owner == np.repeat(cells, outputs.shape[1])
     return Merged(flat[mine], flat[~mine])
 
 

@@ -4,12 +4,14 @@ Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path or trai
 checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
 "punet"). The tile's thread share is the number of inference workers. torch is imported
-only when a tile actually runs.
+only when a tile actually runs. Only the patches serving the core run (``region=ctx.core``):
+PU-Net's work follows the core, not core + halo.
 
 Halo: a core point's generated neighbours come from the patch of a seed within about one
 Voronoi-cell radius of it (a cell holds ~256/3 points: radius √(85/π)·s ≈ 5.2·s on a
 surface of spacing s), and that patch spans its 256 nearest points (radius √(256/π)·s ≈
-9·s). 5.2 + 9 ≈ 14·s, rounded up to 16·s.
+9·s). 5.2 + 9 ≈ 14·s, rounded up to 16·s; a core point's second-nearest seed (whose patch
+also runs) lies about one cell radius further out, its outputs in the core are few.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
     from pcstream.upsample.infer import generate
 
     o = ctx.options
-    new = generate(xyz, float(o.get("ratio", 4.0)), device=str(o.get("device", "cpu")),
+    new = generate(xyz, float(o.get("ratio", 4.0)), region=ctx.core, device=str(o.get("device", "cpu")),
                    weights=o.get("weights"), threads=ctx.threads, seed=int(o.get("seed", 0)),
                    memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")))
     return StageResult(generated=new)
