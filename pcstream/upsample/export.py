@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["export", "plot_curve", "read_log"]
+__all__ = ["export", "plot_curve", "read_log", "git_commit"]
 
 
 def read_log(log_csv: Path) -> list[dict[str, str]]:
@@ -54,7 +54,8 @@ def plot_curve(log_csv: Path) -> Path | None:
     return png
 
 
-def _git_commit() -> str:
+def git_commit() -> str:
+    """HEAD of the checkout this module runs from, or "unknown"."""
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                              cwd=Path(__file__).resolve().parent)
@@ -76,7 +77,7 @@ def export(checkpoint: Path, weights_dir: Path, *, log_csv: Path, name: str = "p
     pt = weights_dir / f"{name}.pt"
     torch.save(weights, pt.with_suffix(".partial"))
     pt.with_suffix(".partial").replace(pt)
-    rows = read_log(log_csv)
+    rows = [r for r in read_log(log_csv) if int(r["step"]) <= int(state["step"])]
     val = [(int(r["step"]), float(r["val_cd"])) for r in rows if not math.isnan(float(r["val_cd"]))]
     cfg: dict[str, Any] = state["config"]
     card = {
@@ -88,7 +89,7 @@ def export(checkpoint: Path, weights_dir: Path, *, log_csv: Path, name: str = "p
         "final_train": {"chamfer": _final(rows, "chamfer"), "emd": _final(rows, "emd"),
                         "repulsion": float(rows[-1]["repulsion"]) if rows else None},
         "validation_cd": {"step": val[-1][0], "cd": val[-1][1]} if val else None,
-        "git_commit": _git_commit(),
+        "git_commit": state.get("git_commit") or git_commit(),
         "data": cfg["data"], "config": cfg["train"], "config_path": cfg.get("config_path"),
     }
     (weights_dir / f"{name}.json").write_text(json.dumps(card, indent=2) + "\n")

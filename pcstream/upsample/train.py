@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
-from pcstream.upsample.export import export, plot_curve
+from pcstream.upsample.export import export, git_commit, plot_curve
 from pcstream.upsample.losses import chamfer, emd, repulsion
 from pcstream.upsample.registry import build_model
 
@@ -147,12 +147,13 @@ def _loop(cfg: Mapping[str, Any], model: torch.nn.Module, opt: torch.optim.Optim
     steps, every = int(t["steps"]), float(t["checkpoint_minutes"]) * 60.0
     last_ckpt = time.monotonic()
     start = time.monotonic() - wall
+    commit = git_commit()  # of the code this run trains with, recorded in every checkpoint
 
     def checkpoint() -> None:
         _save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(),
                           "numpy_rng": rng.bit_generator.state,
                           "torch_rng": torch.get_rng_state(), "step": step,
-                          "wall_s": time.monotonic() - start, "config": dict(cfg)})
+                          "wall_s": time.monotonic() - start, "config": dict(cfg), "git_commit": commit})
         plot_curve(Path(t["log_csv"]))
 
     while step < steps:
