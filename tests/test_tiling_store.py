@@ -8,7 +8,8 @@ import pytest
 
 from pcstream.io.points import PointChunk
 from pcstream.tiling.grid import TileGrid
-from pcstream.tiling.store import TileStore, create_store, read_marker, read_result, write_points, write_result
+from pcstream.tiling.store import (TileStore, create_store, prefetched, read_marker, read_result, write_points,
+                                   write_result)
 
 DIMS = {"intensity": np.dtype("u2"), "classification": np.dtype("u1"), "normal": np.dtype(("f8", (3,)))}
 
@@ -113,3 +114,17 @@ def test_prefetched_yields_every_chunk_in_order_and_passes_errors_on() -> None:
     assert len(next(got)) == 7
     with pytest.raises(OSError, match="disk gone"):
         next(got)
+
+
+def test_read_ahead_decodes_the_attributes_off_the_callers_thread(shared) -> None:
+    from pcstream.io import open_reader
+
+    path = shared("las", "autzen_trim_7.las")
+    with open_reader(path) as reader:
+        fresh = next(reader.chunks(5_000))
+        assert fresh.attrs.deferred()  # LAS chunks arrive with their attributes deferred
+        chunks = list(prefetched(reader.chunks(5_000)))
+    assert all(not c.attrs.deferred() for c in chunks)
+    with open_reader(path) as reader:
+        for ahead, plain in zip(chunks, reader.chunks(5_000)):
+            assert all(np.array_equal(ahead.attrs[k], plain.attrs[k]) for k in plain.attrs)

@@ -96,6 +96,11 @@ class Columns(MutableMapping[str, np.ndarray]):
         """Names of the columns not decoded yet."""
         return [k for k, v in self._data.items() if isinstance(v, Deferred)]
 
+    def decode(self) -> None:
+        """Decode every deferred column now (e.g. in a read-ahead thread, off the caller's)."""
+        if self.deferred():
+            self._decode_pending()
+
     def _decode_pending(self) -> None:
         """Decode every deferred column, :data:`DECODE_BLOCK` rows at a time, so that each block
         of a shared record buffer is read from memory once however many columns it holds."""

@@ -39,7 +39,7 @@ import numpy as np
 import zarr
 
 from pcstream._typing import BoolArray, FloatArray, IntArray
-from pcstream.io.points import PointChunk
+from pcstream.io.points import Columns, PointChunk
 from pcstream.tiling.grid import TileGrid
 
 __all__ = ["TileData", "TileStore", "create_store", "write_points", "write_result", "read_result", "read_marker",
@@ -258,14 +258,23 @@ def _read_exactly(fd: int, buffer: memoryview, offset: int) -> None:
         buffer, offset = buffer[got:], offset + got
 
 
+def _next_decoded(chunks: Iterator[PointChunk]) -> PointChunk | None:
+    chunk = next(chunks, None)
+    if chunk is not None:
+        if isinstance(chunk.attrs, Columns):  # the tiler reads every attribute: decode them here, ahead
+            chunk.attrs.decode()
+    return chunk
+
+
 def prefetched(chunks: Iterator[PointChunk]) -> Iterator[PointChunk]:
-    """``chunks``, each read in a background thread while the previous one is processed (the
-    readers' decoding, lazrs included, releases the GIL). One chunk ahead, no more."""
+    """``chunks``, each read and fully decoded (attributes too) in a background thread while
+    the previous one is processed (the readers' decoding, lazrs included, releases the GIL).
+    One chunk ahead, no more."""
     chunks = iter(chunks)
     with ThreadPoolExecutor(1, thread_name_prefix="pcstream-read") as pool:
-        ahead = pool.submit(next, chunks, None)
+        ahead = pool.submit(_next_decoded, chunks)
         while (chunk := ahead.result()) is not None:
-            ahead = pool.submit(next, chunks, None)
+            ahead = pool.submit(_next_decoded, chunks)
             yield chunk
 
 
