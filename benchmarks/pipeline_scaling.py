@@ -14,14 +14,18 @@ and flat in the size; a 1 M-point input gives its ~4 M-point output within 5 min
     python benchmarks/pipeline_scaling.py [--sizes 0.25 1 4] [--files lone-star las_with_several_extra_byte_bloc]
         [--memory 1GiB 1.6GiB] [--force]
 
-The full matrix (3 sizes x 2 files x 2 budgets) takes about 1.5 h on 2 cores. Refuses to run
-while the machine is loaded (1-minute load > 0.5); --force runs anyway and records nothing.
+The full matrix (3 sizes x 2 files x 2 budgets) takes about 1.5 h on 2 cores. A run that
+fails is recorded as a row with its error (the job's last message) and the matrix goes on;
+the results file is rewritten after every row, so an interrupted matrix keeps what it
+measured (--out names it, default pipeline_scaling). Refuses to run while the machine is
+loaded (1-minute load > 0.5); --force runs anyway and records nothing.
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -70,8 +74,14 @@ def _row(name: str, result: dict, memory: str) -> dict:
             "summed_peak_MiB": result["total_peak_mib"]}
 
 
+def _failed(name: str, points: int, memory: str, exc: subprocess.CalledProcessError) -> dict:
+    lines = [line for line in (exc.stderr or "").strip().splitlines() if line.strip()]
+    return {"file": name, "points": points, "budget": memory, "error": lines[-1] if lines else f"exit {exc.returncode}"}
+
+
 def _verdicts(rows: list[dict]) -> list[str]:
-    lines = []
+    lines = [f"{r['file']} {r['points']:,} @ {r['budget']}: FAILED: {r['error']}" for r in rows if "error" in r]
+    rows = [r for r in rows if "error" not in r]
     for (name, memory) in sorted({(r["file"], r["budget"]) for r in rows}):
         group = {round(r["points"] / 1e6, 2): r for r in rows if r["file"] == name and r["budget"] == memory}
         if 1.0 in group and 4.0 in group:
@@ -90,18 +100,24 @@ def main() -> None:
     parser.add_argument("--sizes", type=float, nargs="+", default=[0.25, 1.0, 4.0], help="input sizes, M points")
     parser.add_argument("--files", nargs="+", choices=list(FILES), default=list(FILES))
     parser.add_argument("--memory", nargs="+", default=["1GiB", "1.6GiB"])
+    parser.add_argument("--out", default="pipeline_scaling", help="results name under benchmarks/results/")
     parser.add_argument("--force", action="store_true", help="run on a loaded machine (a smoke run: nothing recorded)")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
-    rows = []
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.files:
             for size in args.sizes:
                 src = build_input(DATA / FILES[name], round(size * 1e6), Path(tmp) / f"{name}_{size}M.las")
                 for memory in args.memory:
-                    result = run_measured(RUN.format(src=str(src), dst=str(Path(tmp) / "out.las"), memory=memory))
-                    rows.append(_row(name, result, memory))
+                    try:
+                        result = run_measured(RUN.format(src=str(src), dst=str(Path(tmp) / "out.las"), memory=memory))
+                        rows.append(_row(name, result, memory))
+                    except subprocess.CalledProcessError as exc:
+                        rows.append(_failed(name, round(size * 1e6), memory, exc))
                     print(table(rows[-1:], list(rows[-1])), flush=True)
+                    if not args.force:
+                        save(args.out, rows, load, {"sources": list(FILES.values()), "complete": False})
                 src.unlink()
     columns = list(dict.fromkeys(k for row in rows for k in row))
     print(table(rows, columns))
@@ -110,7 +126,7 @@ def main() -> None:
     if args.force:
         print(f"forced run (load {load:.2f} at start, {load_end:.2f} at end): not recorded")
         return
-    print(save("pipeline_scaling", rows, load, {"sources": list(FILES.values()), "load_average_at_end": load_end}))
+    print(save(args.out, rows, load, {"sources": list(FILES.values()), "complete": True, "load_average_at_end": load_end}))
 
 
 if __name__ == "__main__":

@@ -1,18 +1,23 @@
 """Memory: the job's summed peak RSS stays under --memory and flat in the input size; a budget
-that cannot hold one minimal tile is refused before any work."""
+that cannot hold one minimal tile is refused before any work; the plan counts per-thread
+working memory; a worker the nanny keeps killing ends the run with an actionable error
+instead of distributed's KilledWorker."""
 from __future__ import annotations
 
 import json
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pcstream.engine import RunOptions
-from pcstream.engine.plan import MIB, make_plan, survey
-from pcstream.errors import InputError
+from pcstream.engine.plan import MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
+from pcstream.engine.schedule import executor
+from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
 from pcstream.testing import replicate
 
@@ -58,3 +63,48 @@ def test_a_budget_below_one_minimal_tile_is_refused_naming_what_it_needs(shared)
     assert 200 < need < 1024
     plan = make_plan(sv, stages, RunOptions(stages=("none",), memory=f"{need + 1}MiB", workers=1, threads=1), cores=2)
     assert plan.est_total <= plan.budget and len(plan.tasks) >= 1
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "data" / "part_scan.laz"
+
+
+@pytest.mark.parametrize("memory", ["1GiB", "2GiB"])
+def test_punet_plans_count_each_compute_threads_inference_batch(memory: str) -> None:
+    options = RunOptions(memory=memory, stages=("tpdn", "punet"))
+    stages = [get_stage(s) for s in options.stages]
+    plan = make_plan(survey([str(EXAMPLE)]), stages, options, cores=2)
+    thread_bytes = get_stage("punet").thread_bytes
+    assert thread_bytes >= 32 * MIB
+    assert plan.task_fixed == int(thread_bytes * plan.task_threads)
+    rows_part = plan.threads * plan.est_rows * plan.task_bytes_per_row
+    assert plan.est_worker == int(plan.worker_fixed + plan.threads * plan.task_fixed + rows_part)
+    assert plan.est_total <= plan.budget * SAFETY
+    # the nanny kills past each worker's share of the budget, above the estimate
+    kill = plan.memory_limit * TERMINATE_FRACTION
+    assert plan.est_worker < kill and plan.client_bytes + plan.workers * kill <= plan.budget + plan.workers
+
+
+def test_thread_memory_makes_the_largest_task_smaller() -> None:
+    options = RunOptions(memory="1GiB", stages=("punet",), workers=1, threads=1)
+    sv = survey([str(EXAMPLE)])
+    punet = get_stage("punet")
+    with_threads = make_plan(sv, [punet], options, cores=2)
+    without = make_plan(sv, [replace(punet, thread_bytes=0.0)], options, cores=2)
+    assert with_threads.task_threads == without.task_threads == 2
+    assert with_threads.est_worker > without.est_worker - 1 or with_threads.est_rows < without.est_rows
+    assert with_threads.task_fixed == 2 * punet.thread_bytes and without.task_fixed == 0
+
+
+def test_a_memory_too_small_for_the_inference_batches_is_refused_up_front() -> None:
+    options = RunOptions(memory="400MiB", stages=("punet",))
+    with pytest.raises(InputError, match=r"too small .* needs at least"):
+        make_plan(survey([str(EXAMPLE)]), [get_stage("punet")], options, cores=2)
+
+
+def test_a_task_over_the_memory_limit_fails_with_an_actionable_error(tmp_path: Path) -> None:
+    limit = 300 * MIB
+    with executor("local", workers=1, threads=1, memory_limit=limit, retries=0, store=tmp_path) as ex:
+        small = dict(ex.map(np.ones, [1_000], keys=["small"]))
+        assert small[1_000].shape == (1_000,)
+        with pytest.raises(ProcessingError, match=r"died every time .* 300 MiB memory limit.* larger --memory"):
+            list(ex.map(np.ones, [80_000_000], keys=["hog"]))  # 610 MiB of float64

@@ -88,6 +88,6 @@ def test_the_bundled_example_plan_counts_halo_rows_and_fits_its_memory() -> None
     options = RunOptions(memory="1GiB", stages=("tpdn", "punet"))
     plan = make_plan(survey([str(EXAMPLE)]), [get_stage(s) for s in options.stages], options, cores=2)
     assert plan.est_worker <= plan.memory_limit and plan.est_total <= plan.budget
-    assert plan.halo_fraction < 1.5  # was +1007 % with 145 tasks
+    assert plan.halo_fraction < 2.0  # was +1007 % with 145 tasks (+157 % since PU-Net's batches are counted)
     assert 1 <= len(plan.tasks) <= 16
     assert int(plan.counts.sum()) == 102_500

@@ -9,7 +9,7 @@ nannies and the forkserver; worker: a worker process with the stages' imports (t
 open3d); client work: the largest of one read chunk with its halo copies (tiling), the
 sort pass's slab and one tile output (stitching); task: the rows of one tile (core + halo)
 times the bytes one row costs in a task (its stored columns, copies, the stages'
-``bytes_per_point``). The fixed costs were measured on this project's machine (VmHWM):
+``bytes_per_point``), plus the stages' ``thread_bytes`` for each of its compute threads. The fixed costs were measured on this project's machine (VmHWM):
 interpreter + numpy/scipy/zarr/pcstream 75 MiB, + distributed 95 MiB; a LocalCluster
 worker with pcstream imported 97 MiB; the client after starting two workers 60 MiB
 (+ 13 MiB forkserver); importing torch adds 178 MiB, open3d 62 MiB (kept with margin).
@@ -53,6 +53,9 @@ READ_OVERHEAD_BYTES = 64  # the reader's own buffers per chunk point (laspy raw 
 # A task holds ~4 (its rows as read, Zarr's read buffer, the kept core, the result records).
 CHUNK_ROWS, STITCH_ROWS, TASK_ROWS = 6, 3, 4
 SORT_BYTES = 2 * SLAB_BYTES  # the sort pass: its slab and Zarr's copy of the chunks being written
+# distributed's nanny kills a worker whose RSS passes this fraction of its memory_limit
+# (distributed.worker.memory.terminate, which the scheduler module sets to this value).
+TERMINATE_FRACTION = 0.95
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ class TaskSpec(NamedTuple):
     part: int
     parts: int
 
+    def __str__(self) -> str:
+        return f"tile {self.tile}" + (f" part {self.part + 1}/{self.parts}" if self.parts > 1 else "")
+
 
 @dataclass(frozen=True)
 class Plan:
@@ -105,6 +111,7 @@ class Plan:
     task_threads: int
     chunk_points: int
     task_bytes_per_row: float
+    task_fixed: int  # bytes of one task whatever its rows: the stages' thread_bytes x its compute threads
     worker_fixed: int
     client_bytes: int
     memory_limit: int  # per worker process, bytes
@@ -123,7 +130,7 @@ class Plan:
     @property
     def est_worker(self) -> int:
         """Estimated peak of one worker process: fixed cost + its threads' largest tasks."""
-        return int(self.worker_fixed + self.threads * self.est_rows * self.task_bytes_per_row)
+        return int(self.worker_fixed + self.threads * (self.task_fixed + self.est_rows * self.task_bytes_per_row))
 
     @property
     def est_total(self) -> int:
@@ -260,6 +267,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     density = max(sv.count, 1) / area
     imports = sum(IMPORT_MIB.get(m, 0) for m in {m for s in stages for m in s.imports}) * MIB
     task_bpp = TASK_ROWS * sv.row_bytes + max((s.bytes_per_point for s in stages), default=0.0)
+    thread_bytes = max((s.thread_bytes for s in stages), default=0.0)
     sync = options.scheduler == "sync"
     worker_fixed = WORKER_MIB * MIB + imports
     client_fixed = CLIENT_MIB * MIB + (imports if sync else 0)
@@ -274,13 +282,19 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     else:
         configs = _configs(cores, options.workers, options.threads)
     min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
+
+    def task_fixed(w: int, t: int) -> float:
+        return thread_bytes * max(1, cores // (w * t))
+
     fits = []
     for w, t in configs:
-        per_task = (free - client_work - (0 if sync or cluster else w * worker_fixed)) / (w * t)
+        workers_fixed = 0 if sync or cluster else w * worker_fixed
+        per_task = (free - client_work - workers_fixed) / (w * t) - task_fixed(w, t)
         if per_task / task_bpp >= min_rows:
             fits.append((w, t, per_task / task_bpp))
     if not fits:
-        need = (client_fixed + client_work + (0 if sync else worker_fixed) + min_rows * task_bpp) / SAFETY
+        need = min(client_fixed + client_work + (0 if sync or cluster else w * worker_fixed)
+                   + w * t * (min_rows * task_bpp + task_fixed(w, t)) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
@@ -305,13 +319,20 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
-    task_bytes = out_rows * task_bpp
+    fixed = int(task_fixed(workers, threads))
+    task_bytes = out_rows * task_bpp + fixed
     # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
     client_bytes = int(client_fixed + client_work + (task_bytes if sync else 0))
-    worker_bytes = int(worker_fixed + threads * rows_max * task_bpp)
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 0 if sync else workers, threads, max(1, cores // (workers * threads)), chunk_points, task_bpp,
-                worker_fixed, client_bytes, 0 if sync else worker_bytes, budget)
+                fixed, worker_fixed, client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
+
+
+def _memory_limit(budget: int, client_bytes: int, workers: int) -> int:
+    """Each worker's ``memory_limit``: the nanny kills it only past its share of the whole
+    budget (the plan keeps the estimate under SAFETY of it, so the difference is the margin
+    for a task whose memory the model underestimates)."""
+    return int((budget - client_bytes) / workers / TERMINATE_FRACTION)
 
 
 def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, float]:

@@ -2,7 +2,10 @@
 
 The LocalCluster runs ``plan.workers`` worker processes (each with a nanny, which lives in
 this process: the nanny enforces ``memory_limit`` and restarts a worker that exceeds it),
-``plan.threads`` threads each, the scheduler in-process and no dashboard. A remote
+``plan.threads`` threads each, the scheduler in-process and no dashboard. Workers neither
+spill nor pause: a task's results go to the tile store, not to worker memory, so the only
+memory action left is the nanny's kill at ``TERMINATE_FRACTION`` of the limit (a paused
+worker whose allocator keeps its freed pages would wait for ever). A remote
 scheduler must serve workers running the same pcstream version that can see the tile
 store's path; both are checked before any work is submitted.
 """
@@ -16,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from pcstream import __version__
-from pcstream.errors import InputError
+from pcstream.errors import InputError, ProcessingError
+from pcstream.engine.plan import MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm
 
 __all__ = ["Executor", "executor", "remote_shape", "CONNECT_TIMEOUT_S"]
@@ -35,18 +39,23 @@ def _isdir(path: str) -> bool:
 
 
 class Executor:
-    """Runs one function over many items; yields (item, result) as tasks complete."""
+    """Runs one function over many items; yields (item, result) as tasks complete.
 
-    def __init__(self, client: Any = None, retries: int = 0) -> None:
+    memory_limit: the workers' limit in bytes (0: unknown), for the message when a task's
+    worker keeps dying.
+    """
+
+    def __init__(self, client: Any = None, retries: int = 0, memory_limit: int = 0) -> None:
         self.client = client
         self.retries = retries
+        self.memory_limit = memory_limit
 
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
         if self.client is None:
             for item in items:
                 yield item, fn(*args, item)
             return
-        from distributed import as_completed
+        from distributed import KilledWorker, as_completed
 
         futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False): item
                    for item, key in zip(items, keys)}
@@ -55,6 +64,8 @@ class Executor:
                 exc = future.exception()
                 for other in futures:
                     other.cancel()
+                if isinstance(exc, KilledWorker):
+                    raise ProcessingError(_killed_message(futures[future], self.memory_limit)) from exc
                 raise exc
             yield futures[future], future.result()
             future.release()
@@ -66,6 +77,13 @@ class Executor:
             for address, value in self.client.run(vm_hwm).items():
                 peaks[f"worker {address}"] = value
         return peaks
+
+
+def _killed_message(item: Any, memory_limit: int) -> str:
+    limit = (f"past {TERMINATE_FRACTION:.0%} of its {memory_limit / MIB:,.0f} MiB memory limit"
+             if memory_limit else "past its memory limit")
+    return (f"{item}: the worker running it died every time it was tried (killed {limit}, or it "
+            f"crashed); rerun with a larger --memory, or a smaller --tile-points so each task holds fewer points")
 
 
 def _connect(address: str) -> Any:
@@ -120,14 +138,18 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
         finally:
             client.close()
         return
+    import dask
     from distributed import Client, LocalCluster
 
-    # the workers' scratch space lives in the tile store, so it goes when the store does
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
-                           memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
-                           local_directory=str(store / "dask-worker-space"))
-    try:
-        with Client(cluster, set_as_default=False) as client:
-            yield Executor(client, retries)
-    finally:
-        cluster.close(timeout=10)
+    memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+              "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
+    with dask.config.set(memory):
+        # the workers' scratch space lives in the tile store, so it goes when the store does
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
+                               memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
+                               local_directory=str(store / "dask-worker-space"))
+        try:
+            with Client(cluster, set_as_default=False) as client:
+                yield Executor(client, retries, memory_limit)
+        finally:
+            cluster.close(timeout=10)

@@ -209,21 +209,17 @@ def load_task(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.n
     return store, points, origin, owns
 
 
-def _where(spec: TaskSpec) -> str:
-    return f"tile {spec.tile}" + (f" part {spec.part + 1}/{spec.parts}" if spec.parts > 1 else "")
-
-
 def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
     """The partial global statistic of stage ``stage_index`` on this task's core points."""
     _, points, origin, owns = load_task(cfg, spec)
     stages = [get_stage(name) for name in cfg.stages]
-    points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], _where(spec))
+    points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], str(spec))
     elig = eligible(points, cfg.classes)
     stage = stages[stage_index]
     assert stage.global_stat is not None
     ctx = StageContext(core=points.core[elig], spacing=cfg.spacing,
                        options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
-    return _guarded(stage.name, _where(spec), stage.global_stat.partial, points.local[elig],
+    return _guarded(stage.name, str(spec), stage.global_stat.partial, points.local[elig],
                     {k: v[elig] for k, v in points.attrs.items()}, ctx)
 
 
@@ -236,7 +232,7 @@ def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
     log: list[dict[str, Any]] = []
     scored: list[np.ndarray] | None = [] if cfg.scores else None
     n_core = int(points.core.sum())
-    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, _where(spec),
+    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, str(spec),
                           scored)
     kept = points.take(points.core)
     out = TileData(kept.gxyz, kept.attrs, np.zeros(len(kept.gxyz), bool), kept.source, kept.index)

@@ -81,6 +81,8 @@ class Stage:
     halo(spacing) -> the neighbourhood radius (coordinate units) the stage needs around a
     core point for its answer there to equal the untiled answer.
     bytes_per_point: peak working memory per input point (for the memory plan).
+    thread_bytes: peak working memory per compute thread, whatever the tile's size (e.g.
+    PU-Net's inference batch in flight on each thread).
     imports: heavy modules a worker must import to run it (for the fixed cost per process).
     uses_spacing: the stage reads ``ctx.spacing``, so the engine measures the dataset's exact
     median spacing before running it (an extra pass over the tiles).
@@ -91,6 +93,7 @@ class Stage:
     run: Callable[[FloatArray, dict[str, np.ndarray], StageContext], StageResult]
     halo: Callable[[float], float]
     bytes_per_point: float
+    thread_bytes: float = 0.0
     imports: tuple[str, ...] = ()
     global_stat: GlobalStat[Any] | None = None
     generates: bool = False

@@ -19,14 +19,18 @@ import numpy as np
 
 from pcstream._typing import FloatArray
 from pcstream.stages import Stage, StageContext, StageResult
+from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
+from pcstream.upsample.registry import get_upsampler
 
-__all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT"]
+__all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
 # coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB, rounded up. The model's
 # activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 1024.0
+# Each compute thread runs one inference batch at a time: its activations, whatever the tile.
+THREAD_BYTES = float(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT)
 
 
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
@@ -45,6 +49,7 @@ PUNET = Stage(
     run=_run,
     halo=lambda spacing: HALO_SPACINGS * spacing,
     bytes_per_point=BYTES_PER_POINT,
+    thread_bytes=THREAD_BYTES,
     imports=("torch",),
     generates=True,
 )
