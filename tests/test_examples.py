@@ -1,4 +1,5 @@
-"""Every script in examples/ runs, and the bundled example is what its script makes."""
+"""Every script in examples/ runs, and the bundled example is what its script makes (to the
+last raw unit)."""
 from __future__ import annotations
 
 import subprocess
@@ -16,7 +17,12 @@ def test_bundled_example_is_reproducible(tmp_path: Path) -> None:
     subprocess.run([sys.executable, str(EXAMPLES / "make_example.py"), str(out)], check=True, capture_output=True)
     made, bundled = laspy.read(out), laspy.read(EXAMPLES / "data" / "part_scan.laz")
     assert bundled.header.point_count == made.header.point_count > 50_000
-    for dim in ("X", "Y", "Z", "intensity", "point_source_id", "classification"):
+    # the generator's trigonometry goes through numpy's SIMD libm, whose last bit varies between
+    # numpy builds: a coordinate a hair from a rounding boundary may land one raw unit away
+    for dim in ("X", "Y", "Z"):
+        diff = np.abs(made[dim].astype(np.int64) - bundled[dim].astype(np.int64))
+        assert diff.max() <= 1 and np.count_nonzero(diff) <= made.header.point_count // 10_000, dim
+    for dim in ("intensity", "point_source_id", "classification"):
         assert np.array_equal(made[dim], bundled[dim]), dim
     assert bundled.header.parse_crs().to_epsg() == 32610
     assert (EXAMPLES / "data" / "part_scan.laz").stat().st_size < 1_000_000
