@@ -73,26 +73,30 @@ def test_punet_plans_count_each_compute_threads_inference_batch(memory: str) -> 
     options = RunOptions(memory=memory, stages=("tpdn", "punet"))
     stages = [get_stage(s) for s in options.stages]
     plan = make_plan(survey([str(EXAMPLE)]), stages, options, cores=2)
-    thread_bytes = get_stage("punet").thread_bytes
-    assert thread_bytes >= 32 * MIB
-    assert plan.task_fixed == int(thread_bytes * plan.task_threads)
-    rows_part = plan.threads * plan.est_rows * plan.task_bytes_per_row
-    assert plan.est_worker == int(plan.worker_fixed + plan.threads * plan.task_fixed + rows_part)
+    punet = get_stage("punet")
+    assert punet.thread_bytes >= 32 * MIB
+    rows = plan.est_rows
+    per_stage = [s.bytes_per_point * rows + s.thread_bytes * plan.task_threads for s in stages]
+    assert plan.task_bytes(rows) >= max(per_stage)  # the stages' working sets, one at a time
+    assert plan.est_worker == plan.worker_fixed + plan.threads * plan.task_bytes(rows)
     assert plan.est_total <= plan.budget * SAFETY
     # the nanny kills past each worker's share of the budget, above the estimate
     kill = plan.memory_limit * TERMINATE_FRACTION
     assert plan.est_worker < kill and plan.client_bytes + plan.workers * kill <= plan.budget + plan.workers
 
 
-def test_thread_memory_makes_the_largest_task_smaller() -> None:
-    options = RunOptions(memory="1GiB", stages=("punet",), workers=1, threads=1)
+def test_stages_working_sets_are_not_added_and_thread_memory_shrinks_tasks() -> None:
+    options = RunOptions(memory="1GiB", stages=("tpdn", "punet"), workers=1, threads=1)
     sv = survey([str(EXAMPLE)])
-    punet = get_stage("punet")
-    with_threads = make_plan(sv, [punet], options, cores=2)
-    without = make_plan(sv, [replace(punet, thread_bytes=0.0)], options, cores=2)
-    assert with_threads.task_threads == without.task_threads == 2
-    assert with_threads.est_worker > without.est_worker - 1 or with_threads.est_rows < without.est_rows
-    assert with_threads.task_fixed == 2 * punet.thread_bytes and without.task_fixed == 0
+    tpdn, punet = get_stage("tpdn"), get_stage("punet")
+    plan = make_plan(sv, [tpdn, punet], options, cores=2)
+    lighter = make_plan(sv, [tpdn, replace(punet, thread_bytes=0.0)], options, cores=2)
+    summed = make_plan(sv, [replace(tpdn, bytes_per_point=tpdn.bytes_per_point + punet.bytes_per_point,
+                                    thread_bytes=punet.thread_bytes, imports=punet.imports)], options, cores=2)
+    assert plan.task_threads == 2
+    assert plan.task_bytes(10_000) - lighter.task_bytes(10_000) <= 2 * punet.thread_bytes
+    assert summed.task_bytes(10_000) > plan.task_bytes(10_000)
+    assert summed.est_rows <= plan.est_rows <= lighter.est_rows
 
 
 def test_a_memory_too_small_for_the_inference_batches_is_refused_up_front() -> None:
@@ -101,10 +105,30 @@ def test_a_memory_too_small_for_the_inference_batches_is_refused_up_front() -> N
         make_plan(survey([str(EXAMPLE)]), [get_stage("punet")], options, cores=2)
 
 
+def _environ() -> dict[str, str | None]:
+    import os
+
+    return {name: os.environ.get(name) for name in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX", "OMP_NUM_THREADS")}
+
+
 def test_a_task_over_the_memory_limit_fails_with_an_actionable_error(tmp_path: Path) -> None:
     limit = 300 * MIB
     with executor("local", workers=1, threads=1, memory_limit=limit, retries=0, store=tmp_path) as ex:
+        # workers keep glibc's adaptive mmap threshold (no trim threshold), one arena, one BLAS thread
+        assert list(ex.client.run(_environ).values()) == [
+            {"MALLOC_TRIM_THRESHOLD_": None, "MALLOC_ARENA_MAX": "1", "OMP_NUM_THREADS": "1"}]
         small = dict(ex.map(np.ones, [1_000], keys=["small"]))
         assert small[1_000].shape == (1_000,)
         with pytest.raises(ProcessingError, match=r"died every time .* 300 MiB memory limit.* larger --memory"):
             list(ex.map(np.ones, [80_000_000], keys=["hog"]))  # 610 MiB of float64
+
+
+def test_a_plan_whose_halo_dominates_says_so() -> None:
+    sv = survey([str(EXAMPLE)])
+    stages = [get_stage("tpdn"), get_stage("punet")]
+    roomy = make_plan(sv, stages, RunOptions(memory="4GiB"), cores=2)
+    assert roomy.advice is None and "note:" not in roomy.describe()
+    cramped = make_plan(sv, stages, RunOptions(memory="4GiB", tile_points=3_000), cores=2)
+    assert cramped.halo_fraction > 2.0
+    assert cramped.advice is not None and "larger --memory" in cramped.advice
+    assert cramped.describe().endswith(f"note: {cramped.advice}")

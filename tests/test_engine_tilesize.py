@@ -85,9 +85,11 @@ def test_a_pair_that_fits_is_chosen_over_one_that_does_not() -> None:
 
 
 def test_the_bundled_example_plan_counts_halo_rows_and_fits_its_memory() -> None:
-    options = RunOptions(memory="1GiB", stages=("tpdn", "punet"))
+    # 2 GiB: since TPDn's measured 6 kB per point and PU-Net's batches are counted, 1 GiB leaves
+    # the default stages ~120 MiB per task (25 tiles, +308 % halo; the plan's advice says so)
+    options = RunOptions(memory="2GiB", stages=("tpdn", "punet"))
     plan = make_plan(survey([str(EXAMPLE)]), [get_stage(s) for s in options.stages], options, cores=2)
     assert plan.est_worker <= plan.memory_limit and plan.est_total <= plan.budget
-    assert plan.halo_fraction < 2.0  # was +1007 % with 145 tasks (+157 % since PU-Net's batches are counted)
+    assert plan.halo_fraction < 1.0  # was +1007 % with 145 tasks
     assert 1 <= len(plan.tasks) <= 16
     assert int(plan.counts.sum()) == 102_500

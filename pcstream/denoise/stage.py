@@ -16,11 +16,13 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
   so tiles match the untiled result up to rounding in the last bits of the limit.
 * radius: the search radius, ``radius`` spacings (≤ 10) → 10 s.
 
-bytes_per_point: tracemalloc peak on 100 000 points (camel, random sampling, σ 1 % + 5 %
-outliers), plus ~10 % for the k-d tree (C++ memory tracemalloc does not see): TPDn 2 558
-(2 911 before its one-query, flat-fan rewrite), SOR(20) 336, SOR(50) 816, radius 32 bytes
-per point. TPDn's (B, K) fan arrays are built in chunks of 65 536 points, so its figure
-falls somewhat for larger tiles.
+bytes_per_point: TPDn's is the growth of a process's peak RSS (VmHWM) over one call on
+30 000 and 75 000 points (autzen_trim and a lone-star crop, LAS scans): 5.3 kB per point on
+one thread, 5.7–5.9 kB on two (each thread's (B, K) fan arrays, built in chunks of 65 536
+points), rounded up to 6 kB. An earlier tracemalloc figure (2.6 kB, which misses the
+allocator's slack and C++ memory) let a 1 GiB lone-star plan's workers be killed. SOR and
+radius: tracemalloc peak on 100 000 points (camel, random sampling, σ 1 % + 5 % outliers)
+plus ~10 % for the k-d tree: SOR(20) 336, SOR(50) 816, radius 32 bytes per point.
 """
 from __future__ import annotations
 
@@ -60,7 +62,7 @@ TPDN = Stage(
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
     run=_tpdn_run,
     halo=lambda spacing: 20.0 * spacing,
-    bytes_per_point=2900.0,
+    bytes_per_point=6000.0,
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain),
     uses_spacing=True,
 )

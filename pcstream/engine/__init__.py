@@ -6,6 +6,7 @@ statistics first, then the stages) â†’ stitcher (+ scores file, explanations) â†
 """
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import time
@@ -33,6 +34,8 @@ from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
 from pcstream.tiling.store import TileStore, create_store, read_marker, write_points
+
+log = logging.getLogger("pcstream")
 
 __all__ = ["run", "RunOptions", "Plan", "summary"]
 
@@ -159,6 +162,8 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     sv = survey(paths)
     _check_request(sv, stages, opts, dst)
     plan = make_plan(sv, stages, opts, cluster=cluster)
+    if plan.advice and not opts.dry_run:
+        log.warning("%s", plan.advice)
     if opts.dry_run:
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}

@@ -8,8 +8,10 @@ client: the interpreter with distributed/zarr/scipy plus the in-process schedule
 nannies and the forkserver; worker: a worker process with the stages' imports (torch,
 open3d); client work: the largest of one read chunk with its halo copies (tiling), the
 sort pass's slab and one tile output (stitching); task: the rows of one tile (core + halo)
-times the bytes one row costs in a task (its stored columns, copies, the stages'
-``bytes_per_point``), plus the stages' ``thread_bytes`` for each of its compute threads. The fixed costs were measured on this project's machine (VmHWM):
+times the bytes one row costs in a task (its stored columns and their copies, plus the
+running stage's ``bytes_per_point``) plus that stage's ``thread_bytes`` for each of the
+task's compute threads, for the stage where this is largest (stages run one after the
+other, so their working sets do not add up). The fixed costs were measured on this project's machine (VmHWM):
 interpreter + numpy/scipy/zarr/pcstream 75 MiB, + distributed 95 MiB; a LocalCluster
 worker with pcstream imported 97 MiB; the client after starting two workers 60 MiB
 (+ 13 MiB forkserver); importing torch adds 178 MiB, open3d 62 MiB (kept with margin).
@@ -38,6 +40,7 @@ from pcstream.tiling.store import SLAB_BYTES, prefetched
 __all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
 
 MIB = 2**20
+HALO_ADVICE = 2.0  # past this many halo rows per owned point, the plan says that memory is short
 SAFETY = 0.85
 CLIENT_MIB = 150  # interpreter + distributed + pcstream, scheduler and nannies in-process, forkserver
 WORKER_MIB = 120  # one worker process with pcstream imported
@@ -110,8 +113,8 @@ class Plan:
     threads: int
     task_threads: int
     chunk_points: int
-    task_bytes_per_row: float
-    task_fixed: int  # bytes of one task whatever its rows: the stages' thread_bytes x its compute threads
+    # per stage: (bytes per row, bytes per compute thread) of a task while that stage runs
+    task_costs: tuple[tuple[float, float], ...]
     worker_fixed: int
     client_bytes: int
     memory_limit: int  # per worker process, bytes
@@ -130,7 +133,11 @@ class Plan:
     @property
     def est_worker(self) -> int:
         """Estimated peak of one worker process: fixed cost + its threads' largest tasks."""
-        return int(self.worker_fixed + self.threads * (self.task_fixed + self.est_rows * self.task_bytes_per_row))
+        return int(self.worker_fixed + self.threads * self.task_bytes(self.est_rows))
+
+    def task_bytes(self, rows: int) -> int:
+        """Estimated peak of one task holding ``rows`` rows: its most demanding stage."""
+        return int(max(per_row * rows + per_thread * self.task_threads for per_row, per_thread in self.task_costs))
 
     @property
     def est_total(self) -> int:
@@ -140,6 +147,15 @@ class Plan:
     def est_disk(self) -> int:
         """Temporary disk: the spill runs and the store (uncompressed upper bound)."""
         return int(2 * self.survey.count * (1 + self.halo_fraction) * self.survey.row_bytes)
+
+    @property
+    def advice(self) -> str | None:
+        """A warning when the budget forces tiles so small that the halo dominates, else None."""
+        if self.halo_fraction <= HALO_ADVICE:
+            return None
+        return (f"memory: under {self.budget / MIB:,.0f} MiB the tiles are small for their halo: halo copies add "
+                f"{self.halo_fraction:.0%} rows, so the stages repeat that much work; a larger --memory gives "
+                f"larger tiles and a faster run")
 
     def describe(self) -> str:
         """The plan as text (what ``--dry-run`` prints)."""
@@ -159,7 +175,7 @@ class Plan:
             f" MiB), limit {self.memory_limit / MIB:,.0f} MiB; client: {self.client_bytes / MIB:,.0f} MiB",
             f"memory total: estimated {self.est_total / MIB:,.0f} MiB of a {self.budget / MIB:,.0f} MiB budget",
             f"temporary disk: up to {self.est_disk / MIB:,.0f} MiB",
-        ]
+        ] + ([f"note: {self.advice}"] if self.advice else [])
         return "\n".join(lines)
 
 
@@ -266,8 +282,8 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     area = max(float(np.prod(np.subtract(sv.hi, sv.lo)[:2])), sv.spacing**2)
     density = max(sv.count, 1) / area
     imports = sum(IMPORT_MIB.get(m, 0) for m in {m for s in stages for m in s.imports}) * MIB
-    task_bpp = TASK_ROWS * sv.row_bytes + max((s.bytes_per_point for s in stages), default=0.0)
-    thread_bytes = max((s.thread_bytes for s in stages), default=0.0)
+    costs = tuple((TASK_ROWS * sv.row_bytes + s.bytes_per_point, s.thread_bytes) for s in stages) or (
+        (float(TASK_ROWS * sv.row_bytes), 0.0),)
     sync = options.scheduler == "sync"
     worker_fixed = WORKER_MIB * MIB + imports
     client_fixed = CLIENT_MIB * MIB + (imports if sync else 0)
@@ -283,18 +299,22 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         configs = _configs(cores, options.workers, options.threads)
     min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
 
-    def task_fixed(w: int, t: int) -> float:
-        return thread_bytes * max(1, cores // (w * t))
+    def task_threads(w: int, t: int) -> int:
+        return max(1, cores // (w * t))
+
+    def task_bytes(rows: float, w: int, t: int) -> float:
+        return max(per_row * rows + per_thread * task_threads(w, t) for per_row, per_thread in costs)
 
     fits = []
     for w, t in configs:
         workers_fixed = 0 if sync or cluster else w * worker_fixed
-        per_task = (free - client_work - workers_fixed) / (w * t) - task_fixed(w, t)
-        if per_task / task_bpp >= min_rows:
-            fits.append((w, t, per_task / task_bpp))
+        per_task = (free - client_work - workers_fixed) / (w * t)
+        rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
+        if rows_fit >= min_rows:
+            fits.append((w, t, rows_fit))
     if not fits:
         need = min(client_fixed + client_work + (0 if sync or cluster else w * worker_fixed)
-                   + w * t * (min_rows * task_bpp + task_fixed(w, t)) for w, t in configs) / SAFETY
+                   + w * t * task_bytes(min_rows, w, t) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
@@ -319,13 +339,11 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
-    fixed = int(task_fixed(workers, threads))
-    task_bytes = out_rows * task_bpp + fixed
+    largest_task = task_bytes(out_rows, workers, threads)
     # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
-    client_bytes = int(client_fixed + client_work + (task_bytes if sync else 0))
+    client_bytes = int(client_fixed + client_work + (largest_task if sync else 0))
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
-                0 if sync else workers, threads, max(1, cores // (workers * threads)), chunk_points, task_bpp,
-                fixed, worker_fixed, client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
+                0 if sync else workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed, client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
 
 
 def _memory_limit(budget: int, client_bytes: int, workers: int) -> int:

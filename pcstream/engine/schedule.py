@@ -5,7 +5,8 @@ this process: the nanny enforces ``memory_limit`` and restarts a worker that exc
 ``plan.threads`` threads each, the scheduler in-process and no dashboard. Workers neither
 spill nor pause: a task's results go to the tile store, not to worker memory, so the only
 memory action left is the nanny's kill at ``TERMINATE_FRACTION`` of the limit (a paused
-worker whose allocator keeps its freed pages would wait for ever). A remote
+worker whose allocator keeps its freed pages would wait for ever). Workers run with one
+malloc arena instead of distributed's malloc trim threshold (see :func:`worker_environ`). A remote
 scheduler must serve workers running the same pcstream version that can see the tile
 store's path; both are checked before any work is submitted.
 """
@@ -23,7 +24,7 @@ from pcstream.errors import InputError, ProcessingError
 from pcstream.engine.plan import MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm
 
-__all__ = ["Executor", "executor", "remote_shape", "CONNECT_TIMEOUT_S"]
+__all__ = ["Executor", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
 
 CONNECT_TIMEOUT_S = 5
 
@@ -119,6 +120,25 @@ def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int]:
     return len(workers), threads
 
 
+def worker_environ() -> dict[str, Any]:
+    """The environment the nannies give LocalCluster workers: distributed's default with
+    ``MALLOC_ARENA_MAX=1`` in place of ``MALLOC_TRIM_THRESHOLD_``.
+
+    Setting any glibc malloc threshold turns off its adaptive mmap threshold, so every large
+    temporary (PU-Net's activations, TPDn's neighbour arrays) is mmapped and page-faulted
+    afresh; without it, each thread's arena keeps its freed memory and a worker's RSS creeps
+    up task after task. One arena does neither: on a 40 000-point tile, TPDn then PU-Net three
+    times, peak RSS 603 MiB and 53.8 s, against 588 MiB and 71.0 s with distributed's trim
+    threshold and 888 MiB and 54 s with glibc's defaults. The BLAS/OpenMP thread counts stay
+    at 1: a task's compute threads are the plan's.
+    """
+    import dask
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return {**environ, "MALLOC_ARENA_MAX": 1}
+
+
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
              store: Path) -> Iterator[Executor]:
@@ -143,7 +163,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
 
     memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
               "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
-    with dask.config.set(memory):
+    with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ()}):
         # the workers' scratch space lives in the tile store, so it goes when the store does
         cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,

@@ -176,7 +176,8 @@ def _sorted_records(grid: TileGrid, chunk: PointChunk, source: int, first: int, 
     owner, copies = grid.assign(chunk.xyz)
     n = len(chunk)
     tiles = np.concatenate([owner, copies.tile])
-    order = np.argsort(tiles, kind="stable")
+    # numpy's stable sort is a radix sort on 16-bit keys (a merge sort on int64): same order, ~10x faster
+    order = np.argsort(tiles.astype(np.uint16) if grid.count <= 2**16 else tiles, kind="stable")
     rows = np.concatenate([np.arange(n), copies.point])[order] if len(copies.point) else order
     # whole records gathered as opaque bytes: numpy copies each one with a memcpy, not field by field
     rec = _pack(chunk, source, first, dtype, names).view(np.dtype((np.void, dtype.itemsize)))[rows].view(dtype)
