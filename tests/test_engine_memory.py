@@ -5,10 +5,12 @@ instead of distributed's KilledWorker."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -105,18 +107,14 @@ def test_a_memory_too_small_for_the_inference_batches_is_refused_up_front() -> N
         make_plan(survey([str(EXAMPLE)]), [get_stage("punet")], options, cores=2)
 
 
-def _environ() -> dict[str, str | None]:
-    import os
-
-    return {name: os.environ.get(name) for name in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX", "OMP_NUM_THREADS")}
-
-
 def test_a_task_over_the_memory_limit_fails_with_an_actionable_error(tmp_path: Path) -> None:
     limit = 300 * MIB
     with executor("local", workers=1, threads=1, memory_limit=limit, retries=0, store=tmp_path) as ex:
         # workers keep glibc's adaptive mmap threshold (no trim threshold), one arena, one BLAS thread
-        assert list(ex.client.run(_environ).values()) == [
-            {"MALLOC_TRIM_THRESHOLD_": None, "MALLOC_ARENA_MAX": "1", "OMP_NUM_THREADS": "1"}]
+        # (os.getenv travels by reference: the installed-package CI run cannot import tests/)
+        environ = {name: list(ex.client.run(partial(os.getenv, name)).values())
+                   for name in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX", "OMP_NUM_THREADS")}
+        assert environ == {"MALLOC_TRIM_THRESHOLD_": [None], "MALLOC_ARENA_MAX": ["1"], "OMP_NUM_THREADS": ["1"]}
         small = dict(ex.map(np.ones, [1_000], keys=["small"]))
         assert small[1_000].shape == (1_000,)
         with pytest.raises(ProcessingError, match=r"died every time .* 300 MiB memory limit.* larger --memory"):
