@@ -11,7 +11,8 @@ sort pass's slab and one tile output (stitching); task: the rows of one tile (co
 times the bytes one row costs in a task (its stored columns and their copies, plus the
 running stage's ``bytes_per_point``) plus that stage's ``thread_bytes`` for each of the
 task's compute threads, for the stage where this is largest (stages run one after the
-other, so their working sets do not add up). The fixed costs were measured on this project's machine (VmHWM):
+other, so their working sets do not add up). The fixed costs were measured on this
+project's machine (VmHWM):
 interpreter + numpy/scipy/zarr/pcstream 75 MiB, + distributed 95 MiB; a LocalCluster
 worker with pcstream imported 97 MiB; the client after starting two workers 60 MiB
 (+ 13 MiB forkserver); importing torch adds 178 MiB, open3d 62 MiB (kept with margin).
@@ -137,7 +138,7 @@ class Plan:
 
     def task_bytes(self, rows: int) -> int:
         """Estimated peak of one task holding ``rows`` rows: its most demanding stage."""
-        return int(max(per_row * rows + per_thread * self.task_threads for per_row, per_thread in self.task_costs))
+        return int(_task_bytes(self.task_costs, rows, self.task_threads))
 
     @property
     def est_total(self) -> int:
@@ -302,9 +303,6 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     def task_threads(w: int, t: int) -> int:
         return max(1, cores // (w * t))
 
-    def task_bytes(rows: float, w: int, t: int) -> float:
-        return max(per_row * rows + per_thread * task_threads(w, t) for per_row, per_thread in costs)
-
     fits = []
     for w, t in configs:
         workers_fixed = 0 if sync or cluster else w * worker_fixed
@@ -314,7 +312,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
             fits.append((w, t, rows_fit))
     if not fits:
         need = min(client_fixed + client_work + (0 if sync or cluster else w * worker_fixed)
-                   + w * t * task_bytes(min_rows, w, t) for w, t in configs) / SAFETY
+                   + w * t * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
@@ -339,11 +337,18 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
-    largest_task = task_bytes(out_rows, workers, threads)
+    largest_task = _task_bytes(costs, out_rows, task_threads(workers, threads))
     # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
     client_bytes = int(client_fixed + client_work + (largest_task if sync else 0))
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
-                0 if sync else workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed, client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
+                0 if sync else workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
+                client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
+
+
+def _task_bytes(costs: tuple[tuple[float, float], ...], rows: float, task_threads: int) -> float:
+    """Peak of one task of ``rows`` rows on ``task_threads`` compute threads: the largest of
+    its stages' (bytes per row, bytes per thread) ``costs``."""
+    return max(per_row * rows + per_thread * task_threads for per_row, per_thread in costs)
 
 
 def _memory_limit(budget: int, client_bytes: int, workers: int) -> int:
