@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
+from pcstream.denoise.blocks import map_blocks
 from pcstream.denoise.normals import Neighbours, NormalTerms, normal_terms, offsets
 from pcstream.denoise.triangulate import corner_cosines
 
@@ -114,12 +115,12 @@ def in_surface(elevation: FloatArray) -> FloatArray:
 
 def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours, triangles: IntArray,
                    features: TriangleFeatures, *, spacing: float, terms: NormalTerms | None = None,
-                   cosines: FloatArray | None = None) -> PointFeatures:
+                   cosines: FloatArray | None = None, threads: int = 1) -> PointFeatures:
     """Per-point features of ``xyz``: (N, 3) float64 with unit ``normals`` (N, 3), its kNN
     (at least ``UMBRELLA`` columns), the triangulation's (T, 3) ``triangles`` and the
     dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²)). ``terms``
     may pass ``normal_terms(offsets(xyz, neighbours), normals, neighbours)`` and ``cosines``
-    the triangles' ``corner_cosines`` when already at hand."""
+    the triangles' ``corner_cosines`` when already at hand; ``threads`` for the row passes."""
     n = len(xyz)
     valid = neighbours.idx >= 0
     first = valid[:, :UMBRELLA]
@@ -128,14 +129,21 @@ def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours,
     radius = np.where(count > 0, total / np.maximum(count, 1), np.inf)
     with np.errstate(divide="ignore"):
         size = 2.0 * np.log2(radius / spacing)
-    along = (normal_terms(offsets(xyz, neighbours), normals, neighbours) if terms is None else terms).along
-    length = neighbours.dist
-    used = valid & (length > 0)
-    elevation = _row_median(np.divide(along, length, out=np.zeros_like(along), where=used), used)
-    cosines = corner_cosines(xyz, triangles) if cosines is None else cosines
+    along = (normal_terms(offsets(xyz, neighbours, threads=threads), normals, neighbours, threads=threads)
+             if terms is None else terms).along
+    elevation = np.concatenate(map_blocks(lambda rows: _elevation(along[rows], neighbours.dist[rows], valid[rows]),
+                                          n, threads=threads)) if n else np.empty(0)
+    cosines = corner_cosines(xyz, triangles, threads=threads) if cosines is None else cosines
     size += in_surface(elevation) * np.log2(np.clip(coverage(n, triangles, cosines), 0.5, 1.0))
     angle = per_point_median(n, triangles, features.dihedral, empty=90.0)
     return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n))
+
+
+def _elevation(along: FloatArray, length: FloatArray, valid: np.ndarray) -> FloatArray:
+    """(B,) median over each row's neighbours of height above their tangent plane over
+    distance, from (B, K) ``along``, neighbour distances ``length`` and ``valid``."""
+    used = valid & (length > 0)
+    return _row_median(np.divide(along, length, out=np.zeros_like(along), where=used), used)
 
 
 def _row_median(values: FloatArray, valid: np.ndarray) -> FloatArray:

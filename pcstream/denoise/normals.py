@@ -4,13 +4,13 @@ Letters: N points, K neighbours. "No neighbour" is index ``-1`` with distance ``
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
+from pcstream.denoise.blocks import map_blocks
 
 __all__ = ["Neighbours", "Normals", "NormalTerms", "NORMAL_K", "knn", "spatial_order", "offsets", "estimate_normals",
            "normals_from_offsets", "normal_terms", "tangent_basis", "build_tree"]
@@ -19,6 +19,7 @@ __all__ = ["Neighbours", "Normals", "NormalTerms", "NORMAL_K", "knn", "spatial_o
 #: 16 is PCL's and Open3D's usual order of magnitude and what ``pcl_normal_estimation -k 16`` uses.
 NORMAL_K = 16
 _BLOCK = 65_536  # rows per parallel block of the normals
+_QUERY_BLOCK = 65_536  # query points per parallel block of knn
 #: a closed-form eigenvector is used when the cross product it comes from is at least this
 #: fraction of λ_max²: its error is then below ~1e-11; other rows go to LAPACK.
 _WELL_CONDITIONED = 1e-3
@@ -73,20 +74,26 @@ def knn(xyz: FloatArray, *, k: int, tree: cKDTree | None = None, workers: int = 
     if n == 0:
         return Neighbours(np.empty((0, k)), np.empty((0, k), dtype=np.int64))
     tree = build_tree(xyz) if tree is None else tree
-    dist, idx = tree.query(xyz, k=k + 1, workers=workers)
-    dist = np.asarray(dist, dtype=np.float64).reshape(n, k + 1)
-    idx = np.asarray(idx, dtype=np.int64).reshape(n, k + 1)
-    if (idx[:, 0] == np.arange(n)).all():  # no exact duplicates: self comes first
-        dist, idx = dist[:, 1:], idx[:, 1:]
-    else:
-        is_self = idx == np.arange(n)[:, None]
-        # With more than k duplicates self may be missing from the k + 1 answers: drop the last.
-        is_self[~is_self.any(axis=1), -1] = True
-        order = np.argsort(is_self, axis=1, kind="stable")[:, :k]
-        dist = np.take_along_axis(dist, order, axis=1)
-        idx = np.take_along_axis(idx, order, axis=1)
-    idx[idx >= n] = -1
-    return Neighbours(np.ascontiguousarray(dist), np.ascontiguousarray(idx))
+    dist, idx = np.empty((n, k)), np.empty((n, k), dtype=np.int64)
+
+    def block(rows: slice) -> None:
+        d, i = tree.query(xyz[rows], k=k + 1)
+        own = np.arange(rows.start, rows.stop)
+        if (i[:, 0] == own).all():  # no exact duplicates: self comes first
+            d, i = d[:, 1:], i[:, 1:]
+        else:
+            is_self = i == own[:, None]
+            # With more than k duplicates self may be missing from the k + 1 answers: drop the last.
+            is_self[~is_self.any(axis=1), -1] = True
+            order = np.argsort(is_self, axis=1, kind="stable")[:, :k]
+            d, i = np.take_along_axis(d, order, axis=1), np.take_along_axis(i, order, axis=1)
+        dist[rows] = d
+        idx[rows] = np.where(i < n, i, -1)
+
+    # Blocks of queries on a thread pool rather than the tree's own workers: the results are
+    # written into place block by block instead of sliced and copied after one big query.
+    map_blocks(block, n, threads=workers, block=_QUERY_BLOCK)
+    return Neighbours(dist, idx)
 
 
 def build_tree(xyz: FloatArray) -> cKDTree:
@@ -131,21 +138,35 @@ def spatial_order(xyz: FloatArray) -> IntArray:
     return order
 
 
-def offsets(xyz: FloatArray, neighbours: Neighbours) -> FloatArray:
-    """(N, K, 3) float64 vectors from each point of ``xyz`` to its neighbours (0 for padding)."""
-    rel = xyz[np.maximum(neighbours.idx, 0)] - xyz[:, None, :]
-    padding = neighbours.idx < 0
-    if padding.any():
-        rel[padding] = 0.0
+def offsets(xyz: FloatArray, neighbours: Neighbours, *, threads: int = 1) -> FloatArray:
+    """(N, K, 3) float64 vectors from each point of ``xyz`` to its neighbours (0 for padding),
+    in row blocks on ``threads`` threads."""
+    idx = neighbours.idx
+    rel = np.empty((*idx.shape, 3))
+
+    def block(rows: slice) -> None:
+        np.subtract(xyz[np.maximum(idx[rows], 0)], xyz[rows, None, :], out=rel[rows])
+        rel[rows][idx[rows] < 0] = 0.0
+
+    map_blocks(block, len(idx), threads=threads)
     return rel
 
 
-def normal_terms(rel: FloatArray, normals: FloatArray, neighbours: Neighbours) -> NormalTerms:
+def normal_terms(rel: FloatArray, normals: FloatArray, neighbours: Neighbours, *, threads: int = 1) -> NormalTerms:
     """:class:`NormalTerms` from (N, K, 3) ``offsets`` to the neighbours, unit (N, 3)
-    ``normals`` and the kNN (one gather of the neighbours' normals serves both)."""
-    near = normals[np.maximum(neighbours.idx, 0)]
-    near[neighbours.idx < 0] = 0.0
-    return NormalTerms(np.abs(np.einsum("nkj,nj->nk", near, normals)), np.abs(np.einsum("nkj,nkj->nk", rel, near)))
+    ``normals`` and the kNN (one gather of the neighbours' normals serves both), in row
+    blocks on ``threads`` threads."""
+    idx = neighbours.idx
+    facing, along = np.empty(idx.shape), np.empty(idx.shape)
+
+    def block(rows: slice) -> None:
+        near = normals[np.maximum(idx[rows], 0)]
+        near[idx[rows] < 0] = 0.0
+        np.abs(np.einsum("nkj,nj->nk", near, normals[rows]), out=facing[rows])
+        np.abs(np.einsum("nkj,nkj->nk", rel[rows], near), out=along[rows])
+
+    map_blocks(block, len(idx), threads=threads)
+    return NormalTerms(facing, along)
 
 
 def estimate_normals(xyz: FloatArray, *, neighbours: Neighbours | None = None) -> Normals:
@@ -166,11 +187,9 @@ def normals_from_offsets(rel: FloatArray, valid: np.ndarray, *, threads: int = 1
     as the best cross product of two rows of C − λ0·I); ill-conditioned rows (near-equal
     eigenvalues, no spread) go to ``np.linalg.eigh``.
     """
-    if threads <= 1 or len(rel) <= _BLOCK:
+    if len(rel) <= _BLOCK:
         return _normals_block(rel, valid)
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        parts = list(pool.map(lambda s: _normals_block(rel[s:s + _BLOCK], valid[s:s + _BLOCK]),
-                              range(0, len(rel), _BLOCK)))
+    parts = map_blocks(lambda rows: _normals_block(rel[rows], valid[rows]), len(rel), threads=threads, block=_BLOCK)
     return Normals(*(np.concatenate(field) for field in zip(*parts)))
 
 

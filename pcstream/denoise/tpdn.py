@@ -118,14 +118,14 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     spacing = float(np.median(nb.dist[:, 0])) if spacing is None else float(spacing)
     if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
         return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
-    rel = offsets(unique, nb)
+    rel = offsets(unique, nb, threads=threads)
     normals = normals_from_offsets(rel, nb.idx >= 0, threads=threads).normals
-    terms = normal_terms(rel, normals, nb)
+    terms = normal_terms(rel, normals, nb, threads=threads)
     radius = nb.dist[:, :UMBRELLA].mean(axis=1)
     tri = triangulate(unique, normals, neighbours=nb, spacing=radius, min_votes=1, max_neighbours=_FAN_NEIGHBOURS,
                       rel=rel, terms=terms, threads=threads)
     feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
-                           spacing=spacing, terms=terms, cosines=tri.cosines)
+                           spacing=spacing, terms=terms, cosines=tri.cosines, threads=threads)
     protection = in_surface(feats.elevation)
     expanded = PointFeatures(feats.angle[inverse], feats.size[inverse], feats.elevation[inverse],
                              feats.triangles[inverse])

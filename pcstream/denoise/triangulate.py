@@ -37,6 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray, as_points
+from pcstream.denoise.blocks import map_blocks
 from pcstream.denoise.edges import (count_edge_uses, edge_adjacency, edge_groups, manifold, pairs, sort_rows,
                                     unique_rows)
 from pcstream.denoise.normals import NORMAL_K, Neighbours, NormalTerms, build_tree, knn, tangent_basis
@@ -83,7 +84,7 @@ def triangulate(xyz: FloatArray, normals: FloatArray, *, neighbours: Neighbours 
     # A triangle's corner angles do not depend on which vertex proposed it, so the angle
     # filter runs once per distinct triangle; its cosines also rank triangles below.
     triangles, votes = unique_rows(sort_rows(fans), len(xyz))
-    cos = corner_cosines(xyz, triangles)
+    cos = corner_cosines(xyz, triangles, threads=threads)
     ok = _angles_ok(cos, min_angle, max_angle) & (votes >= min_votes)
     triangles, votes, cos = triangles[ok], votes[ok], cos[ok]
     keys, owner, starts = edge_groups(triangles)
@@ -251,17 +252,22 @@ def _unlink(nxt: IntArray, prv: IntArray, alive: np.ndarray, gone: IntArray) -> 
             s = s[~alive[fwd[s]]]
 
 
-def corner_cosines(xyz: FloatArray, tri: IntArray) -> FloatArray:
+def corner_cosines(xyz: FloatArray, tri: IntArray, *, threads: int = 1) -> FloatArray:
     """(F, 3) float64 cosine of each (F, 3) ``tri`` triangle's interior angle at each of its
     three corners, over ``xyz`` (N, 3) float64 (the same bits whichever order the corners
-    come in)."""
-    p0, p1, p2 = xyz[tri[:, 0]], xyz[tri[:, 1]], xyz[tri[:, 2]]
-    e01, e02, e12 = p1 - p0, p2 - p0, p2 - p1
-    sq01, sq02, sq12 = (np.einsum("fj,fj->f", e, e) for e in (e01, e02, e12))
+    come in), in row blocks on ``threads`` threads."""
     cos = np.empty((len(tri), 3))
-    cos[:, 0] = np.einsum("fj,fj->f", e01, e02) / np.sqrt(sq01 * sq02)
-    cos[:, 1] = -np.einsum("fj,fj->f", e12, e01) / np.sqrt(sq12 * sq01)
-    cos[:, 2] = np.einsum("fj,fj->f", e02, e12) / np.sqrt(sq02 * sq12)
+
+    def block(rows: slice) -> None:
+        corners = tri[rows]
+        p0, p1, p2 = xyz[corners[:, 0]], xyz[corners[:, 1]], xyz[corners[:, 2]]
+        e01, e02, e12 = p1 - p0, p2 - p0, p2 - p1
+        sq01, sq02, sq12 = (np.einsum("fj,fj->f", e, e) for e in (e01, e02, e12))
+        cos[rows, 0] = np.einsum("fj,fj->f", e01, e02) / np.sqrt(sq01 * sq02)
+        cos[rows, 1] = -np.einsum("fj,fj->f", e12, e01) / np.sqrt(sq12 * sq01)
+        cos[rows, 2] = np.einsum("fj,fj->f", e02, e12) / np.sqrt(sq02 * sq12)
+
+    map_blocks(block, len(tri), threads=threads)
     return cos
 
 
