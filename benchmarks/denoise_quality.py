@@ -12,7 +12,7 @@ points), inlier retention, CD, P2F mean and p95. JSON to
 ``benchmarks/results/denoise_quality.json`` and a printed table.
 
     python benchmarks/denoise_quality.py --quick          # 1 seed, 5 meshes
-    python benchmarks/denoise_quality.py                  # the full protocol: 21 meshes, 3 seeds
+    python benchmarks/denoise_quality.py --jobs 2         # the full protocol: 21 meshes, 3 seeds
     python benchmarks/denoise_quality.py --all-meshes --seeds 1 --levels 'sigma1%+out5%' \
         --out benchmarks/results/denoise_quality_target.json
     python benchmarks/denoise_quality.py --table1 --quick   # degree 4/5/6 sensitivity (Table 1)
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -72,31 +73,51 @@ def score(case: synth.SynthCase, keep: np.ndarray) -> dict[str, float]:
             "cd": metrics.cd(kept, case.gt_points), "p2f_mean": p2f.mean, "p2f_p95": p2f.p95}
 
 
-def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: list[str]) -> dict[str, Any]:
-    """Means per level, size and method; ``seconds_per_seed``: the wall time each seed took
-    over all meshes, sizes, levels and methods (so a full run's time can be planned)."""
+def _mesh_rows(name: str, sizes: list[int], seeds: list[int],
+               levels: list[str]) -> tuple[dict[tuple[str, int, str], list[dict[str, float]]], dict[int, float]]:
+    """Scores of every method on one mesh's cases, and the seconds each seed took."""
     rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
     seconds = dict.fromkeys(seeds, 0.0)
-    for name in mesh_names:
-        mesh = synth.load_mesh(MESHES / f"{name}.off")
-        for size in sizes:
-            for level in levels:
-                sigma, mode, outliers = LEVELS[level]
-                for seed in seeds:
-                    start = time.perf_counter()
-                    case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode=mode,
-                                           outlier_fraction=outliers, seed=seed, n_gt=8192)
-                    for method, keep in methods(case.input_points).items():
-                        rows[(level, size, method)].append(score(case, keep))
-                    seconds[seed] += time.perf_counter() - start
-        print(f"{name}: done, {sum(seconds.values()):.0f} s so far", flush=True)
+    mesh = synth.load_mesh(MESHES / f"{name}.off")
+    for size in sizes:
+        for level in levels:
+            sigma, mode, outliers = LEVELS[level]
+            for seed in seeds:
+                start = time.perf_counter()
+                case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode=mode,
+                                       outlier_fraction=outliers, seed=seed, n_gt=8192)
+                for method, keep in methods(case.input_points).items():
+                    rows[(level, size, method)].append(score(case, keep))
+                seconds[seed] += time.perf_counter() - start
+    print(f"{name}: done in {sum(seconds.values()):.0f} s", flush=True)
+    return rows, seconds
+
+
+def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: list[str],
+            jobs: int = 1) -> dict[str, Any]:
+    """Means per level, size and method; ``seconds_per_seed``: the CPU time each seed took
+    over all meshes, sizes, levels and methods (so a full run's time can be planned);
+    ``jobs`` processes share the meshes."""
+    work = [(name, sizes, seeds, levels) for name in mesh_names]
+    if jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            parts = pool.starmap(_mesh_rows, work, chunksize=1)
+    else:
+        parts = [_mesh_rows(*args) for args in work]
+    rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
+    seconds = dict.fromkeys(seeds, 0.0)
+    for mesh_rows, mesh_seconds in parts:
+        for key, values in mesh_rows.items():
+            rows[key] += values
+        for seed, spent in mesh_seconds.items():
+            seconds[seed] += spent
     summary: dict[str, Any] = {}
     for (level, size, method), values in rows.items():
         summary.setdefault(f"{level} n={size}", {})[method] = {
             key: float(np.nanmean([v[key] for v in values])) if not all(np.isnan([v[key] for v in values]))
             else None for key in values[0]}
     return {"meshes": mesh_names, "sizes": sizes, "seeds": seeds, "levels": levels, "results": summary,
-            "seconds_per_seed": [seconds[seed] for seed in seeds]}
+            "seconds_per_seed": [seconds[seed] for seed in seeds], "cases_per_mean": len(mesh_names) * len(seeds)}
 
 
 def print_table(summary: dict[str, Any]) -> None:
@@ -108,18 +129,35 @@ def print_table(summary: dict[str, Any]) -> None:
             print(f"{level:28} {method:11} {cells}")
 
 
-def table1(mesh_names: list[str], size: int, seeds: list[int], sigmas: list[float]) -> dict[str, Any]:
+def _table1_rows(name: str, size: int, seeds: list[int],
+                 sigmas: list[float]) -> dict[tuple[float, str], list[dict[str, float]]]:
+    """Scores of TPDn at every forced degree on one mesh's Table 1 cases."""
+    rows: dict[tuple[float, str], list[dict[str, float]]] = defaultdict(list)
+    mesh = synth.load_mesh(MESHES / f"{name}.off")
+    for sigma in sigmas:
+        for seed in seeds:
+            case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode="absolute", seed=seed, n_gt=8192)
+            for degree in DEGREE_CHOICES:
+                rows[(sigma, str(degree))].append(score(case, denoise(case.input_points, degree=degree).keep))
+    print(f"{name}: done", flush=True)
+    return rows
+
+
+def table1(mesh_names: list[str], size: int, seeds: list[int], sigmas: list[float], jobs: int = 1) -> dict[str, Any]:
     """The paper's Table 1: CD and P2F of TPDn with the threshold polynomials' degree forced
     to 4, 5 and 6 (and chosen by AIC), at absolute σ (unit-sphere frame), no outliers;
-    means over meshes and seeds, and per σ the spread of the degrees 4-6 around their mean."""
+    means over meshes and seeds, and per σ the spread of the degrees 4-6 around their mean;
+    ``jobs`` processes share the meshes."""
+    work = [(name, size, seeds, sigmas) for name in mesh_names]
+    if jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            parts = pool.starmap(_table1_rows, work, chunksize=1)
+    else:
+        parts = [_table1_rows(*args) for args in work]
     rows: dict[tuple[float, str], list[dict[str, float]]] = defaultdict(list)
-    for name in mesh_names:
-        mesh = synth.load_mesh(MESHES / f"{name}.off")
-        for sigma in sigmas:
-            for seed in seeds:
-                case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode="absolute", seed=seed, n_gt=8192)
-                for degree in DEGREE_CHOICES:
-                    rows[(sigma, str(degree))].append(score(case, denoise(case.input_points, degree=degree).keep))
+    for part in parts:
+        for key, values in part.items():
+            rows[key] += values
     summary: dict[str, Any] = {}
     for sigma in sigmas:
         by_degree = {d: {k: float(np.mean([v[k] for v in rows[(sigma, d)]])) for k in ("removed", "cd", "p2f_mean")}
@@ -149,6 +187,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, help="number of seeds (default 3, or 1 with --quick)")
     parser.add_argument("--all-meshes", action="store_true", help="all 21 meshes even with --quick")
     parser.add_argument("--out", type=Path, help="JSON result path (default per section)")
+    parser.add_argument("--jobs", type=int, default=1, help="processes sharing the meshes")
     section = parser.add_mutually_exclusive_group()
     section.add_argument("--table1", action="store_true", help="the degree sensitivity study (paper Table 1)")
     section.add_argument("--real", action="store_true", help="real scans and LiDAR (benchmarks/denoise_real.py)")
@@ -167,11 +206,11 @@ def main() -> None:
     names = list(QUICK_MESHES) if quick_names else sorted(p.stem for p in MESHES.glob("*.off"))
     seeds = list(range(args.seeds if args.seeds else (1 if args.quick else 3)))
     if args.table1:
-        result = table1(names, max(args.sizes), seeds, [0.01, 0.02, 0.03, 0.04, 0.05])
+        result = table1(names, max(args.sizes), seeds, [0.01, 0.02, 0.03, 0.04, 0.05], args.jobs)
         print_table1(result["results"])
         out = args.out or TABLE1
     else:
-        result = quality(names, args.sizes, seeds, args.levels) | {"quick": args.quick}
+        result = quality(names, args.sizes, seeds, args.levels, args.jobs) | {"quick": args.quick}
         print_table(result["results"])
         print("seconds per seed: " + ", ".join(f"{s:.0f}" for s in result["seconds_per_seed"]))
         out = args.out or RESULTS

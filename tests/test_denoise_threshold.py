@@ -20,7 +20,8 @@ def fine(values: np.ndarray, name: str = "size") -> np.ndarray:
 
 def features(n: int, seed: int) -> PointFeatures:
     rng = np.random.default_rng(seed)
-    return PointFeatures(rng.uniform(0, 90, n), rng.normal(0, 1, n), rng.random(n), rng.integers(0, 3, n))
+    return PointFeatures(rng.uniform(0, 90, n), rng.normal(0, 1, n), rng.random(n), rng.integers(0, 3, n),
+                         rng.uniform(-90, 90, n))
 
 
 @settings(max_examples=20, deadline=None)

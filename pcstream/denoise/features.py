@@ -25,6 +25,9 @@ Per point:
   coverage (the sum of its triangles' corner angles over 2π) and ω its in-surface
   weight (see ``in_surface``): a point on its neighbours' tangent planes with a half-open
   fan is a boundary point, while a point off the surface (ω = 0) keeps its raw size;
+* ``contrast``: ``angle`` minus the median ``angle`` of the point's K nearest neighbours:
+  how far its normal variation stands out from its surroundings' (near 0 inside uniformly
+  rough structure such as vegetation, large for a point hung off a smooth surface);
 * ``elevation``: sin of the median angle at which the point is seen above its neighbours'
   tangent planes: ~0 on a smooth surface and also ON a sharp crease (the point lies in both
   planes), large for a point off the surface. Its in-surface weight
@@ -59,12 +62,14 @@ class TriangleFeatures(NamedTuple):
 
 class PointFeatures(NamedTuple):
     """angle: (N,) degrees in [0, 90]; size: (N,) log2 (umbrella radius / spacing)²;
-    elevation: (N,) in [0, 1]; triangles: (N,) int64 incident triangle count (0: isolated)."""
+    elevation: (N,) in [0, 1]; triangles: (N,) int64 incident triangle count (0: isolated);
+    contrast: (N,) degrees in [-90, 90], angle minus the median angle of its K neighbours."""
 
     angle: FloatArray
     size: FloatArray
     elevation: FloatArray
     triangles: IntArray
+    contrast: FloatArray
 
 
 def triangle_features(xyz: FloatArray, triangles: IntArray, adjacency: IntArray) -> TriangleFeatures:
@@ -136,7 +141,10 @@ def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours,
     cosines = corner_cosines(xyz, triangles, threads=threads) if cosines is None else cosines
     size += in_surface(elevation) * np.log2(np.clip(coverage(n, triangles, cosines), 0.5, 1.0))
     angle = per_point_median(n, triangles, features.dihedral, empty=90.0)
-    return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n))
+    surround = np.concatenate(map_blocks(
+        lambda rows: _row_median(angle[np.maximum(neighbours.idx[rows], 0)], valid[rows]), n,
+        threads=threads)) if n else np.empty(0)
+    return PointFeatures(angle, size, elevation, np.bincount(triangles.ravel(), minlength=n), angle - surround)
 
 
 def _elevation(along: FloatArray, length: FloatArray, valid: np.ndarray) -> FloatArray:

@@ -7,9 +7,10 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
 * TPDn: a core point's angle feature is the median dihedral of its incident triangles; a
   dihedral needs the triangles across each edge; which triangles exist needs the fans of
   their vertices (and the manifold clean-up the fans of the edge ends), each fan its
-  min(mu·r_6, r_16) ≈ 5 s neighbourhood plus those neighbours' normals (r_16). Three fan
-  radii plus one normal radius: 3 · 5 s + 5 s = 20 s. Checked: two tiles with a 20 s
-  halo give the untiled decision on every surface point; a sparse outlier whose 16
+  min(mu·r_6, r_16) ≈ 5 s neighbourhood plus those neighbours' normals (r_16); the angle
+  contrast takes the median angle of the point's 16 neighbours (r_16). Three fan radii,
+  one normal radius and one contrast radius: 3 · 5 s + 5 s + 5 s = 25 s. Checked: two
+  tiles with a 25 s halo give the untiled decision on every surface point; a sparse outlier whose 16
   neighbours lie farther than the halo can differ (tests/test_denoise_tpdn.py).
 * SOR: the k-NN of a core point, k ≤ 50: r_50 ≈ 8.5 s → 10 s; the cloud mean and std come
   from a global statistic (count, sum, sum of squares of the core points' mean distances),
@@ -61,7 +62,7 @@ TPDN = Stage(
     name="tpdn",
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
     run=_tpdn_run,
-    halo=lambda spacing: 20.0 * spacing,
+    halo=lambda spacing: 25.0 * spacing,
     bytes_per_point=6000.0,
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain),
     uses_spacing=True,

@@ -3,8 +3,8 @@
 Pipeline, all on a locally centred float64 copy (translation, scale and rotation
 invariant): points put in Z-order (``spatial_order``: neighbours near in memory, about
 twice as fast on large clouds; decisions do not depend on point order), exact duplicates
-merged (they share their representative's decision), one kNN query (``NORMAL_K``) whose
-offsets feed the PCA normals, the fans and the features → PCA normals → local GP3-style
+merged (they share their representative's decision and count once in the statistics),
+one kNN query (``NORMAL_K``) whose offsets feed the PCA normals, the fans and the features → PCA normals → local GP3-style
 triangulation (every triangle proposed by at least one of its vertices, so every point
 with a fan has features; mu·r with r the umbrella radius instead of PCL's d1, which is
 unstable on randomly sampled points) →
@@ -14,14 +14,19 @@ Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ 
 deviation of the valid peak): p_f = sigmoid((x − (T + w)) / (w / 2)), a soft threshold
 centred two spreads past the mode (where a Gaussian keeps 97.7 % of its mass). Fusion:
 
-    p = 1 − (1 − p_angle · (1 − ω) · g) · (1 − p_size),
-    g = sigmoid((size − m_size) / (w_size / 2)),   ω = clip(1 − elevation / sin 45°, 0, 1)
+    p = 1 − (1 − p_angle · c · (1 − ω) · p_size) · (1 − p_size),
+    c = sigmoid((contrast − w_angle) / (w_angle / 2)),   ω = clip(1 − elevation / sin 45°, 0, 1)
 
-The normal variation counts only where the patch is also stretched (g: points lifted off
-a surface stretch their triangles; thin, curved or creased valid parts only bend them),
-and not for points lying on their neighbours' tangent planes (retention weight ω: a
-point on a sharp crease or corner lies on both planes and keeps ω ≈ 1 whatever its normal
-variation; a point seen more than GP3's 45° surface angle above them gets ω = 0).
+The normal variation counts only where the patch is also stretched (the factor p_size:
+points lifted off a surface stretch their triangles; thin, curved or creased valid parts
+only bend them), only where it stands out from the neighbours' by more than one spread
+(c: inside uniformly rough structure, vegetation or the irregular roofs of LiDAR scans,
+every point's normal varies alike and none is singled out; the earlier rule, without c
+and with the stretch gate centred at the size mode, removed 35 % of the high vegetation
+and 14 % of the building points of ``file_with_both_wkt_and_geotiff_vlrs.las``), and not for points lying on their
+neighbours' tangent planes (retention weight ω: a point on a sharp crease or corner lies
+on both planes and keeps ω ≈ 1 whatever its normal variation; a point seen more than
+GP3's 45° surface angle above them gets ω = 0).
 ``keep`` is p < 0.5. The patch-size term is never protected: an isolated point is far
 from everything wherever it is (``features`` only corrects it on a surface's boundary).
 """
@@ -63,15 +68,24 @@ class Analysis(NamedTuple):
 
     features: per-point features (indexed like the input), None for degenerate input;
     protection: (N,) retention weight ω in [0, 1]; unique: (U, 3) the centred distinct points the triangulation is on;
-    inverse: (N,) int64 row of ``unique`` for each input point; triangulation: over
-    ``unique``, or None when there are fewer than ``MIN_POINTS`` distinct points.
+    inverse: (N,) int64 row of ``unique`` for each input point; representative: (U,) int64
+    the input row that stands for each distinct point in the statistics; triangulation:
+    over ``unique``, or None when there are fewer than ``MIN_POINTS`` distinct points.
     """
 
     features: PointFeatures | None
     protection: FloatArray
     unique: FloatArray
     inverse: IntArray
+    representative: IntArray
     triangulation: Triangulation | None
+
+    def counted(self, core: BoolArray | None) -> BoolArray:
+        """(N,) bool: the input rows the feature histograms count, one per distinct point of
+        ``core`` ((N,) bool, default all): duplicates do not move the thresholds."""
+        mask = np.zeros(len(self.inverse), dtype=bool)
+        mask[self.representative] = True
+        return mask if core is None else mask & np.asarray(core, dtype=bool)
 
 
 def _validated(xyz: object) -> FloatArray:
@@ -85,15 +99,15 @@ def _validated(xyz: object) -> FloatArray:
 def reference_spacing(xyz: FloatArray) -> float:
     """The median distance from each distinct point of ``xyz`` ((N, 3) float64) to its
     nearest neighbour: the scale that makes TPDn's patch size scale-free (0 if undefined)."""
-    pts, _ = _distinct(_validated(xyz))
+    pts, _, _ = _distinct(_validated(xyz))
     if len(pts) < 2:
         return 0.0
     return float(np.median(knn(pts, k=1).dist[:, 0]))
 
 
-def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray]:
-    """The distinct rows of (N, 3) ``pts``, centred and in :func:`spatial_order`, and the
-    (N,) int64 row of each input point among them."""
+def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
+    """The distinct rows of (N, 3) ``pts``, centred and in :func:`spatial_order`, the (N,)
+    int64 row of each input point among them and the (U,) int64 input row of each."""
     centred = pts - pts.mean(axis=0) if len(pts) else pts
     order = spatial_order(centred)
     ordered = centred[order]
@@ -101,7 +115,7 @@ def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray]:
     first[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)  # equal rows are adjacent in the order
     inverse = np.empty(len(pts), dtype=np.int64)
     inverse[order] = np.cumsum(first) - 1
-    return ordered[first], inverse
+    return ordered[first], inverse, order[first]
 
 
 def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) -> Analysis:
@@ -111,13 +125,13 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     pts = _validated(xyz)
     if threads < 1:
         raise ValueError(f"threads: expected at least 1, got {threads}")
-    unique, inverse = _distinct(pts)
+    unique, inverse, representative = _distinct(pts)
     if len(unique) < MIN_POINTS:
-        return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
+        return Analysis(None, np.zeros(len(pts)), unique, inverse, representative, None)
     nb = knn(unique, k=_FAN_NEIGHBOURS, workers=threads)  # the one query: normals, fans, features
     spacing = float(np.median(nb.dist[:, 0])) if spacing is None else float(spacing)
     if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
-        return Analysis(None, np.zeros(len(pts)), unique, inverse, None)
+        return Analysis(None, np.zeros(len(pts)), unique, inverse, representative, None)
     rel = offsets(unique, nb, threads=threads)
     normals = normals_from_offsets(rel, nb.idx >= 0, threads=threads).normals
     terms = normal_terms(rel, normals, nb, threads=threads)
@@ -127,9 +141,8 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
                            spacing=spacing, terms=terms, cosines=tri.cosines, threads=threads)
     protection = in_surface(feats.elevation)
-    expanded = PointFeatures(feats.angle[inverse], feats.size[inverse], feats.elevation[inverse],
-                             feats.triangles[inverse])
-    return Analysis(expanded, protection[inverse], unique, inverse, tri)
+    expanded = PointFeatures(*(field[inverse] for field in feats))
+    return Analysis(expanded, protection[inverse], unique, inverse, representative, tri)
 
 
 def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: float | None = None,
@@ -139,7 +152,7 @@ def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: flo
     analysis = analyse(xyz, spacing=spacing, threads=threads)
     if analysis.features is None:
         return Histograms(*(np.zeros(len(EDGES[name]) - 1, dtype=np.int64) for name in Histograms._fields))
-    return histograms(analysis.features, core)
+    return histograms(analysis.features, analysis.counted(core))
 
 
 def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
@@ -172,11 +185,14 @@ def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray 
                         n, len(analysis.unique), MIN_POINTS)
         return DenoiseResult(np.ones(n, dtype=bool), np.zeros(n), None)
     feats = analysis.features
-    thresholds = fit_thresholds(histograms(feats, core) if stat is None else stat, degree=degree)
+    thresholds = fit_thresholds(histograms(feats, analysis.counted(core)) if stat is None else stat, degree=degree)
     p_size = noise_probability(feats.size, thresholds.size)
     p_angle = noise_probability(feats.angle, thresholds.angle) * (1.0 - analysis.protection)
+    if thresholds.angle is not None:  # only normal variation that stands out from the neighbours' counts
+        spread = thresholds.angle.spread
+        p_angle *= expit((feats.contrast - spread) / (0.5 * spread))
     if thresholds.size is not None:  # the fusion: normal variation counts where the patch is stretched
-        p_angle *= expit((feats.size - thresholds.size.mode) / (0.5 * thresholds.size.spread))
+        p_angle *= p_size
     scores = 1.0 - (1.0 - p_angle) * (1.0 - p_size)
     keep = scores < 0.5
     if thresholds.angle is None and thresholds.size is None:
