@@ -11,7 +11,9 @@ output = 8 192 points. Methods:
   ``pcl_mls_smoothing`` tool (Debian pcl-tools) has no upsampling option (only -radius,
   -sqr_gauss_param, -polynomial_order), so this small numpy MLS stands in;
 - ``punet``: ``pcstream.upsample(xyz, target_count=8192)``, as shipped: voxel seeds, 256-NN
-  patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points;
+  patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, each moved
+  along the normal onto the input's local MLS quadric (``refine``, clipped to s/2);
+- ``punet-raw``: the same without ``refine``: the model's own points;
 - ``punet-pugan``: the same weights through PU-GAN's own test pipeline (``pc_prediction``):
   3N/256 = 24 FPS seeds, 256-NN patches, all 24 × 1 024 outputs pooled, FPS down to 8 192.
   This is how the published PU-Net / PU-GAN rows were produced.
@@ -93,6 +95,8 @@ def methods(weights: Path, threads: int, seed: int) -> dict[str, Method]:
             "naive": lambda xyz, count: naive_interpolate(xyz, count, seed=seed),
             "mls": lambda xyz, count: mls_upsample(xyz, count, seed=seed),
             "punet": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads, seed=seed),
+            "punet-raw": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
+                                                     seed=seed, refine=False),
             "punet-pugan": lambda xyz, count: pugan_pipeline(xyz, net, count)}
 
 
@@ -141,7 +145,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
                         for key in TARGET_KEYS}
     gaps = {f"{mode}/{name} vs {paper}": {key: means[f"{mode}/{name}"][key] / ref * 1e3 for key, ref in values.items()}
             for paper, values in PUBLISHED.items() for mode in ("poisson",) if f"{mode}/punet" in means
-            for name in ("punet", "punet-pugan")}
+            for name in ("punet", "punet-raw", "punet-pugan")}
     return {"means": means, "target_punet_beats_naive": target, "ratio_to_published": gaps}
 
 

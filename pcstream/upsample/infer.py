@@ -27,6 +27,7 @@ from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
 from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsample.registry import build_model, get_upsampler
+from pcstream.upsample.surface import project_to_surface
 
 if TYPE_CHECKING:
     from torch import nn
@@ -152,7 +153,8 @@ def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, 
 
 def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = None,
              target_count: int | None = None, device: str = "cpu", weights: PathLikeStr | None = None,
-             threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
+             threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet",
+             refine: bool = True) -> FloatArray:
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
     target_count defaults to round(ratio·N). region: (N,) bool, the points whose
@@ -162,6 +164,8 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     memory_mb bounds the activations of the inference batches in flight; threads sets
     ``torch.set_num_threads`` (default: leave torch's setting), which on the CPU is the
     number of inference worker threads. device "auto": CUDA when available, else the CPU.
+    refine: move the new points along the normal onto the input's local MLS surface
+    (:func:`pcstream.upsample.surface.project_to_surface`); False gives the model's raw points.
     """
     xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region)
     if total == len(xyz) or (region is not None and not region.any()):
@@ -177,28 +181,29 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
                                  patch_size=up.patch_size)
     want = total - len(xyz) if region is None else round((ratio - 1) * served)
-    first = pick(merged, min(want, (up.ratio - 1) * served), seed=seed)
-    if len(first) == want:
-        return first
-    grown = np.concatenate([xyz, first])
-    again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model)
-    if region is None:
-        rest = again(grown, target_count=total)
-    else:  # a new point is in the region when its nearest input point is
-        _, nearest = cKDTree(xyz).query(first)
-        rest = again(grown, max(1.0, ratio * served / (served + len(first))),
-                     region=np.concatenate([region, region[nearest]]))
-    return np.concatenate([first, rest])
+    new = pick(merged, min(want, (up.ratio - 1) * served), seed=seed)
+    if len(new) < want:
+        grown = np.concatenate([xyz, new])
+        again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model,
+                        refine=False)
+        if region is None:
+            rest = again(grown, target_count=total)
+        else:  # a new point is in the region when its nearest input point is
+            _, nearest = cKDTree(xyz).query(new)
+            rest = again(grown, max(1.0, ratio * served / (served + len(new))),
+                         region=np.concatenate([region, region[nearest]]))
+        new = np.concatenate([new, rest])
+    return project_to_surface(xyz, new) if refine else new
 
 
 def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
              weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
-             memory_mb: float = 512.0, model: str = "punet") -> FloatArray:
+             memory_mb: float = 512.0, model: str = "punet", refine: bool = True) -> FloatArray:
     """xyz: (N, 3) float64, any units → (M, 3) float64: the N inputs, then M − N generated.
 
     M = target_count, or round(ratio·N) for a real ratio ≥ 1 (ratio 1: the input itself).
     See :func:`generate` for the options.
     """
     new = generate(xyz, ratio, target_count=target_count, device=device, weights=weights, threads=threads,
-                   seed=seed, memory_mb=memory_mb, model=model)
+                   seed=seed, memory_mb=memory_mb, model=model, refine=refine)
     return np.concatenate([as_points("xyz", xyz), new])

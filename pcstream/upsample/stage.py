@@ -3,8 +3,9 @@
 Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path or training
 checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
-"punet"). The tile's thread share is the number of inference workers. torch is imported
-only when a tile actually runs. Only the patches serving the core run (``region=ctx.core``):
+"punet"), refine (true: new points moved onto the input's local MLS surface, see
+:func:`pcstream.upsample.generate`; false: the model's raw points). The tile's thread
+share is the number of inference workers. torch is imported only when a tile actually runs. Only the patches serving the core run (``region=ctx.core``):
 PU-Net's work follows the core, not core + halo.
 
 Halo: a core point's generated neighbours come from the patch of a seed within about one
@@ -18,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from pcstream._typing import FloatArray
+from pcstream.errors import InputError
 from pcstream.stages import Stage, StageContext, StageResult
 from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsample.registry import get_upsampler
@@ -30,6 +32,7 @@ HALO_SPACINGS = 16.0
 # activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 1024.0
 # Each compute thread runs one inference batch at a time: its activations, whatever the tile.
+# The projection onto the MLS surface (refine) runs after inference, in blocks of ~40 MB.
 THREAD_BYTES = float(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT)
 
 
@@ -37,9 +40,12 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
     from pcstream.upsample.infer import generate
 
     o = ctx.options
+    refine = o.get("refine", True)
+    if not isinstance(refine, bool):
+        raise InputError(f"punet.refine: expected true or false, got {refine!r}")
     new = generate(xyz, float(o.get("ratio", 4.0)), region=ctx.core, device=str(o.get("device", "cpu")),
                    weights=o.get("weights"), threads=ctx.threads, seed=int(o.get("seed", 0)),
-                   memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")))
+                   memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")), refine=refine)
     return StageResult(generated=new)
 
 

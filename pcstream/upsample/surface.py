@@ -1,0 +1,100 @@
+"""Local MLS quadric surfaces of a point cloud: the fit, and projection of new points onto it.
+
+The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`) and the
+projection is the last step of :func:`pcstream.upsample.generate`: PU-Net's regressed
+points scatter about the surface (mean point-to-surface distance ≈ 5 × the naive
+baseline's on the PU-GAN test meshes), and moving each along the normal onto the quadric
+of its nearest input point removes most of that scatter while keeping the model's spread
+over the surface. Letters: N reference points, M new points, K neighbours.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pcstream._typing import FloatArray, as_points
+
+__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height"]
+
+# New points per projection block: the fits of a block's centres take ~2.5 kB each
+# ((K + 1)-NN, offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud.
+_BLOCK = 16_384
+
+
+class LocalFit(NamedTuple):
+    """Per-point MLS frames: tangents ``t1, t2`` and ``normal: (N, 3)`` orthonormal;
+    ``coeffs: (N, 6)`` of the height h(u, v) = c0 + c1·u + c2·v + c3·u² + c4·u·v + c5·v²
+    above the point along its normal; ``radius: (N,)`` the sampling-disk radius."""
+
+    t1: FloatArray
+    t2: FloatArray
+    normal: FloatArray
+    coeffs: FloatArray
+    radius: FloatArray
+
+
+def _design(u: FloatArray, v: FloatArray) -> FloatArray:
+    return np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
+
+
+def height(fit: LocalFit, rows: np.ndarray, u: FloatArray, v: FloatArray) -> FloatArray:
+    """(M,) quadric height h(u, v) of fits ``rows`` ((M,) int) at tangent coordinates (M,) u, v."""
+    return np.einsum("ni,ni->n", _design(u, v), fit.coeffs[rows])
+
+
+def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
+            tree: cKDTree | None = None) -> LocalFit:
+    """xyz: (N, 3) float64 → :class:`LocalFit`: a weighted quadric over each point's k-NN
+    (``centres``: (C,) int rows of xyz to fit at instead of all; ``tree``: ``cKDTree(xyz)``).
+
+    Gaussian weights exp(−d²/h²) with h = 0.75 s, s the local spacing (mean distance to
+    the 6 nearest other points): a wider h (s, or the k-th neighbour's distance) rounds
+    sharp edges; on camel, fandisk and chair at 2 048 points it raised the P2F of the new
+    points by 5–45 %, resp. ×1.4–2.6. The frame is the weighted PCA of the neighbourhood
+    (normal: least-variance axis); the height is fitted by weighted least squares (a 1e-12
+    relative ridge keeps flat or degenerate neighbourhoods solvable). Sampling radius: s/2,
+    about a Voronoi cell's radius at the input's density.
+    """
+    xyz = as_points("xyz", xyz)
+    at = xyz if centres is None else xyz[centres]
+    dist, idx = (cKDTree(xyz) if tree is None else tree).query(at, k=k + 1)
+    rel = xyz[idx] - at[:, None]
+    spacing = dist[:, 1:7].mean(1)
+    w = np.exp(-(dist / np.maximum(0.75 * spacing, np.finfo(np.float64).tiny)[:, None]) ** 2)
+    centred = rel - np.einsum("nk,nkd->nd", w, rel)[:, None] / w.sum(1)[:, None, None]
+    _, vecs = np.linalg.eigh(np.einsum("nk,nki,nkj->nij", w, centred, centred))
+    t1, t2, normal = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
+    a = _design(np.einsum("nkd,nd->nk", rel, t1), np.einsum("nkd,nd->nk", rel, t2))
+    lhs = np.einsum("nk,nki,nkj->nij", w, a, a)
+    lhs += 1e-12 * np.trace(lhs, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+    rhs = np.einsum("nk,nki,nk->ni", w, a, np.einsum("nkd,nd->nk", rel, normal))
+    coeffs = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+    return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing)
+
+
+def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16) -> FloatArray:
+    """new: (M, 3) float64 → (M, 3) float64, each point moved along the normal of its
+    nearest point p of ``xyz`` ((N, 3), the same units) onto p's MLS quadric, the move
+    clipped to p's sampling radius (s/2): a quadric extrapolated past a sharp edge would
+    otherwise fling points off it (Hausdorff distance ×3 on the PU-GAN test meshes).
+    The tangential position is the model's. Returned unchanged when N ≤ k.
+    """
+    xyz, new = as_points("xyz", xyz), as_points("new", new)
+    if len(xyz) <= k or len(new) == 0:
+        return new.copy()
+    tree = cKDTree(xyz)
+    out = np.empty_like(new)
+    for start in range(0, len(new), _BLOCK):
+        block = new[start:start + _BLOCK]
+        _, nearest = tree.query(block)
+        centres, row = np.unique(nearest, return_inverse=True)
+        fit = mls_fit(xyz, k=k, centres=centres, tree=tree)
+        rel = block - xyz[nearest]
+        u = np.einsum("nd,nd->n", rel, fit.t1[row])
+        v = np.einsum("nd,nd->n", rel, fit.t2[row])
+        move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
+        limit = fit.radius[row]
+        out[start:start + _BLOCK] = block + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
+    return out
