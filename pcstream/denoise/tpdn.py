@@ -141,7 +141,7 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
                            spacing=spacing, terms=terms, cosines=tri.cosines, threads=threads)
     protection = in_surface(feats.elevation)
-    expanded = PointFeatures(*(field[inverse] for field in feats))
+    expanded = PointFeatures._make(field[inverse] for field in feats)
     return Analysis(expanded, protection[inverse], unique, inverse, representative, tri)
 
 
