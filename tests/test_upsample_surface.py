@@ -20,24 +20,32 @@ def sphere(n: int, seed: int = 0) -> np.ndarray:
     return p / np.linalg.norm(p, axis=1, keepdims=True)
 
 
-def test_points_above_a_plane_drop_onto_it_keeping_their_tangential_position():
-    rng = np.random.default_rng(1)
-    xyz = np.column_stack([rng.random((600, 2)), np.zeros(600)])
-    spacing = float(np.median(mls_fit(xyz).radius)) * 2
-    new = np.column_stack([0.1 + 0.8 * rng.random((300, 2)), rng.uniform(-0.2, 0.2, 300) * spacing])
+def plane(n: int, seed: int) -> np.ndarray:
+    return np.column_stack([np.random.default_rng(seed).random((n, 2)), np.zeros(n)])
+
+
+def test_points_near_a_plane_drop_onto_it_keeping_their_tangential_position():
+    xyz = plane(600, 1)
+    radius = mls_fit(xyz).radius
+    rng = np.random.default_rng(3)
+    src = rng.integers(600, size=300)
+    offset = rng.uniform(-0.2, 0.2, (300, 3)) * radius[src, None]
+    new = xyz[src] + offset
     out = project_to_surface(xyz, new)
     assert np.abs(out[:, 2]).max() < 1e-9
     np.testing.assert_allclose(out[:, :2], new[:, :2], atol=1e-12)
 
 
-def test_the_move_is_clipped_to_half_the_local_spacing():
-    rng = np.random.default_rng(2)
-    xyz = np.column_stack([rng.random((600, 2)), np.zeros(600)])
-    new = np.array([[0.5, 0.5, 3.0], [0.3, 0.6, -2.0]])
-    out = project_to_surface(xyz, new)
+def test_far_strays_are_pulled_into_their_nearest_points_cell():
+    xyz = plane(600, 2)
     fit = mls_fit(xyz)
-    nearest = np.argmin(np.linalg.norm(xyz[None, :, :2] - new[:, None, :2], axis=2), axis=1)
-    np.testing.assert_allclose(np.abs(out[:, 2] - new[:, 2]), fit.radius[nearest], rtol=1e-9)
+    p = xyz[[10, 20]]
+    new = np.array([p[0] + [0.0, 0.0, 3.0], [1.5, 0.5, 0.2]])
+    out = project_to_surface(xyz, new)
+    np.testing.assert_allclose(out[0], p[0], atol=1e-12)  # pulled to r above p, then moved r down
+    nearest = np.argmin(np.linalg.norm(xyz - new[1], axis=1))
+    assert np.linalg.norm(out[1] - xyz[nearest]) <= fit.radius[nearest] * (1 + 1e-9)
+    assert abs(out[1, 2]) < 1e-9
 
 
 @settings(max_examples=10, deadline=None)

@@ -3,9 +3,8 @@
 The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`) and the
 projection is the last step of :func:`pcstream.upsample.generate`: PU-Net's regressed
 points scatter about the surface (mean point-to-surface distance ≈ 5 × the naive
-baseline's on the PU-GAN test meshes), and moving each along the normal onto the quadric
-of its nearest input point removes most of that scatter while keeping the model's spread
-over the surface. Letters: N reference points, M new points, K neighbours.
+baseline's on the PU-GAN test meshes), and moving each onto the quadric of its nearest
+input point removes most of that scatter while keeping the model's spread over the surface. Letters: N reference points, M new points, K neighbours.
 """
 from __future__ import annotations
 
@@ -75,11 +74,13 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
 
 
 def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16) -> FloatArray:
-    """new: (M, 3) float64 → (M, 3) float64, each point moved along the normal of its
-    nearest point p of ``xyz`` ((N, 3), the same units) onto p's MLS quadric, the move
-    clipped to p's sampling radius (s/2): a quadric extrapolated past a sharp edge would
-    otherwise fling points off it (Hausdorff distance ×3 on the PU-GAN test meshes).
-    The tangential position is the model's. Returned unchanged when N ≤ k.
+    """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
+    same units). Each new point q, with p its nearest point of ``xyz`` and r = s/2 p's
+    sampling radius (about its Voronoi cell's): q is pulled toward p to within r (the
+    model's rare far strays set the Hausdorff distance: 6.6 → 3.6 ×1e-2 on camel), then
+    moved along p's normal onto p's quadric, the move clipped to r (a quadric extrapolated
+    past a sharp edge would otherwise fling points off it). Otherwise the tangential
+    position is the model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if len(xyz) <= k or len(new) == 0:
@@ -92,9 +93,12 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16) -> Floa
         centres, row = np.unique(nearest, return_inverse=True)
         fit = mls_fit(xyz, k=k, centres=centres, tree=tree)
         rel = block - xyz[nearest]
+        limit = fit.radius[row]
+        far = np.linalg.norm(rel, axis=1)
+        rel *= np.minimum(1.0, limit / np.maximum(far, np.finfo(np.float64).tiny))[:, None]
+        block = xyz[nearest] + rel
         u = np.einsum("nd,nd->n", rel, fit.t1[row])
         v = np.einsum("nd,nd->n", rel, fit.t2[row])
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
-        limit = fit.radius[row]
         out[start:start + _BLOCK] = block + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
     return out
