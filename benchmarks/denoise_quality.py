@@ -32,8 +32,9 @@ import json
 import multiprocessing
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -50,6 +51,7 @@ LEVELS = {"sigma0.5%": (0.005, "diagonal", 0.0), "sigma1%": (0.01, "diagonal", 0
 QUICK_MESHES = ("camel", "chair", "fandisk", "duck", "star")
 DEGREE_CHOICES = (None, 4, 5, 6)  # None: chosen by AIC
 TABLE1 = ROOT / "benchmarks" / "results" / "denoise_table1.json"
+R = TypeVar("R")
 
 
 def methods(xyz: np.ndarray) -> dict[str, np.ndarray]:
@@ -71,6 +73,14 @@ def score(case: synth.SynthCase, keep: np.ndarray) -> dict[str, float]:
             "recall_far": metrics.outlier_recall(removed, case.is_far_outlier),
             "retention": metrics.inlier_retention(removed, case.is_outlier),
             "cd": metrics.cd(kept, case.gt_points), "p2f_mean": p2f.mean, "p2f_p95": p2f.p95}
+
+
+def _per_mesh(fn: Callable[..., R], work: list[tuple[Any, ...]], jobs: int) -> list[R]:
+    """``[fn(*args) for args in work]`` in order, on ``jobs`` spawned processes when jobs > 1."""
+    if jobs <= 1:
+        return [fn(*args) for args in work]
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        return pool.starmap(fn, work, chunksize=1)
 
 
 def _mesh_rows(name: str, sizes: list[int], seeds: list[int],
@@ -98,12 +108,7 @@ def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: l
     """Means per level, size and method; ``seconds_per_seed``: the CPU time each seed took
     over all meshes, sizes, levels and methods (so a full run's time can be planned);
     ``jobs`` processes share the meshes."""
-    work = [(name, sizes, seeds, levels) for name in mesh_names]
-    if jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            parts = pool.starmap(_mesh_rows, work, chunksize=1)
-    else:
-        parts = [_mesh_rows(*args) for args in work]
+    parts = _per_mesh(_mesh_rows, [(name, sizes, seeds, levels) for name in mesh_names], jobs)
     rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
     seconds = dict.fromkeys(seeds, 0.0)
     for mesh_rows, mesh_seconds in parts:
@@ -148,12 +153,7 @@ def table1(mesh_names: list[str], size: int, seeds: list[int], sigmas: list[floa
     to 4, 5 and 6 (and chosen by AIC), at absolute σ (unit-sphere frame), no outliers;
     means over meshes and seeds, and per σ the spread of the degrees 4-6 around their mean;
     ``jobs`` processes share the meshes."""
-    work = [(name, size, seeds, sigmas) for name in mesh_names]
-    if jobs > 1:
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            parts = pool.starmap(_table1_rows, work, chunksize=1)
-    else:
-        parts = [_table1_rows(*args) for args in work]
+    parts = _per_mesh(_table1_rows, [(name, size, seeds, sigmas) for name in mesh_names], jobs)
     rows: dict[tuple[float, str], list[dict[str, float]]] = defaultdict(list)
     for part in parts:
         for key, values in part.items():
