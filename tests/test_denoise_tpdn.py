@@ -151,7 +151,7 @@ def test_tiled_stage_matches_untiled_denoise():
         keep[np.flatnonzero(near)[ctx.core]] = res.keep[ctx.core]
     untiled = denoise(xyz, spacing=spacing)
     # Surface points match exactly; a sparse outlier's 16 neighbours can lie beyond the
-    # 20-spacing halo, so its features (not usually its decision) may differ.
+    # 25-spacing halo, so its features (not usually its decision) may differ.
     surface = np.abs(xyz[:, 2] - np.sin(6 * xyz[:, 0] / 10.0)) < 0.1
     assert np.array_equal(keep[surface], untiled.keep[surface])
     assert (keep == untiled.keep).mean() >= 0.999

@@ -10,8 +10,9 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
   min(mu·r_6, r_16) ≈ 5 s neighbourhood plus those neighbours' normals (r_16); the angle
   contrast takes the median angle of the point's 16 neighbours (r_16). Three fan radii,
   one normal radius and one contrast radius: 3 · 5 s + 5 s + 5 s = 25 s. Checked: two
-  tiles with a 25 s halo give the untiled decision on every surface point; a sparse outlier whose 16
-  neighbours lie farther than the halo can differ (tests/test_denoise_tpdn.py).
+  tiles with a 25 s halo give the untiled decision on every surface point; a sparse
+  outlier whose 16 neighbours lie farther than the halo can differ
+  (tests/test_denoise_tpdn.py).
 * SOR: the k-NN of a core point, k ≤ 50: r_50 ≈ 8.5 s → 10 s; the cloud mean and std come
   from a global statistic (count, sum, sum of squares of the core points' mean distances),
   so tiles match the untiled result up to rounding in the last bits of the limit.

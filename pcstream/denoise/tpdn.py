@@ -4,10 +4,10 @@ Pipeline, all on a locally centred float64 copy (translation, scale and rotation
 invariant): points put in Z-order (``spatial_order``: neighbours near in memory, about
 twice as fast on large clouds; decisions do not depend on point order), exact duplicates
 merged (they share their representative's decision and count once in the statistics),
-one kNN query (``NORMAL_K``) whose offsets feed the PCA normals, the fans and the features → PCA normals → local GP3-style
-triangulation (every triangle proposed by at least one of its vertices, so every point
-with a fan has features; mu·r with r the umbrella radius instead of PCL's d1, which is
-unstable on randomly sampled points) →
+one kNN query (``NORMAL_K``) whose offsets feed the PCA normals, the fans and the
+features → PCA normals → local GP3-style triangulation (every triangle proposed by at
+least one of its vertices, so every point with a fan has features; mu·r with r the
+umbrella radius instead of PCL's d1, which is unstable on randomly sampled points) →
 per-point features (``features``) → histograms → thresholds (``threshold``) → soft mask.
 
 Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ one standard
@@ -23,8 +23,8 @@ only bend them), only where it stands out from the neighbours' by more than one 
 (c: inside uniformly rough structure, vegetation or the irregular roofs of LiDAR scans,
 every point's normal varies alike and none is singled out; the earlier rule, without c
 and with the stretch gate centred at the size mode, removed 35 % of the high vegetation
-and 14 % of the building points of ``file_with_both_wkt_and_geotiff_vlrs.las``), and not for points lying on their
-neighbours' tangent planes (retention weight ω: a point on a sharp crease or corner lies
+and 14 % of the building points of ``file_with_both_wkt_and_geotiff_vlrs.las``), and not
+for points lying on their neighbours' tangent planes (retention weight ω: a point on a sharp crease or corner lies
 on both planes and keeps ω ≈ 1 whatever its normal variation; a point seen more than
 GP3's 45° surface angle above them gets ω = 0).
 ``keep`` is p < 0.5. The patch-size term is never protected: an isolated point is far

@@ -5,8 +5,9 @@ checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (act
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
 "punet"), refine (true: new points moved onto the input's local MLS surface, see
 :func:`pcstream.upsample.generate`; false: the model's raw points). The tile's thread
-share is the number of inference workers. torch is imported only when a tile actually runs. Only the patches serving the core run (``region=ctx.core``):
-PU-Net's work follows the core, not core + halo.
+share is the number of inference workers. torch is imported only when a tile actually runs.
+Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
+not core + halo.
 
 Halo: a core point's generated neighbours come from the patch of a seed within about one
 Voronoi-cell radius of it (a cell holds ~256/3 points: radius √(85/π)·s ≈ 5.2·s on a

@@ -4,7 +4,8 @@ The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`)
 projection is the last step of :func:`pcstream.upsample.generate`: PU-Net's regressed
 points scatter about the surface (mean point-to-surface distance ≈ 5 × the naive
 baseline's on the PU-GAN test meshes), and moving each onto the quadric of its nearest
-input point removes most of that scatter while keeping the model's spread over the surface. Letters: N reference points, M new points, K neighbours.
+input point removes most of that scatter while keeping the model's spread over the surface.
+Letters: N reference points, M new points, K neighbours.
 """
 from __future__ import annotations
 
