@@ -60,6 +60,8 @@ STAGES = {
     "t_knn": Stage("t_knn", "mean 8-NN vs global mean", _knn_rule, lambda s: 6.0 * s, 64.0,
                    global_stat=GlobalStat(_knn_partial, lambda a, b: (a[0] + b[0], a[1] + b[1]))),
     "t_gen": Stage("t_gen", "a point 0.1 beside each", _generate, lambda s: 0.2, 64.0, generates=True),
+    # declares 200 kB per point, so that a plain budget gives small tiles
+    "t_gen_heavy": Stage("t_gen_heavy", "t_gen, heavy", _generate, lambda s: 0.2, 2e5, generates=True),
 }
 
 
@@ -147,6 +149,16 @@ def test_generated_points_take_nearest_attributes_and_are_owned_once(tmp_path: P
     assert int(np.asarray(out.synthetic).sum()) == eligible
     a, b = _by_key(tmp_path / "t.las"), _by_key(tmp_path / "w.las")
     assert a == b and len(a) == len(out.points)  # same points and attributes, none twice
+
+
+def test_adaptive_boxes_give_the_untiled_answer(tmp_path: Path, shared) -> None:
+    src = shared("las", "file_with_both_wkt_and_geotiff_vlrs.las")
+    tiled = run(src, tmp_path / "t.las", scheduler="sync", quiet=True, memory="1GiB",
+                stages=("t_radius", "t_gen_heavy"), noise_action="classify", dedup_tolerance=0.0)
+    _run(src, tmp_path / "w.las", False, stages=("t_radius", "t_gen"), noise_action="classify", dedup_tolerance=0.0)
+    assert "adaptive" in tiled["plan"] and tiled["tiles"]["tasks"] >= 8
+    a, b = _by_key(tmp_path / "t.las"), _by_key(tmp_path / "w.las")
+    assert a == b and len(a) == tiled["output_points"]
 
 
 def test_seam_duplicates_drop_only_generated_points_near_a_written_neighbour() -> None:

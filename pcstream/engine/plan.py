@@ -34,7 +34,8 @@ from pcstream.errors import InputError
 from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.stages import Stage
-from pcstream.engine.tilesize import Candidate, candidate, candidates, choose, prefix_sums
+from pcstream.engine.tilesize import Candidate, box_candidates, candidate, candidates, choose, prefix_sums
+from pcstream.tiling.boxes import Tiling
 from pcstream.tiling.grid import TileGrid, cubic_grid, grid_for, halo_widths, tile_counts
 from pcstream.tiling.store import SLAB_BYTES, prefetched
 
@@ -47,6 +48,7 @@ CLIENT_MIB = 150  # interpreter + distributed + pcstream, scheduler and nannies 
 WORKER_MIB = 120  # one worker process with pcstream imported
 IMPORT_MIB = {"torch": 200, "open3d": 80}
 MIN_TILE_POINTS = 2_048
+BOX_WAVES = 4  # adaptive candidates go down to tiles this many task waves deep
 SPACING_SAMPLE = 10_000
 SPACING_BLOCK = 200_000
 HIST_CELLS = 2**18  # cells of the counting pass's histogram (its counts and prefix sums: 4 MiB)
@@ -104,7 +106,7 @@ class Plan:
     """Everything the scheduler executes; ``describe()`` is the ``--dry-run`` text."""
 
     survey: Survey
-    grid: TileGrid
+    grid: Tiling
     counts: np.ndarray = field(repr=False)  # (T,) int64 owned points per tile
     rows: np.ndarray = field(repr=False)  # (T,) int64 upper estimate of each tile's rows (core + halo)
     tasks: tuple[TaskSpec, ...]
@@ -161,11 +163,10 @@ class Plan:
     def describe(self) -> str:
         """The plan as text (what ``--dry-run`` prints)."""
         nonempty = self.counts[self.counts > 0]
-        dims = "3-D" if self.grid.shape[2] > 1 else "2-D"
         lines = [
             f"inputs: {len(self.survey.paths)} file(s), {self.survey.count:,} points",
             f"spacing (mean 1-NN of a sample): {self.spacing:.6g}; halo: {self.halo:.6g}",
-            f"tiles: {dims} grid {'x'.join(map(str, self.grid.shape))}, {len(nonempty)} non-empty, "
+            f"tiles: {self.grid.describe()}, {len(nonempty)} non-empty, "
             f"{len(self.tasks)} tasks",
             f"points per tile: min {int(nonempty.min()) if len(nonempty) else 0:,}, "
             f"median {int(np.median(nonempty)) if len(nonempty) else 0:,}, max {int(self.counts.max()):,} "
@@ -332,7 +333,10 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     if options.tile_points is not None:
         chosen = _coarsest_fitting(fine, fine_counts, widths, rows_max)
     else:
-        chosen, workers, threads, rows_max = choose(candidates(fine, fine_counts, widths), fits)
+        tilings = candidates(fine, fine_counts, widths) + box_candidates(
+            fine, fine_counts, widths, sorted({rows for _, _, rows in fits}),
+            least=sv.count / (BOX_WAVES * max(w * t for w, t, _ in fits)))
+        chosen, workers, threads, rows_max = choose(tilings, fits)
     grid, counts, rows = chosen
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))

@@ -19,7 +19,7 @@ from pcstream.engine.plan import TaskSpec
 from pcstream.io.base import WriteOptions, Writer
 from pcstream.io.formats import open_writer
 from pcstream.io.points import CloudHeader, PointChunk
-from pcstream.tiling.grid import TileGrid
+from pcstream.tiling.boxes import Tiling
 from pcstream.tiling.store import TileData, TileStore, read_result
 
 __all__ = ["StitchCounts", "stitch", "seam_duplicates"]
@@ -32,7 +32,7 @@ class StitchCounts(NamedTuple):
     deduplicated: int
 
 
-def seam_duplicates(grid: TileGrid, tile: int, xyz: np.ndarray, generated: np.ndarray,
+def seam_duplicates(grid: Tiling, tile: int, xyz: np.ndarray, generated: np.ndarray,
                     bands: dict[int, np.ndarray], tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """Which of this tile's points are seam duplicates, and this tile's seam band.
 
@@ -67,13 +67,16 @@ def stitch(store: TileStore, tasks: Sequence[TaskSpec], dst: Path, headers: Sequ
     """Write every task's result, in task order, to ``dst`` (atomic: all files or none)."""
     writers = _writers(dst, headers, sources, split_by_source, options)
     bands: dict[int, np.ndarray] = {}
+    last_reader: dict[int, int] = {}  # tile → the last tile id that may read its band
     deduplicated = 0
     try:
         for spec in tasks:
             data = read_result(store, spec.tile, spec.part)
             drop, band = seam_duplicates(store.grid, spec.tile, data.xyz, data.source_index < 0, bands, tolerance)
             bands[spec.tile] = np.concatenate([bands.get(spec.tile, np.empty((0, 3))), band])
-            _evict(store.grid, spec.tile, bands)
+            last_reader.setdefault(spec.tile, max(store.grid.neighbours(spec.tile), default=spec.tile))
+            for t in [t for t in bands if last_reader[t] < spec.tile]:  # no later task reads it
+                del bands[t]
             deduplicated += int(drop.sum())
             _write(writers, data.take(~drop), split_by_source)
             on_task(len(data.xyz))
@@ -84,13 +87,6 @@ def stitch(store: TileStore, tasks: Sequence[TaskSpec], dst: Path, headers: Sequ
             writer.abort()
         raise
     return StitchCounts({str(w.path): w.count for w in writers}, deduplicated)
-
-
-def _evict(grid: TileGrid, tile: int, bands: dict[int, np.ndarray]) -> None:
-    """Forget bands no later tile can reach (tiles are written in increasing id order)."""
-    lowest = min([t for t in grid.neighbours(tile) if t < tile], default=tile)
-    for t in [t for t in bands if t < lowest]:
-        del bands[t]
 
 
 def _write(writers: list[Writer], data: TileData, split: bool) -> None:

@@ -1,5 +1,10 @@
-"""Tile-size model: candidate grids coarsened from one fine count histogram, with the rows
-(core + halo copies) each tile will hold, and the choice among them.
+"""Tile-size model: candidate tilings from one fine count histogram, with the rows (core +
+halo copies) each tile will hold, and the choice among them.
+
+Two kinds of candidate: regular grids coarsened from the fine grid, and adaptive boxes cut
+by k-d splits of the counts (:func:`split_tree`): each box whose rows exceed the target is
+halved at the median of its points along its longest occupied side, so a dense strip gets
+small tiles without shrinking the tiles everywhere else.
 
 A candidate's rows are counted on the fine histogram: tile t's rows are the points of the
 fine cells its halo box touches (rounded out to whole cells), an upper bound of what the
@@ -11,24 +16,26 @@ largest tile fitting one task's memory.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from pcstream._typing import IntArray
+from pcstream.tiling.boxes import BoxTiling, Tiling
 from pcstream.tiling.grid import TileGrid
 
-__all__ = ["Candidate", "candidate", "candidates", "prefix_sums", "makespan", "choose", "TASK_OVERHEAD_ROWS"]
+__all__ = ["Candidate", "candidate", "candidates", "box_candidates", "split_tree", "SplitNode", "prefix_sums",
+           "makespan", "choose", "TASK_OVERHEAD_ROWS"]
 
 TASK_OVERHEAD_ROWS = 5_000  # a task's fixed cost (scheduling, loading, model set-up) in rows of work
 MAKESPAN_SLACK = 0.05  # accept this much more estimated run time for a smaller largest tile
-LADDER_STEP = 1.25  # successive XY coarsening factors differ by about this ratio
+LADDER_STEP = 1.25  # successive XY coarsening factors (and box row targets) differ by about this ratio
 
 
 class Candidate(NamedTuple):
-    """A tile grid (halo set), its (T,) int64 owned points and (T,) int64 estimated rows."""
+    """A tiling (halo set), its (T,) int64 owned points and (T,) int64 estimated rows."""
 
-    grid: TileGrid
+    grid: Tiling
     counts: IntArray
     rows: IntArray
 
@@ -91,6 +98,122 @@ def candidates(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float
         out.append(candidate(fine, prefix, (f, f, nz), halo))
         if nz > 1 and f < nz:
             out.append(candidate(fine, prefix, (f, f, f), halo))
+    return out
+
+
+class SplitNode(NamedTuple):
+    """A box of fine cells ((x0, y0, z0, x1, y1, z1), half-open), its owned points, its
+    rows (the points of the cells its halo box touches) and its two halves' node numbers."""
+
+    box: tuple[int, int, int, int, int, int]
+    points: int
+    rows: int
+    halves: tuple[int, int] | None
+
+
+def _corner_sum(prefix: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int, cuts: np.ndarray) -> np.ndarray:
+    """Points of the boxes ``lo <= cell < hi`` with the upper bound on ``axis`` replaced by each
+    of ``cuts`` ((K,) cell indices), from the prefix sums: (K,) int64."""
+    b, c = [a for a in range(3) if a != axis]
+    at = np.append(cuts, lo[axis])  # each cut, then the box's own lower bound
+
+    def plane(i: int, j: int) -> np.ndarray:
+        index: list[Any] = [None] * 3
+        index[axis], index[b], index[c] = at, i, j
+        return prefix[tuple(index)]
+
+    below = plane(hi[b], hi[c]) - plane(lo[b], hi[c]) - plane(hi[b], lo[c]) + plane(lo[b], lo[c])
+    return below[:-1] - below[-1]
+
+
+def _box_points(prefix: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+    """Points of the box ``lo <= cell < hi`` from the prefix sums."""
+    (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+    return int(prefix[x1, y1, z1] - prefix[x0, y1, z1] - prefix[x1, y0, z1] - prefix[x1, y1, z0]
+               + prefix[x0, y0, z1] + prefix[x0, y1, z0] + prefix[x1, y0, z0] - prefix[x0, y0, z0])
+
+
+def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float], *,
+               rows_min: float) -> list[SplitNode]:
+    """The k-d splits of ``fine``'s cells down to boxes of at most ``rows_min`` rows, node 0
+    the whole grid, halves after their parent (depth first, lower half first).
+
+    A box is split when its rows exceed ``rows_min`` and its points span two cells on some
+    axis: along the axis where they span the longest distance, at the cell edge nearest
+    their median. ``counts``: (T,) owned points
+    per fine cell; ``halo``: (3,) widths in the fine grid's frame.
+    """
+    prefix = prefix_sums(fine, counts)
+    shape = np.asarray(fine.shape)
+    reach = np.asarray([math.ceil(h / s) for h, s in zip(halo, fine.size)])
+    nodes: list[SplitNode] = []
+
+    def add(lo: np.ndarray, hi: np.ndarray) -> int:
+        count = _box_points(prefix, lo, hi)
+        rows = _box_points(prefix, np.maximum(lo - reach, 0), np.minimum(hi + reach, shape)) if count else 0
+        nodes.append(SplitNode((*map(int, lo), *map(int, hi)), count, rows, None))  # type: ignore[arg-type]
+        return len(nodes) - 1
+
+    def split(number: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        node = nodes[number]
+        if node.rows <= rows_min:
+            return None
+        lo, hi = np.asarray(node.box[:3]), np.asarray(node.box[3:])
+        best: tuple[float, int, int] | None = None
+        for axis in range(3):
+            cumulative = _corner_sum(prefix, lo, hi, axis, np.arange(lo[axis], hi[axis] + 1))
+            occupied = np.flatnonzero(np.diff(cumulative))
+            if len(occupied) < 1 or occupied[-1] == occupied[0]:
+                continue
+            first, last = int(occupied[0]), int(occupied[-1])
+            span = (last - first + 1) * fine.size[axis]
+            cut = first + 1 + int(np.argmin(np.abs(cumulative[first + 1:last + 1] - node.points / 2)))
+            if best is None or span > best[0]:
+                best = (span, axis, int(lo[axis]) + cut)
+        if best is None:
+            return None
+        _, axis, at = best
+        lower_hi, upper_lo = hi.copy(), lo.copy()
+        lower_hi[axis] = upper_lo[axis] = at
+        return lo, lower_hi, upper_lo, hi
+
+    pending = [add(np.zeros(3, np.int64), shape)]
+    while pending:  # depth first: the halves get numbers right after their parent's subtree starts
+        number = pending.pop()
+        halves = split(number)
+        if halves is None:
+            continue
+        lower, upper = add(halves[0], halves[1]), add(halves[2], halves[3])
+        nodes[number] = nodes[number]._replace(halves=(lower, upper))
+        pending.extend([upper, lower])
+    return nodes
+
+
+def box_candidates(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float], targets: list[float], *,
+                   least: float) -> list[Candidate]:
+    """Adaptive boxes for row targets from the largest of ``targets`` down to the smaller of
+    ``least`` and the smallest target (LADDER_STEP apart, each target on the ladder): the cuts
+    of one :func:`split_tree` where every box has at most that many rows (or cannot be split)."""
+    if not targets:
+        return []
+    limits = sorted({*targets, *(max(targets) / LADDER_STEP**k for k in range(
+        math.ceil(math.log(max(targets) / max(min(least, *targets), 1.0), LADDER_STEP)) + 1))}, reverse=True)
+    nodes = split_tree(fine, counts, halo, rows_min=limits[-1])
+    out, seen = [], set()
+    for limit in limits:
+        leaves, pending = [], [0]
+        while pending:
+            node = nodes[pending.pop()]
+            if node.halves is None or node.rows <= limit:
+                leaves.append(node)
+            else:
+                pending.extend(reversed(node.halves))
+        boxes = tuple(leaf.box for leaf in leaves)
+        if boxes in seen:
+            continue
+        seen.add(boxes)
+        out.append(Candidate(BoxTiling(fine, boxes, halo), np.asarray([leaf.points for leaf in leaves], np.int64),
+                             np.asarray([leaf.rows for leaf in leaves], np.int64)))
     return out
 
 

@@ -62,6 +62,9 @@ class TileGrid:
     def count(self) -> int:
         return int(np.prod(self.shape))
 
+    def describe(self) -> str:
+        return f"{self.dims}-D grid {'x'.join(map(str, self.shape))}"
+
     def as_dict(self) -> dict[str, list[float] | None]:
         """JSON-able fields (``TileGrid(**{k: tuple(v)...})`` rebuilds the grid)."""
         return {k: list(v) if v is not None else None for k, v in self.__dict__.items()}

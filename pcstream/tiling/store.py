@@ -40,7 +40,7 @@ import zarr
 
 from pcstream._typing import BoolArray, FloatArray, IntArray
 from pcstream.io.points import Columns, PointChunk
-from pcstream.tiling.grid import TileGrid
+from pcstream.tiling.boxes import Tiling, tiling_from_dict
 
 __all__ = ["TileData", "TileStore", "create_store", "write_points", "write_result", "read_result", "read_marker",
            "read_extra", "CHUNK_BYTES", "SLAB_BYTES"]
@@ -67,10 +67,8 @@ class TileData(NamedTuple):
                         self.halo[sel], self.source[sel], self.source_index[sel])
 
 
-def _grid(attrs: dict[str, Any]) -> TileGrid:
-    g = attrs["grid"]
-    optional = {k: tuple(g[k]) if g[k] is not None else None for k in ("scale", "offset")}
-    return TileGrid(tuple(g["origin"]), tuple(g["size"]), tuple(g["shape"]), tuple(g["halo"]), **optional)
+def _grid(attrs: dict[str, Any]) -> Tiling:
+    return tiling_from_dict(attrs["grid"])
 
 
 def _array(group: zarr.Group, name: str) -> zarr.Array:
@@ -99,7 +97,7 @@ class TileStore:
     """An opened, fully tiled store (read side, used by tasks and the stitcher)."""
 
     path: Path
-    grid: TileGrid
+    grid: Tiling
     offsets: IntArray
     names: tuple[str, ...]
     attrs: dict[str, Any]
@@ -121,7 +119,7 @@ class TileStore:
         return TileData(rec["xyz"], attrs, rec["halo"], rec["source"], rec["index"])
 
 
-def create_store(path: Path, *, grid: TileGrid, dims: dict[str, np.dtype], attrs: dict[str, Any]) -> None:
+def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: dict[str, Any]) -> None:
     """Create an empty store at ``path`` (replacing any) recording ``grid``, columns, ``attrs``."""
     if path.exists():
         shutil.rmtree(path)
@@ -169,7 +167,7 @@ def _pack(chunk: PointChunk, source: int, first: int, dtype: np.dtype, names: li
     return rec
 
 
-def _sorted_records(grid: TileGrid, chunk: PointChunk, source: int, first: int, dtype: np.dtype,
+def _sorted_records(grid: Tiling, chunk: PointChunk, source: int, first: int, dtype: np.dtype,
                     names: list[str]) -> tuple[np.ndarray, IntArray, IntArray]:
     """Records of ``chunk`` (each point once for its owner, once per halo it is in) sorted by
     tile, stably; their (T,) int64 rows per tile and owned points per tile."""
