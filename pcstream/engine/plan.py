@@ -336,7 +336,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         tilings = candidates(fine, fine_counts, widths) + box_candidates(
             fine, fine_counts, widths, sorted({rows for _, _, rows in fits}),
             least=sv.count / (BOX_WAVES * max(w * t for w, t, _ in fits)))
-        chosen, workers, threads, rows_max = choose(tilings, fits)
+        chosen, workers, threads, rows_max = choose(tilings, fits, cores)
     grid, counts, rows = chosen
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))

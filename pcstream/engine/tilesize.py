@@ -3,15 +3,15 @@ halo copies) each tile will hold, and the choice among them.
 
 Two kinds of candidate: regular grids coarsened from the fine grid, and adaptive boxes cut
 by k-d splits of the counts (:func:`split_tree`): each box whose rows exceed the target is
-halved at the median of its points along its longest occupied side, so a dense strip gets
-small tiles without shrinking the tiles everywhere else.
+cut where its larger half gets the fewest rows, halo included, so a dense strip gets small
+tiles without shrinking the tiles everywhere else.
 
 A candidate's rows are counted on the fine histogram: tile t's rows are the points of the
 fine cells its halo box touches (rounded out to whole cells), an upper bound of what the
 tiler will store. The choice minimises the estimated makespan of the tasks,
-``max(total rows / concurrency, largest task) + TASK_OVERHEAD_ROWS * waves``: bigger tiles
-where the halo dominates, smaller ones where there is work to share, always subject to the
-largest tile fitting one task's memory.
+``max(total rows / tasks at once, largest task) / compute threads per task +
+TASK_OVERHEAD_ROWS * waves``: bigger tiles where the halo dominates, smaller ones where
+there is work to share, always subject to the largest tile fitting one task's memory.
 """
 from __future__ import annotations
 
@@ -139,8 +139,8 @@ def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float
     the whole grid, halves after their parent (depth first, lower half first).
 
     A box is split when its rows exceed ``rows_min`` and its points span two cells on some
-    axis: along the axis where they span the longest distance, at the cell edge nearest
-    their median. ``counts``: (T,) owned points
+    axis: at the cell edge, on any axis, that leaves the larger half the fewest rows (halo
+    included; ties: the fewest rows in both), both halves owning points. ``counts``: (T,) owned points
     per fine cell; ``halo``: (3,) widths in the fine grid's frame.
     """
     prefix = prefix_sums(fine, counts)
@@ -159,20 +159,24 @@ def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float
         if node.rows <= rows_min:
             return None
         lo, hi = np.asarray(node.box[:3]), np.asarray(node.box[3:])
-        best: tuple[float, int, int] | None = None
+        wide_lo, wide_hi = np.maximum(lo - reach, 0), np.minimum(hi + reach, shape)
+        best: tuple[int, int, int, int] | None = None
         for axis in range(3):
-            cumulative = _corner_sum(prefix, lo, hi, axis, np.arange(lo[axis], hi[axis] + 1))
-            occupied = np.flatnonzero(np.diff(cumulative))
-            if len(occupied) < 1 or occupied[-1] == occupied[0]:
+            cuts = np.arange(lo[axis] + 1, hi[axis])
+            owned = _corner_sum(prefix, lo, hi, axis, cuts)  # points under each cut
+            cuts = cuts[(owned > 0) & (owned < node.points)]
+            if not len(cuts):
                 continue
-            first, last = int(occupied[0]), int(occupied[-1])
-            span = (last - first + 1) * fine.size[axis]
-            cut = first + 1 + int(np.argmin(np.abs(cumulative[first + 1:last + 1] - node.points / 2)))
-            if best is None or span > best[0]:
-                best = (span, axis, int(lo[axis]) + cut)
+            r = reach[axis]
+            lower = _corner_sum(prefix, wide_lo, wide_hi, axis, np.minimum(cuts + r, shape[axis]))
+            upper = node.rows - _corner_sum(prefix, wide_lo, wide_hi, axis, np.maximum(cuts - r, 0))
+            largest, total = np.maximum(lower, upper), lower + upper
+            i = int(np.lexsort((total, largest))[0])
+            if best is None or (int(largest[i]), int(total[i])) < best[:2]:
+                best = (int(largest[i]), int(total[i]), axis, int(cuts[i]))
         if best is None:
             return None
-        _, axis, at = best
+        _, _, axis, at = best
         lower_hi, upper_lo = hi.copy(), lo.copy()
         lower_hi[axis] = upper_lo[axis] = at
         return lo, lower_hi, upper_lo, hi
@@ -217,17 +221,27 @@ def box_candidates(fine: TileGrid, counts: IntArray, halo: tuple[float, float, f
     return out
 
 
-def makespan(c: Candidate, concurrency: int) -> float:
-    """Estimated run time of ``c``'s tasks on ``concurrency`` slots, in rows of work."""
+def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
+    """Estimated run time of ``c``'s tasks on ``slots`` concurrent tasks of ``task_threads``
+    compute threads each, in rows of work.
+
+    A task's compute threads count fully: on lone-star 1 M points at 1.6 GiB, 34 tasks of 2
+    threads took 420 PU-Net and 43 TPDn task-seconds (x 2 threads: 926 thread-s) where 119
+    smaller tasks of 1 thread, two at a time, took 958 and 101 (1 059 thread-s); the fixed
+    cost of a task (scheduling, loading, model set-up) does not shrink with threads.
+    """
     tasks = int((c.counts > 0).sum())
-    waves = math.ceil(tasks / concurrency)
-    return max(float(c.rows.sum()) / concurrency, float(c.rows.max(initial=0))) + TASK_OVERHEAD_ROWS * waves
+    waves = math.ceil(tasks / slots)
+    work = max(float(c.rows.sum()) / slots, float(c.rows.max(initial=0))) / task_threads
+    return work + TASK_OVERHEAD_ROWS * waves
 
 
-def choose(options: list[Candidate], configs: list[tuple[int, int, float]]) -> tuple[Candidate, int, int, float]:
+def choose(options: list[Candidate], configs: list[tuple[int, int, float]],
+           cores: int = 1) -> tuple[Candidate, int, int, float]:
     """The (candidate, workers, threads, rows_max) to run: among the pairs whose largest tile
     fits ``rows_max``, the one with the smallest largest tile whose makespan is within
-    MAKESPAN_SLACK of the least; ``configs``: (workers, threads, rows_max) candidates.
+    MAKESPAN_SLACK of the least; ``configs``: (workers, threads, rows_max) candidates, each
+    task running on ``cores // (workers * threads)`` compute threads (at least one).
 
     The slack keeps tiles from growing with the input: past a few hundred thousand rows a
     bigger tile saves less than the slack, so the largest task (and each process's peak
@@ -236,8 +250,9 @@ def choose(options: list[Candidate], configs: list[tuple[int, int, float]]) -> t
     When no pair fits, the candidate whose largest tile is smallest, with the config that
     allows the most rows per task (the tasks then split that tile by index).
     """
-    fitting = [(makespan(c, w * t), int(c.rows.max(initial=0)), -w * t, w, t, rows_max, number)
-               for number, c in enumerate(options) for w, t, rows_max in configs if c.rows.max(initial=0) <= rows_max]
+    fitting = [(makespan(c, w * t, max(1, cores // (w * t))), int(c.rows.max(initial=0)), -w * t, w, t, rows_max,
+                number) for number, c in enumerate(options) for w, t, rows_max in configs
+               if c.rows.max(initial=0) <= rows_max]
     if fitting:
         least = min(f[0] for f in fitting)
         near = [f for f in fitting if f[0] <= least * (1 + MAKESPAN_SLACK)]
