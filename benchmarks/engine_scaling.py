@@ -9,7 +9,7 @@ tiling-to-decode ratio), the plan's memory estimate and the summed peak RSS (VmH
 client and every worker). Targets: tiling >= 5 M pts/s from LAS and >= 0.6 x the decode rate
 from LAZ; total time linear in size (16 M / 1 M <= 17x); summed peak RSS flat and under budget.
 
-    python benchmarks/engine_scaling.py [--copies 9 36 146] [--memory 1GiB] [--format las|laz] [--force]
+    python benchmarks/engine_scaling.py [--copies 9 36 146] [--memory 1GiB] [--format las|laz] [--out NAME] [--force]
 
 Refuses to run while the machine is loaded (1-minute load > 0.5); --force runs anyway for a
 smoke test and then records nothing.
@@ -62,6 +62,7 @@ def main() -> None:
     parser.add_argument("--copies", type=int, nargs="+", default=[9, 36, 146], help="copies of autzen_trim per input")
     parser.add_argument("--memory", default="1GiB")
     parser.add_argument("--format", choices=["las", "laz"], default="las")
+    parser.add_argument("--out", help="results name under benchmarks/results/ (default engine_scaling_FORMAT)")
     parser.add_argument("--force", action="store_true", help="run on a loaded machine (a smoke run: nothing recorded)")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
@@ -84,7 +85,8 @@ def main() -> None:
     if args.force:
         print(f"forced run (load {load:.2f} at start, {load_end:.2f} at end): not recorded")
         return
-    print(save(f"engine_scaling_{args.format}", rows, load, {"source": SOURCE.name, "load_average_at_end": load_end}))
+    print(save(args.out or f"engine_scaling_{args.format}", rows, load,
+               {"source": SOURCE.name, "load_average_at_end": load_end}))
 
 
 if __name__ == "__main__":

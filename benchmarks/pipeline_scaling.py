@@ -48,7 +48,9 @@ if __name__ == "__main__":
               "seconds": time.perf_counter() - t, "phases": report["seconds"], "tasks": report["tiles"]["tasks"],
               "stages": {{k: v["seconds"] for k, v in report["stages"].items()}},
               "removed": report["stages"].get("tpdn", {{}}).get("removed", 0),
-              "estimated_mib": int(est.replace(",", "")), "total_peak_mib": report["peak_rss_bytes"]["total"] / 2**20}}
+              "estimated_mib": int(est.replace(",", "")), "total_peak_mib": report["peak_rss_bytes"]["total"] / 2**20,
+              "peaks_mib": [(k.split(" ")[0], round(v / 2**20))
+                            for k, v in report["peak_rss_bytes"]["processes"].items()]}}
 """
 
 
@@ -71,7 +73,8 @@ def _row(name: str, result: dict, memory: str) -> dict:
             "seconds": result["seconds"], **{f"{k}_s": v for k, v in phases.items()},
             **{f"{k}_task_s": v for k, v in stages.items()}, "removed": result["removed"],
             "output": result["output"], "estimated_MiB": result["estimated_mib"],
-            "summed_peak_MiB": result["total_peak_mib"]}
+            "summed_peak_MiB": result["total_peak_mib"],
+            "peaks_MiB": " + ".join(f"{k} {v}" for k, v in result["peaks_mib"])}
 
 
 def _failed(name: str, points: int, memory: str, exc: subprocess.CalledProcessError) -> dict:

@@ -269,9 +269,10 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
 
     The counting pass fills a fine histogram (a ``HIST_CELLS`` cubic grid, or with
     ``tile_points`` that target refined 4 times) and measures the spacing on a centre sample
-    (independent of how the data is cut in files), which sets the halo. The grid and the
-    (workers, threads) are then chosen together by :func:`pcstream.engine.tilesize.choose`:
-    the least estimated makespan whose largest tile, halo rows included, fits a task's memory.
+    (independent of how the data is cut in files), which sets the halo. The tiling (a
+    regular grid or adaptive boxes; with ``tile_points``, a regular grid) and the (workers,
+    threads) are then chosen together by :func:`pcstream.engine.tilesize.choose`: the least
+    estimated makespan whose largest tile, halo rows included, fits a task's memory.
 
     cluster: (workers, threads) of a remote cluster (its processes are not ours to size).
     Reads the inputs once to count points per fine grid cell. Raises :class:`InputError`

@@ -135,13 +135,13 @@ def _box_points(prefix: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
 
 def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float], *,
                rows_min: float) -> list[SplitNode]:
-    """The k-d splits of ``fine``'s cells down to boxes of at most ``rows_min`` rows, node 0
-    the whole grid, halves after their parent (depth first, lower half first).
+    """The k-d splits of ``fine``'s cells down to boxes of at most ``rows_min`` rows: node 0
+    the whole grid, each node's halves numbered after it.
 
     A box is split when its rows exceed ``rows_min`` and its points span two cells on some
     axis: at the cell edge, on any axis, that leaves the larger half the fewest rows (halo
-    included; ties: the fewest rows in both), both halves owning points. ``counts``: (T,) owned points
-    per fine cell; ``halo``: (3,) widths in the fine grid's frame.
+    included; ties: the fewest rows in both), both halves owning points. ``counts``: (T,)
+    owned points per fine cell; ``halo``: (3,) widths in the fine grid's frame.
     """
     prefix = prefix_sums(fine, counts)
     shape = np.asarray(fine.shape)
@@ -151,7 +151,8 @@ def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float
     def add(lo: np.ndarray, hi: np.ndarray) -> int:
         count = _box_points(prefix, lo, hi)
         rows = _box_points(prefix, np.maximum(lo - reach, 0), np.minimum(hi + reach, shape)) if count else 0
-        nodes.append(SplitNode((*map(int, lo), *map(int, hi)), count, rows, None))  # type: ignore[arg-type]
+        (x0, y0, z0), (x1, y1, z1) = lo.tolist(), hi.tolist()
+        nodes.append(SplitNode((x0, y0, z0, x1, y1, z1), count, rows, None))
         return len(nodes) - 1
 
     def split(number: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -182,7 +183,7 @@ def split_tree(fine: TileGrid, counts: IntArray, halo: tuple[float, float, float
         return lo, lower_hi, upper_lo, hi
 
     pending = [add(np.zeros(3, np.int64), shape)]
-    while pending:  # depth first: the halves get numbers right after their parent's subtree starts
+    while pending:
         number = pending.pop()
         halves = split(number)
         if halves is None:
@@ -197,7 +198,8 @@ def box_candidates(fine: TileGrid, counts: IntArray, halo: tuple[float, float, f
                    least: float) -> list[Candidate]:
     """Adaptive boxes for row targets from the largest of ``targets`` down to the smaller of
     ``least`` and the smallest target (LADDER_STEP apart, each target on the ladder): the cuts
-    of one :func:`split_tree` where every box has at most that many rows (or cannot be split)."""
+    of one :func:`split_tree` where every box has at most that many rows (or cannot be split),
+    tile ids in depth-first order, lower half first (neighbouring boxes get near ids)."""
     if not targets:
         return []
     limits = sorted({*targets, *(max(targets) / LADDER_STEP**k for k in range(
