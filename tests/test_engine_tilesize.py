@@ -73,7 +73,7 @@ def test_choice_prefers_bigger_tiles_where_the_halo_dominates() -> None:
     assert (big_halo.counts > 0).sum() < (small_halo.counts > 0).sum()
     one = Candidate(fine.coarsen((64, 64, 64)), np.array([20_000]), np.array([20_000]))
     assert makespan(one, 2) == 20_000 + 5_000
-    assert makespan(one, 1, 2) == 10_000 + 5_000  # two compute threads halve the work, not the fixed cost
+    assert makespan(one, 1, 2) == 20_000 / 1.5 + 5_000  # a second compute thread counts half, not the fixed cost
 
 
 def test_a_pair_that_fits_is_chosen_over_one_that_does_not() -> None:

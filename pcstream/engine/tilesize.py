@@ -9,8 +9,8 @@ tiles without shrinking the tiles everywhere else.
 A candidate's rows are counted on the fine histogram: tile t's rows are the points of the
 fine cells its halo box touches (rounded out to whole cells), an upper bound of what the
 tiler will store. The choice minimises the estimated makespan of the tasks,
-``max(total rows / tasks at once, largest task) / compute threads per task +
-TASK_OVERHEAD_ROWS * waves``: bigger tiles where the halo dominates, smaller ones where
+``max(total rows / tasks at once, largest task) / (1 + THREAD_EFFICIENCY * (compute threads
+per task - 1)) + TASK_OVERHEAD_ROWS * waves``: bigger tiles where the halo dominates, smaller ones where
 there is work to share, always subject to the largest tile fitting one task's memory.
 """
 from __future__ import annotations
@@ -28,6 +28,7 @@ __all__ = ["Candidate", "candidate", "candidates", "box_candidates", "split_tree
            "makespan", "choose", "TASK_OVERHEAD_ROWS"]
 
 TASK_OVERHEAD_ROWS = 5_000  # a task's fixed cost (scheduling, loading, model set-up) in rows of work
+THREAD_EFFICIENCY = 0.5  # what a task's second (third, ...) compute thread adds, in threads
 MAKESPAN_SLACK = 0.05  # accept this much more estimated run time for a smaller largest tile
 LADDER_STEP = 1.25  # successive XY coarsening factors (and box row targets) differ by about this ratio
 
@@ -227,15 +228,17 @@ def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
     """Estimated run time of ``c``'s tasks on ``slots`` concurrent tasks of ``task_threads``
     compute threads each, in rows of work.
 
-    A task's compute threads count fully: on lone-star 1 M points at 1.6 GiB, 34 tasks of 2
-    threads took 420 PU-Net and 43 TPDn task-seconds (x 2 threads: 926 thread-s) where 119
-    smaller tasks of 1 thread, two at a time, took 958 and 101 (1 059 thread-s); the fixed
-    cost of a task (scheduling, loading, model set-up) does not shrink with threads.
+    Each compute thread past a task's first adds THREAD_EFFICIENCY of a thread. Measured with
+    the default stages at 1.6 GiB: lone-star 1 M points, 34 tasks of 2 threads took 420 PU-Net
+    task-seconds where 119 smaller tasks of 1 thread took 958 (the second thread worth 1.3
+    threads, bigger tiles included); the extra-byte file at 250 k, 4 tasks of 2 threads 176 s
+    where 32 of 1 thread took 205 (worth 0.16). The fixed cost of a task (scheduling, loading,
+    model set-up) does not shrink with threads.
     """
     tasks = int((c.counts > 0).sum())
     waves = math.ceil(tasks / slots)
-    work = max(float(c.rows.sum()) / slots, float(c.rows.max(initial=0))) / task_threads
-    return work + TASK_OVERHEAD_ROWS * waves
+    work = max(float(c.rows.sum()) / slots, float(c.rows.max(initial=0)))
+    return work / (1 + THREAD_EFFICIENCY * (task_threads - 1)) + TASK_OVERHEAD_ROWS * waves
 
 
 def choose(options: list[Candidate], configs: list[tuple[int, int, float]],

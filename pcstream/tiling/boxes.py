@@ -90,16 +90,18 @@ class BoxTiling:
         return lo, hi
 
     @functools.cached_property
-    def _neighbours(self) -> list[np.ndarray]:
-        """Per tile, the (K,) int64 ids of the other tiles whose halo can overlap its core."""
+    def _neighbours(self) -> tuple[IntArray, IntArray]:
+        """The other tiles whose halo can overlap each tile's core, as CSR: (T + 1,) int64 row
+        starts and the concatenated int64 tile ids."""
         lo, hi = self._bounds
         halo = self.fine._column(self.halo)
-        out = []
+        rows = []
         for tile in range(self.count):  # tile's core meets the other cores grown by the halo
             touch = ((lo - halo < hi[:, tile:tile + 1]) & (lo[:, tile:tile + 1] < hi + halo)).all(axis=0)
             touch[tile] = False
-            out.append(np.flatnonzero(touch))
-        return out
+            rows.append(np.flatnonzero(touch))
+        starts = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+        return starts, np.concatenate([np.empty(0, np.int64), *rows])
 
     def owner(self, xyz: FloatArray) -> IntArray:
         """(N,) int64 id of the tile whose core owns each point of ``xyz: (N, 3) float64``."""
@@ -118,11 +120,8 @@ class BoxTiling:
             return own, HaloCopies(np.empty(0, np.int64), np.empty(0, np.int64))
         lo, hi = self._bounds
         near = np.flatnonzero(((q - halo < lo[:, own]) | (q + halo >= hi[:, own])).any(axis=0))
-        neighbours = self._neighbours
-        lengths = np.fromiter((len(neighbours[t]) for t in range(self.count)), np.int64, self.count)
-        flat = np.concatenate([np.empty(0, np.int64), *neighbours])
-        starts = np.cumsum(lengths) - lengths
-        per_point = lengths[own[near]]
+        starts, flat = self._neighbours  # each near point against each neighbour of its owner
+        per_point = np.diff(starts)[own[near]]
         point = np.repeat(near, per_point)
         rank = np.arange(len(point)) - np.repeat(np.cumsum(per_point) - per_point, per_point)
         tile = flat[np.repeat(starts[own[near]], per_point) + rank]
@@ -145,7 +144,8 @@ class BoxTiling:
 
     def neighbours(self, tile: int) -> list[int]:
         """Ids of the tiles whose halo can overlap ``tile``'s core (excluding ``tile``)."""
-        return self._neighbours[tile].tolist()
+        starts, flat = self._neighbours
+        return flat[starts[tile]:starts[tile + 1]].tolist()
 
 
 Tiling = TileGrid | BoxTiling
