@@ -13,6 +13,7 @@ from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
+import dask
 import numpy as np
 import pytest
 
@@ -115,6 +116,9 @@ def test_a_task_over_the_memory_limit_fails_with_an_actionable_error(tmp_path: P
         environ = {name: list(ex.client.run(partial(os.getenv, name)).values())
                    for name in ("MALLOC_TRIM_THRESHOLD_", "MALLOC_ARENA_MAX", "OMP_NUM_THREADS")}
         assert environ == {"MALLOC_TRIM_THRESHOLD_": [None], "MALLOC_ARENA_MAX": ["1"], "OMP_NUM_THREADS": ["1"]}
+        # and no statistical profiler stealing the GIL from the compute threads
+        profiling = ex.client.run(partial(dask.config.get, "distributed.worker.profile.enabled"))
+        assert list(profiling.values()) == [False]
         small = dict(ex.map(np.ones, [1_000], keys=["small"]))
         assert small[1_000].shape == (1_000,)
         with pytest.raises(ProcessingError, match=r"died every time .* 300 MiB memory limit.* larger --memory"):

@@ -6,7 +6,8 @@ this process: the nanny enforces ``memory_limit`` and restarts a worker that exc
 spill nor pause: a task's results go to the tile store, not to worker memory, so the only
 memory action left is the nanny's kill at ``TERMINATE_FRACTION`` of the limit (a paused
 worker whose allocator keeps its freed pages would wait for ever). Workers run with one
-malloc arena instead of distributed's malloc trim threshold (see :func:`worker_environ`). A remote
+malloc arena instead of distributed's malloc trim threshold (see :func:`worker_environ`) and
+without distributed's statistical profiler (it holds the GIL every 10 ms). A remote
 scheduler must serve workers running the same pcstream version that can see the tile
 store's path; both are checked before any work is submitted.
 """
@@ -163,7 +164,11 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
 
     memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
               "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
-    with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ()}):
+    # no statistical profiler: it samples every thread's stack every 10 ms holding the GIL, and
+    # PU-Net's inference threads wait on it (extra-byte file, 250 k points, 4 tasks of 2 threads:
+    # PU-Net 176 task-s with it, 88 without)
+    with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ(),
+                          "distributed.worker.profile.enabled": False}):
         # the workers' scratch space lives in the tile store, so it goes when the store does
         cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,

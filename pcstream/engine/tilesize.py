@@ -231,9 +231,10 @@ def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
     Each compute thread past a task's first adds THREAD_EFFICIENCY of a thread. Measured with
     the default stages at 1.6 GiB: lone-star 1 M points, 34 tasks of 2 threads took 420 PU-Net
     task-seconds where 119 smaller tasks of 1 thread took 958 (the second thread worth 1.3
-    threads, bigger tiles included); the extra-byte file at 250 k, 4 tasks of 2 threads 176 s
-    where 32 of 1 thread took 205 (worth 0.16). The fixed cost of a task (scheduling, loading,
-    model set-up) does not shrink with threads.
+    threads, bigger tiles included); the extra-byte file at 250 k, 4 tasks of 2 threads one at
+    a time ran in 106 s, 8 tasks of 1 thread two at a time in 106.5 s (worth about 1; 0.16 while
+    distributed's profiler still ran in the workers). The fixed cost of a task (scheduling,
+    loading, model set-up) does not shrink with threads.
     """
     tasks = int((c.counts > 0).sum())
     waves = math.ceil(tasks / slots)
