@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
-from pcstream.tiling.grid import HaloCopies, TileGrid
+from pcstream.tiling.grid import HaloCopies, TileGrid, _ivec, _vec
 
 __all__ = ["BoxTiling", "Tiling", "tiling_from_dict"]
 
@@ -161,15 +161,10 @@ def tiling_from_dict(fields: dict[str, Any]) -> Tiling:
 
 def _grid_from_dict(g: dict[str, Any]) -> TileGrid:
     optional = {k: _vec(g[k]) for k in ("scale", "offset") if g.get(k) is not None}
-    return TileGrid(_vec(g["origin"]), _vec(g["size"]), (int(g["shape"][0]), int(g["shape"][1]), int(g["shape"][2])),
-                    _vec(g["halo"]), **optional)
+    return TileGrid(_vec(g["origin"]), _vec(g["size"]), _ivec(g["shape"]), _vec(g["halo"]), **optional)
 
 
 def _box(values: Any) -> Box:
     x0, y0, z0, x1, y1, z1 = (int(v) for v in values)
     return x0, y0, z0, x1, y1, z1
 
-
-def _vec(values: Any) -> tuple[float, float, float]:
-    x, y, z = (float(v) for v in values)
-    return x, y, z

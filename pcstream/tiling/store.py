@@ -67,10 +67,6 @@ class TileData(NamedTuple):
                         self.halo[sel], self.source[sel], self.source_index[sel])
 
 
-def _grid(attrs: dict[str, Any]) -> Tiling:
-    return tiling_from_dict(attrs["grid"])
-
-
 def _array(group: zarr.Group, name: str) -> zarr.Array:
     node = group[name]
     assert isinstance(node, zarr.Array), name
@@ -107,7 +103,8 @@ class TileStore:
         group = zarr.open_group(str(path), mode="r")
         attrs = _attrs(group)
         offsets = np.asarray(_array(group, "index/offsets")[:], dtype=np.int64)
-        return TileStore(Path(path), _grid(attrs), offsets, tuple(c[0] for c in attrs["columns"]), attrs)
+        return TileStore(Path(path), tiling_from_dict(attrs["grid"]), offsets, tuple(c[0] for c in attrs["columns"]),
+                         attrs)
 
     def load(self, tile: int) -> TileData:
         """All rows (core and halo) of ``tile``."""
@@ -193,7 +190,7 @@ def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]]
     """
     group = zarr.open_group(str(path), mode="r+")
     attrs = _attrs(group)
-    tgrid = _grid(attrs)
+    tgrid = tiling_from_dict(attrs["grid"])
     names = [c[0] for c in attrs["columns"]]
     dtype = _record_dtype(attrs["columns"])
     spill = path / "spill.bin"
