@@ -3,6 +3,7 @@
 Builds the input by replicating ../shared/data/las/las_with_several_extra_byte_bloc.laz
 (697 721 points, LAS 1.4 point format 8 with extra bytes) side by side, then times each
 read (chunks of 500 k points) and write (1 M) in its own child process and records its peak RSS.
+For LAZ, a reference row times lazrs's parallel encoder alone on the same records.
 Peak RSS is also measured at a quarter of the size, to show it does not grow with the file.
 
 Two read rows per format, because LAS and binary PLY chunks are lazy: ``xyz`` is decoded
@@ -58,6 +59,20 @@ with open_writer({dst!r}, header) as w:
 RESULT = {{"points": w.count, "seconds": time.perf_counter() - t}}
 """
 
+# The LAZ encoder's own rate, for reference: the same 1 M raw records, already packed,
+# handed straight to laspy's lazrs parallel writer (no pcstream code on the path).
+ENCODER = """
+import time, laspy
+with laspy.open({src!r}) as r:
+    header, total = r.header, r.header.point_count
+    points = r.read_points(1_000_000)
+t = time.perf_counter()
+with laspy.open({dst!r}, mode="w", header=header, do_compress=True, laz_backend=laspy.LazBackend.LazrsParallel) as w:
+    for start in range(0, total, len(points)):
+        w.write_points(points[:min(len(points), total - start)])
+RESULT = {{"points": total, "seconds": time.perf_counter() - t}}
+"""
+
 
 def measure(workdir: Path, copies: int) -> list[dict[str, object]]:
     base = workdir / f"base_{copies}.las"
@@ -66,6 +81,9 @@ def measure(workdir: Path, copies: int) -> list[dict[str, object]]:
     for fmt in ("las", "laz", "ply", "parquet"):
         target = workdir / f"out_{copies}.{fmt}"
         results = {"write": run_measured(WRITE.format(src=str(base), dst=str(target)))}
+        if fmt == "laz":
+            results["write (lazrs alone)"] = run_measured(ENCODER.format(src=str(base), dst=str(workdir / "enc.laz")))
+            (workdir / "enc.laz").unlink()
         for op, attrs in (("read", False), ("read+attrs", True)):
             results[op] = run_measured(READ.format(path=str(target), attrs=attrs))
         for op, result in results.items():
@@ -86,7 +104,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         rows = measure(Path(tmp), args.copies)
         small = measure(Path(tmp), max(1, args.copies // 4))
-    reads = [r for r in rows if r["op"] != "write"]
+    reads = [r for r in rows if not r["op"].startswith("write")]
     for row in reads:
         twin = next(s for s in small if s["format"] == row["format"] and s["op"] == row["op"])
         row["peak RSS MiB at 1/4 size"] = twin["peak RSS MiB"]

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
-from pcstream.upsample.surface import mls_fit, project_to_surface
+from pcstream.upsample.surface import REACH, mls_fit, project_to_surface
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -46,6 +46,32 @@ def test_far_strays_are_pulled_into_their_nearest_points_cell():
     nearest = np.argmin(np.linalg.norm(xyz - new[1], axis=1))
     assert np.linalg.norm(out[1] - xyz[nearest]) <= fit.radius[nearest] * (1 + 1e-9)
     assert abs(out[1, 2]) < 1e-9
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.2, 0.8), st.floats(0.0, 3.0))
+def test_no_projected_point_ends_beyond_reach_of_its_nearest_input(seed, reach, spread):
+    rng = np.random.default_rng(seed)
+    xyz = np.vstack([plane(300, seed), plane(300, seed + 1) + [0.0, 0.0, 0.02]])  # a thin wall: two faces
+    fit = mls_fit(xyz)
+    new = xyz[rng.integers(600, size=400)] + rng.normal(scale=spread * fit.radius.mean(), size=(400, 3))
+    nearest = np.argmin(np.linalg.norm(new[:, None] - xyz[None], axis=2), axis=1)
+    out = project_to_surface(xyz, new, reach=reach)
+    assert (np.linalg.norm(out - xyz[nearest], axis=1) <= reach * 2 * fit.radius[nearest] * (1 + 1e-9)).all()
+
+
+def test_a_point_the_quadric_cannot_bring_back_is_pulled_within_reach():
+    xyz = plane(600, 4)
+    fit = mls_fit(xyz)
+    p, r = xyz[10], fit.radius[10]
+    new = np.array([p + [0.0, 0.0, 10.0 * r]])  # pulled to r above p, the move down clipped at r: lands on p
+    np.testing.assert_allclose(project_to_surface(xyz, new, reach=0.3)[0], p, atol=1e-12)
+    tilted = p + [0.6 * r, 0.0, 0.9 * r]  # the plane is 0.9 r below: dropped, then pulled in along it
+    i = np.argmin(np.linalg.norm(xyz - tilted, axis=1))
+    q, rq = xyz[i], fit.radius[i]
+    out = project_to_surface(xyz, tilted[None], reach=0.25)[0]
+    assert np.linalg.norm(out - q) <= 0.5 * rq * (1 + 1e-9) and abs(out[2]) < 1e-9
+    assert np.linalg.norm(project_to_surface(xyz, tilted[None])[0] - q) <= REACH * 2 * rq * (1 + 1e-9)
 
 
 @settings(max_examples=10, deadline=None)

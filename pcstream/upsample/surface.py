@@ -16,11 +16,16 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
 
-__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height"]
+__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH"]
 
 # New points per projection block: the fits of a block's centres take ~2.5 kB each
 # ((K + 1)-NN, offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud.
 _BLOCK = 16_384
+# Largest distance of a projected point from its nearest input point, in units of that
+# point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
+# set (procedural parts and the training meshes; results/upsample_reach.json): the score
+# there is flat from 0.5 up (no pull: 0.75) and rises below it.
+REACH = 0.5
 
 
 class LocalFit(NamedTuple):
@@ -74,14 +79,17 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing)
 
 
-def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16) -> FloatArray:
+def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
-    same units). Each new point q, with p its nearest point of ``xyz`` and r = s/2 p's
-    sampling radius (about its Voronoi cell's): q is pulled toward p to within r (the
-    model's rare far strays set the Hausdorff distance: 6.6 → 3.6 ×1e-2 on camel), then
-    moved along p's normal onto p's quadric, the move clipped to r (a quadric extrapolated
-    past a sharp edge would otherwise fling points off it). Otherwise the tangential
-    position is the model's. Returned unchanged when N ≤ k.
+    same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
+    and r = s/2 p's sampling radius (about its Voronoi cell's): q is pulled toward p to
+    within r (the model's rare far strays set the Hausdorff distance: 6.6 → 3.6 ×1e-2 on
+    camel), moved along p's normal onto p's quadric, the move clipped to r (a quadric
+    extrapolated past a sharp edge would otherwise fling points off it), and last pulled
+    back to within ``reach``·s of p: next to sharp edges and thin walls the quadric is
+    wrong and the projected point leaves the surface (those points set the Hausdorff
+    distance on 4 of the 21 PU-GAN test meshes). Otherwise the tangential position is the
+    model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if len(xyz) <= k or len(new) == 0:
@@ -95,11 +103,16 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16) -> Floa
         fit = mls_fit(xyz, k=k, centres=centres, tree=tree)
         rel = block - xyz[nearest]
         limit = fit.radius[row]
-        far = np.linalg.norm(rel, axis=1)
-        rel *= np.minimum(1.0, limit / np.maximum(far, np.finfo(np.float64).tiny))[:, None]
-        block = xyz[nearest] + rel
+        rel = _shorten(rel, limit)
         u = np.einsum("nd,nd->n", rel, fit.t1[row])
         v = np.einsum("nd,nd->n", rel, fit.t2[row])
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
-        out[start:start + _BLOCK] = block + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
+        moved = rel + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
+        out[start:start + _BLOCK] = xyz[nearest] + _shorten(moved, 2 * reach * limit)
     return out
+
+
+def _shorten(vectors: FloatArray, length: FloatArray) -> FloatArray:
+    """(M, 3) ``vectors`` scaled down where longer than (M,) ``length``."""
+    norm = np.linalg.norm(vectors, axis=1)
+    return vectors * np.minimum(1.0, length / np.maximum(norm, np.finfo(np.float64).tiny))[:, None]
