@@ -22,7 +22,10 @@ points), inlier retention, CD, P2F mean and p95. JSON to
 Table 1 (``--table1``): the same meshes at n = the largest ``--sizes`` (10 000), absolute
 σ = 0.01-0.05 in the unit-sphere frame without outliers, TPDn with the degree of the
 threshold polynomials forced to 4, 5, 6 and chosen by AIC; CD and P2F mean per degree
-and their spread (largest deviation of degrees 4-6 from their mean). JSON to
+and their spread two ways: ``spread_vs_mean``, the largest deviation of degrees 4-6 from
+their mean, and ``plus_minus``, the half-range about the midrange ((max − min) / (max +
+min): the smallest x with every degree within ±x of one centre, the paper's "within ±4 %").
+The paper averages over three seeds, as the default ``--seeds`` does. JSON to
 ``benchmarks/results/denoise_table1.json``.
 """
 from __future__ import annotations
@@ -162,21 +165,24 @@ def table1(mesh_names: list[str], size: int, seeds: list[int], sigmas: list[floa
     for sigma in sigmas:
         by_degree = {d: {k: float(np.mean([v[k] for v in rows[(sigma, d)]])) for k in ("removed", "cd", "p2f_mean")}
                      for d in map(str, DEGREE_CHOICES)}
-        spread = {}
+        spread, half_range = {}, {}
         for key in ("cd", "p2f_mean"):
             values = np.array([by_degree[str(d)][key] for d in DEGREE_CHOICES if d is not None])
             spread[key] = float(np.abs(values - values.mean()).max() / values.mean())
-        summary[f"sigma={sigma:g}"] = {"by_degree": by_degree, "spread_vs_mean": spread}
+            half_range[key] = float((values.max() - values.min()) / (values.max() + values.min()))
+        summary[f"sigma={sigma:g}"] = {"by_degree": by_degree, "spread_vs_mean": spread, "plus_minus": half_range}
     return {"meshes": mesh_names, "size": size, "seeds": seeds, "sigmas": sigmas, "results": summary}
 
 
 def print_table1(summary: dict[str, Any]) -> None:
     print(f"{'sigma':10} " + " ".join(f"{'CD d=' + str(d):>11}" for d in DEGREE_CHOICES) + " "
-          + " ".join(f"{'P2F d=' + str(d):>11}" for d in DEGREE_CHOICES) + f" {'CD ±':>7} {'P2F ±':>7}")
+          + " ".join(f"{'P2F d=' + str(d):>11}" for d in DEGREE_CHOICES)
+          + f" {'CD dev':>7} {'P2F dev':>7} {'CD ±':>7} {'P2F ±':>7}")
     for level, res in summary.items():
         cells = [res["by_degree"][str(d)][key] for key in ("cd", "p2f_mean") for d in DEGREE_CHOICES]
         print(f"{level:10} " + " ".join(f"{c:11.6f}" for c in cells)
-              + f" {100 * res['spread_vs_mean']['cd']:6.2f}% {100 * res['spread_vs_mean']['p2f_mean']:6.2f}%")
+              + "".join(f" {100 * res[kind][key]:6.2f}%" for kind in ("spread_vs_mean", "plus_minus")
+                        for key in ("cd", "p2f_mean")))
 
 
 def main() -> None:
