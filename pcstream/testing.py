@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import struct
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import numpy as np
 from pcstream.io import DEFAULT_CHUNK_POINTS, open_reader, open_writer
 from pcstream.io.las_meta import parse_records
 
-__all__ = ["replicate", "crop", "las_records"]
+__all__ = ["replicate", "crop", "las_records", "default_sigint"]
 
 Records = list[tuple[str, int, bytes]]
 
@@ -78,3 +79,10 @@ def las_records(path: str | os.PathLike[str]) -> tuple[Records, Records]:
         evlrs = parse_records(data[start:], count, extended=True)
     return ([(v.user_id, v.record_id, v.record_data) for v in vlrs],
             [(v.user_id, v.record_id, v.record_data) for v in evlrs])
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` for a child that a test interrupts with SIGINT: a shell runs background
+    jobs (``cmd &``) with SIGINT ignored, children inherit that, and Python then installs no
+    KeyboardInterrupt handler; this restores the default before the child starts."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -17,6 +17,7 @@ import pytest
 
 from pcstream import __version__
 from pcstream.cli import main
+from pcstream.testing import default_sigint
 
 PCSTREAM = [sys.executable, "-c", "import sys; from pcstream.cli import main; sys.exit(main())"]
 
@@ -169,7 +170,7 @@ def test_ctrl_c_mid_convert_leaves_nothing(shared, tmp_path: Path) -> None:
     out = tmp_path / "big.ply"
     src = shared("las", "las_with_several_extra_byte_bloc.laz")
     proc = subprocess.Popen(PCSTREAM + ["convert", "-q", str(src), "-o", str(out), "--chunk-size", "2000"],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".*.partial")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)

@@ -17,6 +17,7 @@ import pytest
 
 from pcstream.engine import run
 from pcstream.errors import InputError
+from pcstream.testing import default_sigint
 
 DASK = Path(sys.executable).with_name("dask")
 COMMON = dict(stages=("none",), tile_points=11_000, quiet=True)
@@ -110,7 +111,8 @@ def test_ctrl_c_stops_the_local_cluster_and_its_workers(tmp_path: Path, shared) 
     script = tmp_path / "run_local.py"
     script.write_text(SCRIPT)
     proc = subprocess.Popen([sys.executable, str(script), str(src), str(tmp_path / "o.las")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=default_sigint)
     parent = psutil.Process(proc.pid)
     deadline = time.monotonic() + 60
     while not [c for c in parent.children(recursive=True) if "spawn" in " ".join(c.cmdline())]:

@@ -14,6 +14,7 @@ import pytest
 
 from pcstream.engine import run
 from pcstream.errors import InputError
+from pcstream.testing import default_sigint
 
 # A run of a slow identity stage in a child process (so it can be killed), printing its report.
 SCRIPT = """
@@ -40,7 +41,8 @@ def _start(tmp_path: Path, src: Path, dst: Path, store: Path, scheduler: str = "
     script = tmp_path / "run_slow.py"
     script.write_text(SCRIPT)
     return subprocess.Popen([sys.executable, str(script), str(src), str(dst), str(store), scheduler],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=default_sigint)
 
 
 def _wait_for_markers(store: Path, n: int, proc: subprocess.Popen, timeout: float = 60) -> None:
