@@ -102,14 +102,15 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         _, nearest = tree.query(block)
         centres, row = np.unique(nearest, return_inverse=True)
         fit = mls_fit(xyz, k=k, centres=centres, tree=tree)
-        rel = block - xyz[nearest]
+        anchor = xyz[nearest]
+        rel = block - anchor
         limit = fit.radius[row]
         rel = _shorten(rel, limit)
         u = np.einsum("nd,nd->n", rel, fit.t1[row])
         v = np.einsum("nd,nd->n", rel, fit.t2[row])
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
         moved = rel + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
-        out[start:start + _BLOCK] = xyz[nearest] + _shorten(moved, 2 * reach * limit)
+        out[start:start + _BLOCK] = anchor + _shorten(moved, 2 * reach * limit)
     return out
 
 
