@@ -15,10 +15,10 @@ GFLOPS: 2 × MAC / the median end-to-end seconds, and per CPU second in the forw
 Profile (``--profile``, one more run, in this process): *self* CPU time
 (``time.thread_time``, summed over the inference workers; a thread waiting for the workers
 costs none, and the k-d tree queries' own threads are not counted) of each phase — seeds,
-patches, merge, pick, and inside the forward the neighbour searches (FPS, ball query, 3-NN
-interpolation with its gathers), the grouping gathers, the linear layers (GEMMs), ReLU, the
-set-abstraction arithmetic around them (first-layer GEMMs on points and centres, offset,
-max-pool) and the rest of the forward.
+patches, merge, pick, the surface refinement, and inside the forward the neighbour searches
+(FPS, ball query, 3-NN interpolation with its gathers), the centre gathers, the linear
+layers (GEMMs), ReLU, the set-abstraction arithmetic around them (first-layer GEMMs on
+points and centres, the balls' member rows, the segment max) and the rest of the forward.
 The functions are wrapped with timers from the benchmark for that run and restored (a
 few µs per call; the package carries no instrumentation). torch.profiler is not used: its
 per-op overhead inflated FPS's ~1 500 small ops per forward to a third of the time.
@@ -97,11 +97,11 @@ class SelfTimer:
 
 def targets() -> list[tuple[Any, str, str]]:
     """(owner, attribute, label) of everything the profile times."""
-    return ([(infer, name, name) for name in ("voxel_seeds", "make_patches", "merge", "pick")]
+    return ([(infer, name, name) for name in ("voxel_seeds", "make_patches", "merge", "pick", "project_to_surface")]
             + [(model, name, name) for name in ("farthest_point_sample", "ball_query", "three_nn_interpolate",
-                                                "group", "gather_points")]
+                                                "gather_points")]
             + [(torch.nn.Linear, "forward", "linear GEMM"), (torch.nn.ReLU, "forward", "ReLU"),
-               (model.SetAbstraction, "forward", "SA self (first-layer GEMMs, offset, max-pool)"),
+               (model.SetAbstraction, "forward", "SA self (first-layer GEMMs, member rows, segment max)"),
                (model.PUNet, "forward", "PUNet self (concat, residual add)"),
                (infer, "generate", "generate self (batching, tensor copies)")])
 

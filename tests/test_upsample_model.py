@@ -80,14 +80,34 @@ def test_every_parameter_gets_a_gradient_and_searches_carry_none():
     assert idx.dtype == torch.int64 and not idx.requires_grad
 
 
-def test_set_abstraction_factorised_first_layer_equals_the_concat_form():
-    torch.manual_seed(0)
-    sa = PUNet(4).sa[2]
-    xyz, feats = cloud(2, 2, 64), torch.randn(2, 64, 128)
-    centres = xyz[:, :16]
+@pytest.mark.parametrize("level", [0, 2, 3])
+def test_set_abstraction_equals_the_grouped_concat_form_in_values_and_gradients(level):
+    """The factorised first layer and the max over each ball's distinct members only are
+    the published grouped form (concat, full MLP on all K rows, max): same outputs, same
+    gradients for the features and every weight, with both padded and full balls."""
+    torch.manual_seed(level)
+    sa = PUNet(4).sa[level]
+    in_channels = sa.mlp[0].in_features - 3
+    xyz = cloud(level, 2, 64)
+    xyz[:, :40] *= 0.01  # a tight cluster (its balls hold more than K points) in a sparse cloud
+    feats = torch.randn(2, 64, in_channels, requires_grad=True) if in_channels else None
+    centres = xyz[:, 32:48]
     idx = ball_query(xyz, centres, sa.radius, NSAMPLE)
-    naive = sa.mlp(torch.cat([group(xyz, idx) - centres.unsqueeze(2), group(feats, idx)], -1)).amax(2)
-    torch.testing.assert_close(sa(xyz, centres, feats), naive, rtol=1e-5, atol=1e-5)
+    distinct = torch.tensor([[len(set(ball.tolist())) for ball in batch] for batch in idx])
+    assert distinct.min() < NSAMPLE and distinct.max() == NSAMPLE
+
+    def grouped() -> torch.Tensor:
+        rel = group(xyz, idx) - centres.unsqueeze(2)
+        return torch.relu(sa.mlp(torch.cat([rel, group(feats, idx)], -1) if in_channels else rel)).amax(2)
+
+    def grads(out: torch.Tensor) -> list[torch.Tensor]:
+        inputs = [*sa.parameters(), *([feats] if in_channels else [])]
+        return list(torch.autograd.grad(out.square().sum(), inputs))
+
+    fast, naive = sa(xyz, centres, feats), grouped()
+    torch.testing.assert_close(fast, naive, rtol=1e-5, atol=1e-5)
+    for a, b in zip(grads(fast), grads(naive)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
 @settings(max_examples=20, deadline=None)

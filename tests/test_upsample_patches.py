@@ -119,8 +119,9 @@ def test_gathers_equal_torch_gather(seed, b, n, m, k, c):
 
 def test_batch_size_is_capped_on_the_cpu_and_split_over_workers():
     assert batch_size(256, workers=2, memory_mb=512.0, device="cpu") == BATCH_PATCHES
-    assert batch_size(256, workers=1, memory_mb=512.0, device="cuda") == 65  # 512 MiB / (32 kB × 256)
-    assert batch_size(256, workers=2, memory_mb=24.0, device="cpu") == 1
+    assert batch_size(256, workers=1, memory_mb=512.0, device="cuda") == 131  # 512 MiB / (16 kB × 256)
+    assert batch_size(256, workers=2, memory_mb=24.0, device="cpu") == 3
+    assert batch_size(256, workers=2, memory_mb=4.0, device="cpu") == 1
 
 
 def test_weights_load_from_a_state_dict_or_a_training_checkpoint(tmp_path):

@@ -37,14 +37,15 @@ __all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_P
 
 # Peak inference memory per patch input point (the activations of one forward): the
 # max-RSS growth of a fresh process over one forward at batch 32 or 64 × 256 points was
-# 24–25 kB per point; rounded up for the allocator's slack.
-BYTES_PER_PATCH_POINT = 32_000
-# Patches per forward. The grouped set-abstraction activations are ~2 MB per patch per
-# layer: at 8 patches they stay in cache, at 64 every ReLU and GEMM streams from memory
-# (one thread, CPU time per patch: 26 ms at 4–8 patches, 45 ms at 64). Two threads then
-# work on separate batches with single-threaded ops instead of splitting every op, which
-# avoids a barrier per op (the forward has ~2 000, most of them small): on a loaded
-# 2-core machine that was 2.2× faster in wall time, with bitwise-equal outputs.
+# 9.5–11.8 kB per point (19–21 kB before the set abstractions ran on each ball's distinct
+# members only); rounded up for the allocator's slack.
+BYTES_PER_PATCH_POINT = 16_000
+# Patches per forward. One thread, CPU time per patch (2026-12-17 VM): 31.7 / 29.8 / 24.7 /
+# 24.8 / 25.3 / 27.6 ms at 2 / 4 / 8 / 16 / 32 / 64 patches: small batches pay the ~1 500
+# small ops of FPS per forward, large ones stream their activations from memory. Two
+# threads then work on separate batches with single-threaded ops instead of splitting
+# every op, which avoids a barrier per op (the forward has ~2 000, most of them small): on
+# a loaded 2-core machine that was 2.2× faster in wall time, with bitwise-equal outputs.
 BATCH_PATCHES = 8
 
 

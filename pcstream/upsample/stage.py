@@ -24,6 +24,7 @@ from pcstream.errors import InputError
 from pcstream.stages import Stage, StageContext, StageResult
 from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsample.registry import get_upsampler
+from pcstream.upsample.surface import BLOCK_BYTES
 
 __all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
 
@@ -32,9 +33,9 @@ HALO_SPACINGS = 16.0
 # coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB, rounded up. The model's
 # activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 1024.0
-# Each compute thread runs one inference batch at a time: its activations, whatever the tile.
-# The projection onto the MLS surface (refine) runs after inference, in blocks of ~40 MB.
-THREAD_BYTES = float(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT)
+# Each compute thread runs one inference batch at a time, whatever the tile: its activations
+# (~33 MB), or after inference the projection onto the MLS surface (refine) in ~41 MB blocks.
+THREAD_BYTES = float(max(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT, BLOCK_BYTES))
 
 
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:

@@ -16,11 +16,12 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
 
-__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH"]
+__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "BLOCK_BYTES"]
 
 # New points per projection block: the fits of a block's centres take ~2.5 kB each
 # ((K + 1)-NN, offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud.
 _BLOCK = 16_384
+BLOCK_BYTES = 2_500 * _BLOCK
 # Largest distance of a projected point from its nearest input point, in units of that
 # point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
 # set (procedural parts and the training meshes; results/upsample_reach.json): the score
