@@ -15,9 +15,9 @@ from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.normals import estimate_normals, knn
 from pcstream.denoise.stage import TPDN
 from pcstream.denoise.threshold import merge_histograms
-from pcstream.denoise.tpdn import MIN_POINTS, analyse, denoise, reference_spacing, tpdn_partial
+from pcstream.denoise.tpdn import MIN_POINTS, Evidence, analyse, denoise, reference_spacing, tpdn_partial
 from pcstream.denoise.triangulate import triangulate
-from pcstream.stages import StageContext, get_stage
+from pcstream.stages import Partial, StageContext, get_stage
 
 
 def sheet(n: int, seed: int, *, outliers: int = 0, size: float = 1.0) -> np.ndarray:
@@ -135,6 +135,36 @@ def test_partial_statistics_merge_like_the_whole(noisy_sheet):
     assert all(np.array_equal(x, y) for x, y in zip(merge_histograms(a, b), whole))
 
 
+def test_carried_evidence_gives_the_same_decisions_without_the_analysis(noisy_sheet, monkeypatch):
+    core = noisy_sheet[:, 0] < 0.5
+    stat = merge_histograms(tpdn_partial(noisy_sheet, core), tpdn_partial(noisy_sheet, ~core))
+    ctx = StageContext(core=core, spacing=reference_spacing(noisy_sheet))
+    partial = TPDN.global_stat.partial(noisy_sheet, {}, ctx)
+    assert isinstance(partial, Partial) and set(partial.carry) == set(Evidence._fields)
+    assert TPDN.global_stat.carry_bytes == 8 * len(partial.carry)
+    assert all(np.array_equal(x, y) for x, y in zip(partial.stat, tpdn_partial(noisy_sheet, core, spacing=ctx.spacing)))
+    fresh = TPDN.run(noisy_sheet, {}, StageContext(core=core, spacing=ctx.spacing, stat=stat))
+
+    def no_analysis(*args, **kwargs):
+        raise AssertionError("analysed again despite the carry")
+
+    monkeypatch.setattr("pcstream.denoise.tpdn.analyse", no_analysis)
+    carried = TPDN.run(noisy_sheet, {}, StageContext(core=core, spacing=ctx.spacing, stat=stat, carry=partial.carry))
+    assert np.array_equal(carried.keep, fresh.keep) and np.array_equal(carried.scores, fresh.scores)
+    assert (~fresh.keep).sum() > 50
+
+
+def test_evidence_is_refused_where_it_cannot_stand_for_the_analysis(noisy_sheet):
+    evidence = Evidence.of(analyse(noisy_sheet))
+    stat = tpdn_partial(noisy_sheet)
+    with pytest.raises(ValueError, match="only with stat"):
+        denoise(noisy_sheet, evidence=evidence)
+    with pytest.raises(ValueError, match="only with stat"):
+        denoise(noisy_sheet, stat=stat, thin=True, evidence=evidence)
+    with pytest.raises(ValueError, match="rows for"):
+        denoise(noisy_sheet[:-1], stat=stat, evidence=evidence)
+
+
 def test_tiled_stage_matches_untiled_denoise():
     xyz = sheet(12_000, 4, outliers=400, size=10.0)
     spacing = reference_spacing(xyz)
@@ -144,10 +174,11 @@ def test_tiled_stage_matches_untiled_denoise():
     for core in tiles:
         near = core | (np.abs(xyz[:, 0] - 5.0) < halo)
         contexts.append((near, StageContext(core=core[near], spacing=spacing)))
-    stat = merge_histograms(*(TPDN.global_stat.partial(xyz[near], {}, ctx) for near, ctx in contexts))
+    partials = [TPDN.global_stat.partial(xyz[near], {}, ctx) for near, ctx in contexts]
+    stat = merge_histograms(*(p.stat for p in partials))
     keep = np.zeros(len(xyz), dtype=bool)
-    for near, ctx in contexts:
-        res = TPDN.run(xyz[near], {}, StageContext(core=ctx.core, spacing=spacing, stat=stat))
+    for (near, ctx), partial in zip(contexts, partials):  # the engine's two passes, carry included
+        res = TPDN.run(xyz[near], {}, StageContext(core=ctx.core, spacing=spacing, stat=stat, carry=partial.carry))
         keep[np.flatnonzero(near)[ctx.core]] = res.keep[ctx.core]
     untiled = denoise(xyz, spacing=spacing)
     # Surface points match exactly; a sparse outlier's 16 neighbours can lie beyond the

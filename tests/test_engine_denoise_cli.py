@@ -86,3 +86,60 @@ def test_explain_needs_the_global_scope(tmp_path: Path) -> None:
         run("x.las", tmp_path / "o.las", explain=str(tmp_path), threshold_scope="tile")
     with pytest.raises(InputError, match="scores"):
         run("x.las", tmp_path / "o.las", scores=str(tmp_path / "s.csv"))
+
+
+def test_the_final_pass_reuses_the_partial_pass_analysis_and_changes_nothing(
+        tmp_path: Path, strip: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import pcstream.denoise.stage
+    import pcstream.denoise.tpdn
+    import pcstream.engine.tasks
+
+    calls: list[int] = []
+    analyse = pcstream.denoise.tpdn.analyse
+
+    def counted(xyz: np.ndarray, **kwargs: object) -> object:
+        calls.append(len(xyz))
+        return analyse(xyz, **kwargs)
+
+    monkeypatch.setattr(pcstream.denoise.stage, "analyse", counted)  # the partial pass
+    monkeypatch.setattr(pcstream.denoise.tpdn, "analyse", counted)  # denoise, in the final pass
+
+    def tpdn_run(name: str) -> tuple[dict, laspy.LasData, np.ndarray]:
+        store = tmp_path / f"{name}.tiles"
+        report = run(strip, tmp_path / f"{name}.las", stages=("tpdn",), tile_points=300, scheduler="sync",
+                     memory="2GiB", quiet=True, scores=str(tmp_path / f"{name}.npy"), tile_store=str(store),
+                     keep_tiles=True)
+        assert not list((store / "carry").glob("*")), "a finished task leaves no carry behind"
+        return report, laspy.read(tmp_path / f"{name}.las"), np.load(tmp_path / f"{name}.npy")
+
+    carried, las, scores = tpdn_run("carried")
+    tasks = carried["tiles"]["tasks"]
+    assert tasks >= 4 and len(calls) == tasks  # one analysis per task: the partial pass's
+    calls.clear()
+    monkeypatch.setattr(pcstream.engine.tasks, "load_carry", lambda *args: None)
+    fresh, las_fresh, scores_fresh = tpdn_run("fresh")
+    assert len(calls) == 2 * tasks
+    assert np.array_equal(scores, scores_fresh) and las.header.point_count < laspy.read(strip).header.point_count
+    for dim in ("X", "Y", "Z", "intensity", "classification"):
+        assert np.array_equal(las[dim], las_fresh[dim])
+
+
+def test_a_carry_is_used_only_for_the_input_it_was_made_from(tmp_path: Path) -> None:
+    from pcstream.engine.carry import drop_carries, input_digest, load_carry, save_carry
+    from pcstream.engine.plan import TaskSpec
+
+    xyz, core = np.random.default_rng(0).random((50, 3)), np.arange(50) < 30
+    attrs = {"intensity": np.arange(50, dtype=np.uint16)}
+    spec = TaskSpec(3, 0, 1)
+    digest = input_digest(xyz, core, attrs)
+    save_carry(tmp_path, spec, 0, digest, {"angle": xyz[:, 0]})
+    assert np.array_equal(load_carry(tmp_path, spec, 0, digest)["angle"], xyz[:, 0])
+    moved = xyz.copy()
+    moved[7, 2] = np.nextafter(moved[7, 2], 2.0)  # one coordinate one ulp away
+    for other in (input_digest(moved, core, attrs), input_digest(xyz, ~core, attrs),
+                  input_digest(xyz, core, {"intensity": attrs["intensity"] + 1})):
+        assert other != digest and load_carry(tmp_path, spec, 0, other) is None
+    assert load_carry(tmp_path, TaskSpec(3, 1, 2), 0, digest) is None  # another task
+    assert load_carry(tmp_path, spec, 1, digest) is None  # another stage
+    drop_carries(tmp_path, spec)
+    assert load_carry(tmp_path, spec, 0, digest) is None

@@ -37,20 +37,25 @@ from pcstream._typing import FloatArray
 from pcstream.denoise.outliers import radius_outlier, sor_means
 from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.threshold import Histograms, fit_thresholds, merge_histograms
-from pcstream.denoise.tpdn import denoise, tpdn_partial
-from pcstream.stages import GlobalStat, Stage, StageContext, StageResult
+from pcstream.denoise.tpdn import Evidence, analyse, analysis_histograms, denoise
+from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult
 
 __all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
 
 
-def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Histograms:
-    return tpdn_partial(xyz, ctx.core, spacing=ctx.spacing, threads=ctx.threads)
+def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Partial[Histograms] | Histograms:
+    """The tile's histograms, carrying its evidence: the final pass then skips the analysis."""
+    analysis = analyse(xyz, spacing=ctx.spacing, threads=ctx.threads)
+    stat, evidence = analysis_histograms(analysis, ctx.core), Evidence.of(analysis)
+    return stat if evidence is None else Partial(stat, evidence._asdict())
 
 
 def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
     degree = ctx.options.get("degree")
-    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing, thin=bool(ctx.options.get("thin", False)),
-                     degree=None if degree is None else int(degree), threads=ctx.threads)
+    thin = bool(ctx.options.get("thin", False))
+    evidence = Evidence(**ctx.carry) if ctx.carry is not None and not thin else None
+    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing, thin=thin,
+                     degree=None if degree is None else int(degree), threads=ctx.threads, evidence=evidence)
     return StageResult(keep=result.keep, scores=result.scores)
 
 
@@ -65,7 +70,8 @@ TPDN = Stage(
     run=_tpdn_run,
     halo=lambda spacing: 25.0 * spacing,
     bytes_per_point=6000.0,
-    global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain),
+    global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain,
+                           carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,
 )
 

@@ -45,8 +45,8 @@ from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresho
                                        histograms)
 from pcstream.denoise.triangulate import Triangulation, triangulate
 
-__all__ = ["DenoiseResult", "Analysis", "MIN_POINTS", "analyse", "reference_spacing", "tpdn_partial",
-           "denoise", "noise_probability"]
+__all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "analyse", "reference_spacing", "tpdn_partial",
+           "analysis_histograms", "denoise", "noise_probability"]
 
 log = logging.getLogger(__name__)
 
@@ -145,14 +145,35 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     return Analysis(expanded, protection[inverse], unique, inverse, representative, tri)
 
 
-def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: float | None = None,
-                 threads: int = 1) -> Histograms:
-    """The mergeable statistic of one tile: fine feature histograms of its ``core`` points
-    ((N,) bool, default all), over ``xyz``: (N, 3) float64 with the halo included."""
-    analysis = analyse(xyz, spacing=spacing, threads=threads)
+class Evidence(NamedTuple):
+    """What the soft mask reads for each of N input points, all (N,) float64: angle, size
+    and contrast (:class:`PointFeatures`' units) and the retention weight ω (protection)."""
+
+    angle: FloatArray
+    size: FloatArray
+    contrast: FloatArray
+    protection: FloatArray
+
+    @classmethod
+    def of(cls, analysis: Analysis) -> Evidence | None:
+        """The evidence in ``analysis``; None for degenerate input (no features)."""
+        f = analysis.features
+        return None if f is None else cls(f.angle, f.size, f.contrast, analysis.protection)
+
+
+def analysis_histograms(analysis: Analysis, core: BoolArray | None = None) -> Histograms:
+    """The mergeable statistic of an analysed tile: fine feature histograms of its ``core``
+    points ((N,) bool, default all); all zeros for degenerate input."""
     if analysis.features is None:
         return Histograms(*(np.zeros(len(EDGES[name]) - 1, dtype=np.int64) for name in Histograms._fields))
     return histograms(analysis.features, analysis.counted(core))
+
+
+def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: float | None = None,
+                 threads: int = 1) -> Histograms:
+    """:func:`analysis_histograms` of the :func:`analyse` of ``xyz``: (N, 3) float64, the
+    halo included, over its ``core`` points."""
+    return analysis_histograms(analyse(xyz, spacing=spacing, threads=threads), core)
 
 
 def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
@@ -164,7 +185,7 @@ def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
 
 def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray | None = None,
             spacing: float | None = None, thin: bool = False, degree: int | None = None,
-            threads: int = 1) -> DenoiseResult:
+            threads: int = 1, evidence: Evidence | None = None) -> DenoiseResult:
     """TPDn on ``xyz``: (N, 3) float64 → which points to keep (an exact subset: index your
     own arrays with ``keep``).
 
@@ -173,33 +194,47 @@ def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray 
     spacing (default: this cloud's). thin: also thin flat, redundant regions (see
     ``_redundant``; off by default). degree: force the threshold polynomials' degree (4, 5
     or 6; default None: chosen by AIC). threads: for the k-d tree queries, the normals and the fans.
+    evidence: ``Evidence.of(analyse(xyz, ...))`` kept from an earlier pass over the same
+    points (with ``stat``, not with ``thin``): the analysis, most of the cost, is skipped.
     Degenerate input (fewer than ``MIN_POINTS`` distinct points, no spread) keeps every
     point with a logged warning; NaN/inf rows are a ValueError naming their count.
     """
     check_degree(degree)
+    if evidence is not None:
+        if stat is None or thin:
+            raise ValueError("evidence: only with stat and without thin (thinning needs the triangulation)")
+        if len(evidence.angle) != len(xyz):
+            raise ValueError(f"evidence: {len(evidence.angle)} rows for {len(xyz)} points")
+        return _decide(evidence, fit_thresholds(stat, degree=degree))
     analysis = analyse(xyz, spacing=spacing, threads=threads)
-    n = len(analysis.inverse)
-    if analysis.features is None:
+    found = Evidence.of(analysis)
+    if found is None:
+        n = len(analysis.inverse)
         if n:
             log.warning("tpdn: %d points, %d distinct: fewer than %d, every point kept",
                         n, len(analysis.unique), MIN_POINTS)
         return DenoiseResult(np.ones(n, dtype=bool), np.zeros(n), None)
-    feats = analysis.features
-    thresholds = fit_thresholds(histograms(feats, analysis.counted(core)) if stat is None else stat, degree=degree)
-    p_size = noise_probability(feats.size, thresholds.size)
-    p_angle = noise_probability(feats.angle, thresholds.angle) * (1.0 - analysis.protection)
+    thresholds = fit_thresholds(analysis_histograms(analysis, core) if stat is None else stat, degree=degree)
+    result = _decide(found, thresholds)
+    if thin and thresholds.angle is not None:
+        flat = (result.scores < 0.05) & (found.angle <= thresholds.angle.threshold)
+        result = result._replace(keep=result.keep & ~_redundant(analysis, flat))
+    return result
+
+
+def _decide(evidence: Evidence, thresholds: Thresholds) -> DenoiseResult:
+    """The soft mask (module docstring) of ``evidence`` under ``thresholds``."""
+    p_size = noise_probability(evidence.size, thresholds.size)
+    p_angle = noise_probability(evidence.angle, thresholds.angle) * (1.0 - evidence.protection)
     if thresholds.angle is not None:  # only normal variation that stands out from the neighbours' counts
         spread = thresholds.angle.spread
-        p_angle *= expit((feats.contrast - spread) / (0.5 * spread))
+        p_angle *= expit((evidence.contrast - spread) / (0.5 * spread))
     if thresholds.size is not None:  # the fusion: normal variation counts where the patch is stretched
         p_angle *= p_size
     scores = 1.0 - (1.0 - p_angle) * (1.0 - p_size)
-    keep = scores < 0.5
     if thresholds.angle is None and thresholds.size is None:
         log.warning("tpdn: no feature histogram could be fitted; every point kept")
-    if thin and thresholds.angle is not None:
-        keep &= ~_redundant(analysis, (scores < 0.05) & (feats.angle <= thresholds.angle.threshold))
-    return DenoiseResult(keep, scores, thresholds)
+    return DenoiseResult(scores < 0.5, scores, thresholds)
 
 
 def _redundant(analysis: Analysis, flat: BoolArray) -> BoolArray:

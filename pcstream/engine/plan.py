@@ -122,6 +122,7 @@ class Plan:
     client_bytes: int
     memory_limit: int  # per worker process, bytes
     budget: int
+    carry_bytes: float = 0.0  # per row: what global-statistic passes leave on disk for the final pass
 
     @property
     def est_rows(self) -> int:
@@ -148,8 +149,9 @@ class Plan:
 
     @property
     def est_disk(self) -> int:
-        """Temporary disk: the spill runs and the store (uncompressed upper bound)."""
-        return int(2 * self.survey.count * (1 + self.halo_fraction) * self.survey.row_bytes)
+        """Temporary disk: the spill runs, the store (uncompressed upper bound) and the carries."""
+        rows = self.survey.count * (1 + self.halo_fraction)
+        return int(rows * (2 * self.survey.row_bytes + self.carry_bytes))
 
     @property
     def advice(self) -> str | None:
@@ -347,7 +349,8 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     client_bytes = int(client_fixed + client_work + (largest_task if sync else 0))
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 0 if sync else workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
-                client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget)
+                client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget,
+                sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None))
 
 
 def _task_bytes(costs: tuple[tuple[float, float], ...], rows: float, task_threads: int) -> float:

@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcstream.engine.carry import drop_carries, input_digest, load_carry, save_carry
 from pcstream.engine.plan import TaskSpec
 from pcstream.errors import PcstreamError, ProcessingError
-from pcstream.stages import Stage, StageContext, StageResult, get_stage
+from pcstream.stages import Partial, Stage, StageContext, StageResult, get_stage
 from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
 
 __all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm"]
@@ -159,17 +160,29 @@ def _scored(points: _Points, elig: np.ndarray, scores: np.ndarray) -> np.ndarray
     return out
 
 
+def _carried(cfg: TaskConfig, spec: TaskSpec, index: int, stage: Stage, xyz: np.ndarray, core: np.ndarray,
+             attrs: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    """What stage ``index``'s partial pass left for this input, when it declares a carry."""
+    if stage.global_stat is None or not stage.global_stat.carry_bytes:
+        return None
+    return load_carry(cfg.store, spec, index, input_digest(xyz, core, attrs))
+
+
 def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: np.ndarray, owns: Any,
-                 log: list[dict[str, Any]], where: str, scored: list[np.ndarray] | None = None) -> _Points:
-    """Run ``stages`` in order on ``points``; appends one record per stage to ``log`` and, when
-    ``scored`` is given, the first scoring stage's :data:`SCORE_DTYPE` records to it."""
+                 log: list[dict[str, Any]], spec: TaskSpec, scored: list[np.ndarray] | None = None) -> _Points:
+    """Run ``stages`` in order on ``points`` of task ``spec``; appends one record per stage to
+    ``log`` and, when ``scored`` is given, the first scoring stage's :data:`SCORE_DTYPE` records
+    to it. A stage with a merged statistic gets its partial pass's carry, when there is one."""
+    where = str(spec)
     for i, stage in enumerate(stages):
         elig = eligible(points, cfg.classes)
         stat = cfg.stats[i] if i < len(cfg.stats) else None
-        ctx = StageContext(core=points.core[elig], spacing=cfg.spacing, stat=stat,
-                           options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
         start = time.perf_counter()
-        result = _call(stage, points.local[elig], {k: v[elig] for k, v in points.attrs.items()}, ctx, where)
+        xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
+        carry = None if stat is None else _carried(cfg, spec, i, stage, xyz, core, attrs)
+        ctx = StageContext(core=core, spacing=cfg.spacing, stat=stat, options=cfg.stage_options.get(stage.name, {}),
+                           threads=cfg.threads, carry=carry)
+        result = _call(stage, xyz, attrs, ctx, where)
         entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0}
         if scored is not None and not scored and result.scores is not None:
             scored.append(_scored(points, elig, result.scores))
@@ -210,17 +223,22 @@ def load_task(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.n
 
 
 def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
-    """The partial global statistic of stage ``stage_index`` on this task's core points."""
+    """The partial global statistic of stage ``stage_index`` on this task's core points; a
+    carry that comes with it is stored for the final pass."""
     _, points, origin, owns = load_task(cfg, spec)
     stages = [get_stage(name) for name in cfg.stages]
-    points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], str(spec))
+    points = apply_stages(points, stages[:stage_index], cfg, origin, owns, [], spec)
     elig = eligible(points, cfg.classes)
     stage = stages[stage_index]
     assert stage.global_stat is not None
-    ctx = StageContext(core=points.core[elig], spacing=cfg.spacing,
-                       options=cfg.stage_options.get(stage.name, {}), threads=cfg.threads)
-    return _guarded(stage.name, str(spec), stage.global_stat.partial, points.local[elig],
-                    {k: v[elig] for k, v in points.attrs.items()}, ctx)
+    xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
+    ctx = StageContext(core=core, spacing=cfg.spacing, options=cfg.stage_options.get(stage.name, {}),
+                       threads=cfg.threads)
+    result = _guarded(stage.name, str(spec), stage.global_stat.partial, xyz, attrs, ctx)
+    if not isinstance(result, Partial):
+        return result
+    save_carry(cfg.store, spec, stage_index, input_digest(xyz, core, attrs), result.carry)
+    return result.stat
 
 
 def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
@@ -232,11 +250,11 @@ def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
     log: list[dict[str, Any]] = []
     scored: list[np.ndarray] | None = [] if cfg.scores else None
     n_core = int(points.core.sum())
-    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, str(spec),
-                          scored)
+    points = apply_stages(points, [get_stage(name) for name in cfg.stages], cfg, origin, owns, log, spec, scored)
     kept = points.take(points.core)
     out = TileData(kept.gxyz, kept.attrs, np.zeros(len(kept.gxyz), bool), kept.source, kept.index)
     info = {"tile": spec.tile, "part": spec.part, "input": n_core, "stages": log, "vmhwm": vm_hwm()}
     extra = {} if scored is None else {"scores": scored[0] if scored else np.empty(0, SCORE_DTYPE)}
     write_result(store.path, spec.tile, spec.part, out, info, extra=extra)
+    drop_carries(cfg.store, spec)
     return {**info, "points": len(kept.gxyz), "skipped": False}

@@ -22,7 +22,8 @@ import numpy as np
 from pcstream._typing import BoolArray, FloatArray
 from pcstream.errors import InputError
 
-__all__ = ["Stage", "GlobalStat", "StageContext", "StageResult", "STAGE_MODULES", "get_stage", "stage_names"]
+__all__ = ["Stage", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES", "get_stage",
+           "stage_names"]
 
 S = TypeVar("S")
 
@@ -49,6 +50,8 @@ class StageContext:
     stat: the merged global statistic (see :class:`GlobalStat`), or None.
     options: the stage's options (already validated), by name.
     threads: CPU threads the stage may use (torch.set_num_threads, etc.).
+    carry: what this stage's own partial pass left for exactly these input rows (see
+    :class:`Partial`), or None: the stage must then compute without it.
     """
 
     core: BoolArray
@@ -56,21 +59,38 @@ class StageContext:
     stat: Any = None
     options: Mapping[str, Any] = field(default_factory=dict)
     threads: int = 1
+    carry: Mapping[str, np.ndarray] | None = None
+
+
+class Partial(NamedTuple, Generic[S]):
+    """A partial statistic with per-row arrays the stage's ``run`` can reuse on the same tile.
+
+    stat: the partial statistic S. carry: name → (N,) arrays over the tile's N input rows
+    (e.g. TPDn's features, whose computation is most of the stage). The engine stores the
+    carry beside the tile store and hands it to ``run`` as ``ctx.carry`` only when that
+    pass sees byte-identical input coordinates; it is deleted once the tile is done.
+    """
+
+    stat: S
+    carry: dict[str, np.ndarray]
 
 
 @dataclass(frozen=True)
 class GlobalStat(Generic[S]):
     """A statistic merged over all tiles before the stage runs (two passes).
 
-    partial(xyz, attrs, ctx) -> S from one tile (the stage restricts itself to ctx.core);
-    merge(a, b) -> S associative, applied in tile order; the result reaches the stage's
-    ``run`` as ``ctx.stat``. explain(merged, options, prefix) -> files, optional: writes a
-    human-readable account of the merged statistic (``--explain``) at path ``prefix`` + suffixes.
+    partial(xyz, attrs, ctx) -> S, or a :class:`Partial` of S and a carry, from one tile
+    (the stage restricts itself to ctx.core); merge(a, b) -> S associative, applied in tile
+    order; the result reaches the stage's ``run`` as ``ctx.stat``. explain(merged, options,
+    prefix) -> files, optional: writes a human-readable account of the merged statistic
+    (``--explain``) at path ``prefix`` + suffixes. carry_bytes: bytes per input row of the
+    carry, if any (for the plan's temporary disk estimate).
     """
 
-    partial: Callable[[FloatArray, dict[str, np.ndarray], StageContext], S]
+    partial: Callable[[FloatArray, dict[str, np.ndarray], StageContext], S | Partial[S]]
     merge: Callable[[S, S], S]
     explain: Callable[[S, Mapping[str, Any], Path], list[Path]] | None = None
+    carry_bytes: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,10 @@ class PUNet(nn.Module):
             level_xyz.append(centres)
         # Interpolation is an affine combination (weights summing to 1), so each level's
         # linear layer runs on its M known points before it rather than on the N after.
-        up = [fp[1](three_nn_interpolate(xyz, lx, fp[0](f))) for fp, lx, f in zip(self.fp, level_xyz[1:], features[1:])]
+        up = []
+        for fp, lx, f in zip(self.fp, level_xyz[1:], features[1:]):
+            linear, relu = cast(nn.Sequential, fp)
+            up.append(relu(three_nn_interpolate(xyz, lx, linear(f))))
         concat = torch.cat([*reversed(up), features[0], xyz], dim=-1)
         expanded = torch.cat([branch(concat) for branch in self.expansion], dim=1)
         return self.head(expanded) + xyz.repeat(1, self.ratio, 1)
