@@ -98,7 +98,7 @@ class SelfTimer:
 def targets() -> list[tuple[Any, str, str]]:
     """(owner, attribute, label) of everything the profile times."""
     return ([(infer, name, name) for name in ("voxel_seeds", "make_patches", "merge", "pick", "project_to_surface")]
-            + [(model, name, name) for name in ("farthest_point_sample", "ball_query", "three_nn_interpolate",
+            + [(model, name, name) for name in ("farthest_point_sample", "ball_members", "three_nn_interpolate",
                                                 "gather_points")]
             + [(torch.nn.Linear, "forward", "linear GEMM"), (torch.nn.ReLU, "forward", "ReLU"),
                (model.SetAbstraction, "forward", "SA self (first-layer GEMMs, member rows, segment max)"),

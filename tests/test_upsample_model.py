@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcstream.upsample.model import NSAMPLE, PUNet
-from pcstream.upsample.ops import ball_query, farthest_point_sample, group, knn, three_nn_interpolate
+from pcstream.upsample.ops import ball_members, farthest_point_sample, group, knn, three_nn_interpolate
 from pcstream.upsample.registry import build_model, get_upsampler
 from pcstream.errors import InputError
 
@@ -21,11 +21,13 @@ def fps_naive(xyz: np.ndarray, m: int) -> list[int]:
     return picked
 
 
-def ball_query_naive(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int) -> list[list[int]]:
+def ball_query_naive(xyz: np.ndarray, centres: np.ndarray, radius: float, k: int, *,
+                     pad: bool = True) -> list[list[int]]:
+    """PointNet++'s ball query: the first k points within radius, padded with the first."""
     out = []
     for c in centres:
         inside = [j for j, p in enumerate(xyz) if np.linalg.norm(p - c) <= radius][:k]
-        out.append(inside + [inside[0]] * (k - len(inside)))
+        out.append(inside + [inside[0]] * (k - len(inside)) if pad else inside)
     return out
 
 
@@ -92,7 +94,7 @@ def test_set_abstraction_equals_the_grouped_concat_form_in_values_and_gradients(
     xyz[:, :40] *= 0.01  # a tight cluster (its balls hold more than K points) in a sparse cloud
     feats = torch.randn(2, 64, in_channels, requires_grad=True) if in_channels else None
     centres = xyz[:, 32:48]
-    idx = ball_query(xyz, centres, sa.radius, NSAMPLE)
+    idx = torch.tensor([ball_query_naive(x.numpy(), c.numpy(), sa.radius, NSAMPLE) for x, c in zip(xyz, centres)])
     distinct = torch.tensor([[len(set(ball.tolist())) for ball in batch] for batch in idx])
     assert distinct.min() < NSAMPLE and distinct.max() == NSAMPLE
 
@@ -121,13 +123,14 @@ def test_fps_matches_naive(seed, n, m):
 
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), radius=st.floats(0.05, 1.5), k=st.integers(1, 30))
-def test_ball_query_matches_naive(seed, radius, k):
+def test_ball_members_are_the_ball_query_without_its_padding(seed, radius, k):
     xyz = cloud(seed, 2, 24)
     centres = xyz[:, ::3]
-    fast = ball_query(xyz, centres, radius, k)
+    rows, balls = ball_members(xyz, centres, radius, k)
+    assert (balls[1:] >= balls[:-1]).all()  # grouped by ball
     for b in range(2):
-        want = ball_query_naive(xyz[b].numpy(), centres[b].numpy(), radius, k)
-        assert fast[b].tolist() == want
+        want = ball_query_naive(xyz[b].numpy(), centres[b].numpy(), radius, k, pad=False)
+        assert [(rows[balls == b * 8 + m] - b * 24).tolist() for m in range(8)] == want
 
 
 @settings(max_examples=20, deadline=None)

@@ -40,9 +40,11 @@ __all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_P
 # 9.5–11.8 kB per point (19–21 kB before the set abstractions ran on each ball's distinct
 # members only); rounded up for the allocator's slack.
 BYTES_PER_PATCH_POINT = 16_000
-# Patches per forward. One thread, CPU time per patch (2026-12-17 VM): 31.7 / 29.8 / 24.7 /
-# 24.8 / 25.3 / 27.6 ms at 2 / 4 / 8 / 16 / 32 / 64 patches: small batches pay the ~1 500
-# small ops of FPS per forward, large ones stream their activations from memory. Two
+# Patches per forward. One thread, CPU time per patch (2026-12-17 VM, three interleaved
+# rounds): 19.6–20.1 / 18.2–22.4 / 17.5–23.0 / 17.6–22.5 ms at 8 / 16 / 32 / 64 patches,
+# within this VM's noise (before the ball queries lost their padding, 2 and 4 patches were
+# 28 and 21 % slower than 8: the ~700 small ops of FPS per forward); 8 keeps each thread's
+# activations small while two threads share the memory. Two
 # threads then work on separate batches with single-threaded ops instead of splitting
 # every op, which avoids a barrier per op (the forward has ~2 000, most of them small): on
 # a loaded 2-core machine that was 2.2× faster in wall time, with bitwise-equal outputs.

@@ -26,7 +26,7 @@ from typing import cast
 import torch
 from torch import nn
 
-from pcstream.upsample.ops import ball_query, farthest_point_sample, gather_points, three_nn_interpolate
+from pcstream.upsample.ops import ball_members, farthest_point_sample, gather_points, three_nn_interpolate
 
 __all__ = ["PUNet", "SA_RADII", "SA_WIDTHS", "NSAMPLE"]
 
@@ -55,10 +55,10 @@ class SetAbstraction(nn.Module):
     the M centres once: W·[x_j − c, f_j] + b = (W_x·x_j + W_f·f_j) − (W_x·c − b). This is
     the same function with K·M/N times fewer first-layer products.
 
-    A ball with fewer than K points is padded by repeating its first member; a repeat
-    gives the same MLP row and cannot change the max, so the rest of the MLP runs on each
-    ball's distinct members only (5–13 % of the K·M rows on 256-point surface patches:
-    the radii are those of 1 024-point patches) and a segment max pools them.
+    PointNet++ pads a ball with fewer than K points by repeating its first member; a
+    repeat gives the same MLP row and cannot change the max, so the rest of the MLP runs
+    on each ball's members only (5–13 % of the K·M rows on 256-point surface patches: the
+    radii are those of 1 024-point patches) and a segment max pools them.
     """
 
     def __init__(self, radius: float, in_channels: int, widths: tuple[int, ...]) -> None:
@@ -70,21 +70,16 @@ class SetAbstraction(nn.Module):
         """xyz (B, N, 3), centres (B, M, 3), features (B, N, C) or None → (B, M, C')."""
         b, n, _ = xyz.shape
         m = centres.shape[1]
-        idx = ball_query(xyz, centres, self.radius, NSAMPLE)
+        rows, balls = ball_members(xyz, centres, self.radius, NSAMPLE)
         first = cast(nn.Linear, self.mlp[0])
         w_xyz = first.weight[:, :3]
         points = xyz @ w_xyz.T
         if features is not None:
             points = points + features @ first.weight[:, 3:].T
         offset = centres @ w_xyz.T - first.bias
-        with torch.no_grad():
-            member = torch.ones_like(idx, dtype=torch.bool)
-            member[..., 1:] = idx[..., 1:] != idx[..., :1]
-            rows = (idx + torch.arange(b, device=idx.device).view(b, 1, 1) * n)[member]
-            ball = torch.arange(b * m, device=idx.device).view(b, m, 1).expand_as(idx)[member]
-        hidden = self.mlp[1:](points.reshape(b * n, -1)[rows] - offset.reshape(b * m, -1)[ball])
-        pooled = hidden.new_empty(b * m, hidden.shape[1]).scatter_reduce(
-            0, ball.unsqueeze(1).expand_as(hidden), hidden, "amax", include_self=False)
+        hidden = self.mlp[1:](points.reshape(b * n, -1)[rows] - offset.reshape(b * m, -1)[balls])
+        pooled = hidden.new_zeros(b * m, hidden.shape[1]).scatter_reduce(
+            0, balls.unsqueeze(1).expand_as(hidden), hidden, "amax", include_self=False)
         # The MLP's last ReLU commutes with the max-pool (ReLU is monotone): applied after
         # it, out of place (the segment max's backward needs its output).
         return torch.relu(pooled).reshape(b, m, -1)

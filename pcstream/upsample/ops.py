@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["farthest_point_sample", "ball_query", "knn", "gather_points", "group", "three_nn_interpolate"]
+__all__ = ["farthest_point_sample", "ball_members", "knn", "gather_points", "group", "three_nn_interpolate"]
 
 
 @torch.no_grad()
@@ -35,21 +35,21 @@ def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int) -> torch.Tensor:
-    """xyz: (B, N, 3), centres: (B, M, 3) → (B, M, K) int64 indices into xyz.
+def ball_members(xyz: torch.Tensor, centres: torch.Tensor, radius: float, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """xyz: (B, N, 3), centres: (B, M, 3) → (rows, balls), each (P,) int64 with one entry
+    per ball member: ``rows`` indexes the flattened (B·N) points, ``balls`` the flattened
+    (B·M) centres; sorted by ball, then by point index.
 
-    PointNet++ semantics: the first K points (in index order) within ``radius`` of each
-    centre, padded by repeating the first one. Every centre must be one of the points (it
-    is, after FPS), so each ball holds at least one point.
+    PointNet++'s ball query without its padding: a ball's members are the first K points
+    (in index order) within ``radius`` of its centre (PointNet++ fills a ball of fewer
+    than K by repeating its first member, which cannot change a max-pool). Every centre
+    must be one of the points (it is, after FPS), so each ball has a member.
     """
-    n = xyz.shape[1]
+    n, m = xyz.shape[1], centres.shape[1]
     inside = torch.cdist(centres, xyz) <= radius
-    order = torch.arange(n, device=xyz.device).expand_as(inside)
-    keyed = torch.where(inside, order, n)
-    first = keyed.topk(min(k, n), dim=-1, largest=False, sorted=True).values
-    if k > n:
-        first = torch.cat([first, first.new_full((*first.shape[:2], k - n), n)], dim=-1)
-    return torch.where(first == n, first[..., :1], first)
+    inside &= torch.cumsum(inside, dim=-1, dtype=torch.int32) <= k
+    batch, ball, point = inside.nonzero(as_tuple=True)
+    return batch * n + point, batch * m + ball
 
 
 @torch.no_grad()
