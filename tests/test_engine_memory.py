@@ -134,3 +134,14 @@ def test_a_plan_whose_halo_dominates_says_so() -> None:
     assert cramped.halo_fraction > 2.0
     assert cramped.advice is not None and "larger --memory" in cramped.advice
     assert cramped.describe().endswith(f"note: {cramped.advice}")
+
+
+def test_the_disk_estimate_counts_what_the_tpdn_partial_pass_carries() -> None:
+    options = RunOptions(memory="2GiB", stages=("tpdn",))
+    sv = survey([str(EXAMPLE)])
+    tpdn = get_stage("tpdn")
+    plan = make_plan(sv, [tpdn], options, cores=2)
+    bare = make_plan(sv, [replace(tpdn, global_stat=replace(tpdn.global_stat, carry_bytes=0.0))], options, cores=2)
+    assert np.array_equal(plan.rows, bare.rows) and tpdn.global_stat.carry_bytes == 32.0
+    assert abs(plan.est_disk - bare.est_disk - 32.0 * plan.rows.sum()) <= 1
+    assert f"temporary disk: up to {plan.est_disk / MIB:,.0f} MiB" in plan.describe()
