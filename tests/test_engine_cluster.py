@@ -28,9 +28,26 @@ def _sync_output(src: Path, out: Path) -> bytes:
     return out.read_bytes()
 
 
+def _hold_port(port: int) -> socket.socket | None:
+    """A listening socket on ``port`` (None when something else holds it already)."""
+    s = socket.socket()
+    try:
+        s.bind(("0.0.0.0", port))
+    except OSError:
+        s.close()
+        return None
+    s.listen()
+    return s
+
+
 def test_local_cluster_stays_under_the_budget_and_matches_sync(tmp_path: Path, shared) -> None:
     src = shared("las", "autzen_trim.laz")
-    report = run(src, tmp_path / "local.laz", memory="1GiB", report=str(tmp_path / "report.json"), **COMMON)
+    held = _hold_port(8787)  # another cluster's dashboard: the run neither fails nor warns (warnings are errors)
+    try:
+        report = run(src, tmp_path / "local.laz", memory="1GiB", report=str(tmp_path / "report.json"), **COMMON)
+    finally:
+        if held is not None:
+            held.close()
     assert report["tiles"]["tasks"] >= 8
     assert any(k.startswith("worker") for k in report["peak_rss_bytes"]["processes"])
     assert 0 < report["peak_rss_bytes"]["total"] < 2**30

@@ -26,7 +26,7 @@ from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, 
 from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
-from pcstream.engine.tasks import TaskConfig, partial_task, run_task
+from pcstream.engine.tasks import TaskConfig, partial_task, run_task, vm_hwm
 from pcstream.errors import InputError, ProcessingError
 from pcstream.io.base import WriteOptions
 from pcstream.io.formats import format_of, open_reader
@@ -156,6 +156,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
         raise InputError("src: expected at least one input file")
     dst = Path(dst)
     clock = {"start": time.perf_counter()}
+    client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
     stages = [get_stage(name) for name in opts.stages]
     store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
     cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
@@ -167,27 +168,28 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     if opts.dry_run:
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
-    clock["planning"] = time.perf_counter()
+    clock["planning"], client_peak["planning"] = time.perf_counter(), vm_hwm()
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
     if not open_for_resume(store, fp, restart=opts.restart):
         _tile(store, plan, fp, opts)
-    clock["tiling"] = time.perf_counter()
+    clock["tiling"], client_peak["tiling"] = time.perf_counter(), vm_hwm()
     cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
                      plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
     with executor(opts.scheduler, workers=plan.workers, threads=plan.threads, memory_limit=plan.memory_limit,
                   retries=opts.retries, store=store) as ex:
         infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
-    clock["processing"] = time.perf_counter()
+    clock["processing"], client_peak["processing"] = time.perf_counter(), vm_hwm()
     counts = _stitch(store, plan, infos, dst, opts)
     side = _side_outputs(store, plan, cfg, opts)
-    clock["stitching"] = time.perf_counter()
+    clock["stitching"], client_peak["stitching"] = time.perf_counter(), vm_hwm()
     peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
     attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
     report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,
                           peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo, tasks=len(plan.tasks),
                           resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
                           seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
+                          client_peak_by_phase=client_peak,
                           config=opts.as_dict())
     report.update(side)
     if opts.report:

@@ -22,7 +22,8 @@ def stage_totals(infos: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]
 
 def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, infos: list[dict[str, Any]],
                  peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
-                 deduplicated: int, seconds: dict[str, float], config: dict[str, Any]) -> dict[str, Any]:
+                 deduplicated: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
+                 config: dict[str, Any]) -> dict[str, Any]:
     """The report as a JSON-able dict (see :func:`write_report`)."""
     task_peaks = [info.get("vmhwm", 0) for info in infos]
     return {
@@ -37,7 +38,8 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
         "halo": halo,
         "seconds": seconds,
         "peak_rss_bytes": {"processes": peaks, "total": sum(peaks.values()),
-                           "max_task_process": max(task_peaks, default=0)},
+                           "max_task_process": max(task_peaks, default=0),
+                           "client_by_phase": client_peak_by_phase},
         "plan": plan_text,
         "config": config,
     }

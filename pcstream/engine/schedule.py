@@ -169,9 +169,12 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     # PU-Net 176 task-s with it, 88 without)
     with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ(),
                           "distributed.worker.profile.enabled": False}):
-        # the workers' scratch space lives in the tile store, so it goes when the store does
+        # the workers' scratch space lives in the tile store, so it goes when the store does. No
+        # dashboard; the scheduler's HTTP routes (health, metrics) on a free loopback port, not
+        # 8787: a second run or a user's own cluster holds that one
         cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
+                               scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                                local_directory=str(store / "dask-worker-space"))
         try:
             with Client(cluster, set_as_default=False) as client:
