@@ -33,7 +33,7 @@ from pcstream.io.formats import format_of, open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
-from pcstream.tiling.store import TileStore, create_store, read_marker, write_points
+from pcstream.tiling.store import TileStore, create_store, las_packing, read_marker, write_points
 
 log = logging.getLogger("pcstream")
 
@@ -97,14 +97,16 @@ def _header_attrs(header: CloudHeader) -> dict[str, Any]:
 
 def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None:
     sv = plan.survey
+    packing = las_packing(sv.headers, sv.dims)
     create_store(store, grid=plan.grid, dims=sv.dims,
                  attrs={"fingerprint": fp, "sources": list(sv.paths), "spacing": plan.spacing,
-                        "headers": [_header_attrs(h) for h in sv.headers]})
+                        "headers": [_header_attrs(h) for h in sv.headers]},
+                 packing=packing)
 
     def sources() -> Any:  # each reader stays open while its chunks are consumed
         for number, path in enumerate(sv.paths):
             with open_reader(path) as reader:
-                yield number, reader.chunks(plan.chunk_points)
+                yield number, reader.chunks(plan.chunk_points, packed=packing is not None)
 
     with progress_bar("tiling", sv.count, quiet=opts.quiet) as bar:
         owned = write_points(store, sources(), on_points=bar.advance)

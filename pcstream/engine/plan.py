@@ -54,10 +54,12 @@ SPACING_BLOCK = 200_000
 HIST_CELLS = 2**18  # cells of the counting pass's histogram (its counts and prefix sums: 4 MiB)
 READ_OVERHEAD_BYTES = 64  # the reader's own buffers per chunk point (laspy raw records, decoding)
 # Client bytes per row, measured (VmHWM) on replicated autzen_trim (63-byte rows): a read chunk
-# while tiling costs ~6 rows per point (the chunk being decoded ahead, the decoded arrays,
-# grid frame and cells, packed and sorted records), a tile's output while stitching 3.
+# while tiling costs ~7 rows per point with decoded columns (the chunk being decoded ahead, the
+# decoded arrays, grid frame and cells, packed and sorted records, the previous chunk's sorted
+# records still being written; 16 M points at 1 GiB: 290 MiB of 294 estimated), less with
+# packed LAS records (232 MiB); a tile's output while stitching 3.
 # A task holds ~4 (its rows as read, Zarr's read buffer, the kept core, the result records).
-CHUNK_ROWS, STITCH_ROWS, TASK_ROWS = 6, 3, 4
+CHUNK_ROWS, STITCH_ROWS, TASK_ROWS = 7, 3, 4
 SORT_BYTES = 2 * SLAB_BYTES  # the sort pass: its slab and Zarr's copy of the chunks being written
 # distributed's nanny kills a worker whose RSS passes this fraction of its memory_limit
 # (distributed.worker.memory.terminate, which the scheduler module sets to this value).

@@ -61,16 +61,22 @@ class Reader(ABC):
     def count(self) -> int:
         return self.header.count
 
-    def chunks(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[PointChunk]:
+    def chunks(self, n: int = DEFAULT_CHUNK_POINTS, *, packed: bool = False) -> Iterator[PointChunk]:
         """Chunks of ``n`` points (the last may be shorter), in file order; ``ValueError``
-        naming ``n`` unless it is a positive integer."""
+        naming ``n`` unless it is a positive integer. With ``packed``, each chunk also carries
+        the source's own point records as :attr:`PointChunk.packed` where the format has them
+        (LAS), held as long as the chunk lives."""
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
             raise ValueError(f"n: expected a positive number of points, got {n!r}")
-        return self._chunks(int(n))
+        return self._packed_chunks(int(n)) if packed else self._chunks(int(n))
 
     @abstractmethod
     def _chunks(self, n: int) -> Iterator[PointChunk]:
         """Yield chunks of ``n ≥ 1`` points (the last may be shorter), in file order."""
+
+    def _packed_chunks(self, n: int) -> Iterator[PointChunk]:
+        """:meth:`_chunks` with :attr:`PointChunk.packed` set; formats without records of their own: the plain chunks."""
+        return self._chunks(n)
 
     def close(self) -> None:
         """Release the file; the default holds nothing open."""

@@ -35,7 +35,7 @@ from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_ext
 from pcstream.io.las_points import Decoded, RecordDecoder, raw_xyz, sub_fields
 from pcstream.io.points import CloudHeader, PointChunk
 
-__all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta"]
+__all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta", "record_decoder", "template_decoder"]
 
 log = logging.getLogger("pcstream")
 
@@ -153,13 +153,18 @@ class Reader(base.Reader):
             log.warning("%s: the CRS records do not parse, reading without a CRS: %s", self.path, exc)
             return None
 
-    def _chunks(self, n: int) -> Iterator[PointChunk]:
+    def _chunks(self, n: int, packed: bool = False) -> Iterator[PointChunk]:
         done = 0
         for records in self._records(n):
             decoded = self._decoder.decode(records)
             self._check_bounds(decoded, records, done)
+            if packed:
+                decoded.chunk.packed = np.asarray(records)  # a plain view: np.memmap's subclass stays inside
             yield decoded.chunk
             done += len(records)
+
+    def _packed_chunks(self, n: int) -> Iterator[PointChunk]:
+        return self._chunks(n, packed=True)
 
     def _records(self, n: int) -> Iterator[np.ndarray]:
         """Raw record arrays of at most ``n`` points: memory-mapped one chunk at a time from an
@@ -210,6 +215,26 @@ class Reader(base.Reader):
 
     def close(self) -> None:
         self._file.close()
+
+
+def record_decoder(header: CloudHeader) -> RecordDecoder | None:
+    """The decoder of the point records the reader of ``header``'s LAS source yields as
+    :attr:`PointChunk.packed`, rebuilt from the header alone (its ``pcstream_las`` template,
+    scale and offset), or None when ``header`` is not a LAS source's or the rebuilt decoder
+    would not give exactly ``header.dims``."""
+    text = header.meta.get("pcstream_las")
+    if header.format not in ("las", "laz") or not isinstance(text, str) or header.scale is None or header.offset is None:
+        return None
+    decoder = template_decoder(text, header.scale, header.offset)
+    same = list(decoder.dims.items()) == [(k, np.dtype(v)) for k, v in header.dims.items()]
+    return decoder if same else None
+
+
+def template_decoder(text: str, scale: FloatArray, offset: FloatArray) -> RecordDecoder:
+    """The decoder of the point records of the LAS source whose ``pcstream_las`` template is
+    ``text``, quantised by ``scale``, ``offset`` ((3,) float64); ValueError when malformed."""
+    point_format = template_layout(decode_las_meta(text)).header.point_format
+    return RecordDecoder(point_format, np.asarray(scale, np.float64), np.asarray(offset, np.float64))
 
 
 class Writer(base.Writer):

@@ -120,10 +120,13 @@ class Columns(MutableMapping[str, np.ndarray]):
 @dataclass
 class PointChunk:
     """``xyz: (N, 3) float64``; ``attrs``: name → ``(N,)`` or ``(N, k)`` array of any dtype,
-    given as any mapping (values may be :class:`Deferred`) and kept as :class:`Columns`."""
+    given as any mapping (values may be :class:`Deferred`) and kept as :class:`Columns`.
+    ``packed``: ``(N,)`` the source's own point records these points were decoded from (LAS),
+    when the reader has them, so that a consumer can move points without decoding them."""
 
     xyz: FloatArray
     attrs: MutableMapping[str, np.ndarray] = field(default_factory=dict)
+    packed: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.xyz = np.asarray(self.xyz, dtype=np.float64)
@@ -141,7 +144,8 @@ class PointChunk:
 
     def take(self, index: np.ndarray | slice) -> "PointChunk":
         """The points at ``index`` (boolean mask, integer indices or a slice)."""
-        return PointChunk(self.xyz[index], Columns(self.attrs).take(index))
+        return PointChunk(self.xyz[index], Columns(self.attrs).take(index),
+                          None if self.packed is None else self.packed[index])
 
     @staticmethod
     def empty(dims: Mapping[str, np.dtype]) -> "PointChunk":

@@ -7,17 +7,21 @@ Layout of the store directory (a Zarr v3 group)::
                            reading order within a tile, per read chunk its owned points before
                            its halo copies). A record holds halo (bool, True for a copy whose
                            owner is another tile), source (uint16 input file number), index
-                           (int64 point index in that file), xyz (3 float64) and every attribute
-                           as c000, c001 ... (names in attrs["columns"]). One array, so loading
-                           a tile is one read; zarr 3.1 cannot store structured dtypes, hence
-                           the bytes.
+                           (int64 point index in that file), then either the input's own LAS
+                           point record, as read (attrs["packing"], when every input is LAS
+                           with one record layout: decoded by each input's scale and offset
+                           when a tile is loaded) or xyz (3 float64) and every attribute as
+                           c000, c001 ... (names in attrs["columns"]). One array, so loading a
+                           tile is one read; zarr 3.1 cannot store structured dtypes, hence the
+                           bytes.
     index/offsets          (T + 1,) int64, tile t's rows are offsets[t]:offsets[t + 1]
     results/tile-000007/part-000-attempt-<uuid>.npy   one file per task attempt (write_result)
     results/tile-000007/part-000.done.json   completion marker naming the winning attempt
 
 The store is built by an external sort in two sequential passes. Pass 1 packs each read
 chunk (owners plus halo copies) into records, sorts them by tile and appends them to one
-spill file as a single write, noting where each tile's run lies. Pass 2 reads the runs back
+spill file as a single write (in a background thread, while the next chunk is sorted), noting
+where each tile's run lies. Pass 2 reads the runs back
 tile by tile straight into a slab buffer whose length is a whole number of Zarr chunks, and
 writes each full slab with one Zarr call, so every chunk is written once, whole, by this one
 process. Memory is one read chunk (with its records) in pass 1 and one slab in pass 2; the
@@ -25,11 +29,12 @@ spill file is read with ``preadv``, never mapped, so the page cache does not cou
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,10 +44,12 @@ import numpy as np
 import zarr
 
 from pcstream._typing import BoolArray, FloatArray, IntArray
-from pcstream.io.points import Columns, PointChunk
+from pcstream.io.las import record_decoder, template_decoder
+from pcstream.io.las_points import RecordDecoder
+from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
 
-__all__ = ["TileData", "TileStore", "create_store", "write_points", "write_result", "read_result", "read_marker",
+__all__ = ["TileData", "TileStore", "create_store", "las_packing", "write_points", "write_result", "read_result", "read_marker",
            "read_extra", "CHUNK_BYTES", "SLAB_BYTES"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
@@ -81,11 +88,30 @@ def _columns(dims: dict[str, np.dtype]) -> list[tuple[str, str, list[int]]]:
     return [(name, np.dtype(dt).base.str, list(np.dtype(dt).shape)) for name, dt in dims.items()]
 
 
-def _record_dtype(columns: list[Any]) -> np.dtype:
-    """The row record: halo, source, index, xyz, then ``columns`` ((name, dtype, shape))."""
-    fields: list[Any] = [("halo", "?"), ("source", "<u2"), ("index", "<i8"), ("xyz", "<f8", (3,))]
-    fields += [(f"c{i:03d}", dt, tuple(shape)) for i, (_, dt, shape) in enumerate(columns)]
+def _record_dtype(columns: list[Any], packing: dict[str, Any] | None) -> np.dtype:
+    """The row record: halo, source, index, then the source's own point record (``packing``)
+    or xyz and ``columns`` ((name, dtype, shape))."""
+    fields: list[Any] = [("halo", "?"), ("source", "<u2"), ("index", "<i8")]
+    if packing is not None:
+        return np.dtype(fields + [("las", f"V{packing['record_size']}")])
+    fields += [("xyz", "<f8", (3,))] + [(f"c{i:03d}", dt, tuple(shape)) for i, (_, dt, shape) in enumerate(columns)]
     return np.dtype(fields)
+
+
+def las_packing(headers: Sequence[CloudHeader], dims: dict[str, np.dtype]) -> dict[str, Any] | None:
+    """Whether the store keeps these sources' rows as their own LAS point records (moved as
+    opaque bytes, decoded when a task loads its tile: a third fewer bytes through the sort than
+    decoded columns, and no decoding while tiling): ``{"record_size": B, "sources": [{"pcstream_las",
+    "scale", "offset"}, ...]}`` when every source is LAS with one record layout whose decoding
+    is exactly ``dims``; None otherwise (decoded columns)."""
+    wanted = [(k, np.dtype(v)) for k, v in dims.items()]
+    decoders = [d for d in map(record_decoder, headers) if d is not None and list(d.dims.items()) == wanted]
+    layouts = {d.point_format.dtype() for d in decoders}
+    if len(decoders) != len(headers) or len(layouts) != 1:
+        return None
+    return {"record_size": layouts.pop().itemsize,
+            "sources": [{"pcstream_las": h.meta["pcstream_las"], "scale": np.asarray(h.scale).tolist(),
+                         "offset": np.asarray(h.offset).tolist()} for h in headers]}
 
 
 @dataclass(frozen=True)
@@ -110,18 +136,47 @@ class TileStore:
         """All rows (core and halo) of ``tile``."""
         group = zarr.open_group(str(self.path), mode="r")
         a, b = int(self.offsets[tile]), int(self.offsets[tile + 1])
-        dtype = _record_dtype(self.attrs["columns"])
+        packing = self.attrs.get("packing")
+        dtype = _record_dtype(self.attrs["columns"], packing)
         rec = np.ascontiguousarray(_array(group, "points/records")[a:b]).view(dtype).reshape(-1)
-        attrs = {name: rec[f"c{i:03d}"] for i, name in enumerate(self.names)}
-        return TileData(rec["xyz"], attrs, rec["halo"], rec["source"], rec["index"])
+        if packing is None:
+            xyz, attrs = rec["xyz"], {name: rec[f"c{i:03d}"] for i, name in enumerate(self.names)}
+        else:
+            xyz, attrs = self._unpack(rec["las"], rec["source"])
+        return TileData(xyz, attrs, rec["halo"], rec["source"], rec["index"])
+
+    @functools.cached_property
+    def _decoders(self) -> list[RecordDecoder]:
+        return [template_decoder(s["pcstream_las"], s["scale"], s["offset"]) for s in self.attrs["packing"]["sources"]]
+
+    def _unpack(self, records: np.ndarray, source: np.ndarray) -> tuple[FloatArray, dict[str, np.ndarray]]:
+        """(N, 3) float64 xyz and the attributes of ``records: (N,)`` packed LAS records of the
+        inputs ``source: (N,)``, each decoded by its own input's decoder (scale and offset)."""
+        present = np.unique(source).tolist() or [0]
+        if len(present) == 1:
+            decoder = self._decoders[present[0]]
+            chunk = decoder.decode(records.view(decoder.point_format.dtype())).chunk
+            return chunk.xyz, {name: chunk.attrs[name] for name in self.names}
+        xyz = np.empty((len(records), 3))
+        attrs = {name: np.empty((len(records),) + dt.shape, dt.base) for name, dt in self._decoders[0].dims.items()}
+        for number in present:
+            sel = source == number
+            decoder = self._decoders[number]
+            chunk = decoder.decode(records[sel].view(decoder.point_format.dtype())).chunk
+            xyz[sel] = chunk.xyz
+            for name, values in attrs.items():
+                values[sel] = chunk.attrs[name]
+        return xyz, attrs
 
 
-def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: dict[str, Any]) -> None:
-    """Create an empty store at ``path`` (replacing any) recording ``grid``, columns, ``attrs``."""
+def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: dict[str, Any],
+                 packing: dict[str, Any] | None = None) -> None:
+    """Create an empty store at ``path`` (replacing any) recording ``grid``, columns, ``attrs``
+    and the rows' ``packing`` (see :func:`las_packing`; None: decoded columns)."""
     if path.exists():
         shutil.rmtree(path)
     group = zarr.open_group(str(path), mode="w")
-    group.attrs.update({**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "tiled": False})
+    group.attrs.update({**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "packing": packing, "tiled": False})
 
 
 class _Runs:
@@ -174,10 +229,17 @@ def _sorted_records(grid: Tiling, chunk: PointChunk, source: int, first: int, dt
     # numpy's stable sort is a radix sort on 16-bit keys (a merge sort on int64): same order, ~10x faster
     order = np.argsort(tiles.astype(np.uint16) if grid.count <= 2**16 else tiles, kind="stable")
     rows = np.concatenate([np.arange(n), copies.point])[order] if len(copies.point) else order
-    # whole records gathered as opaque bytes: numpy copies each one with a memcpy, not field by field
-    rec = _pack(chunk, source, first, dtype, names).view(np.dtype((np.void, dtype.itemsize)))[rows].view(dtype)
-    if len(copies.point):
-        rec["halo"] = order >= n
+    if "las" in (dtype.names or ()):
+        if chunk.packed is None or chunk.packed.itemsize != dtype["las"].itemsize:
+            raise ValueError("the store keeps packed LAS records, but a chunk came without them (or with another layout)")
+        rec = np.empty(len(rows), dtype)
+        # the records as opaque bytes, gathered straight into their field (no temporary)
+        np.take(chunk.packed.view(dtype["las"]), rows, out=rec["las"], mode="clip")
+        rec["source"], rec["index"] = source, first + rows
+    else:
+        # whole records gathered as opaque bytes: numpy copies each one with a memcpy, not field by field
+        rec = _pack(chunk, source, first, dtype, names).view(np.dtype((np.void, dtype.itemsize)))[rows].view(dtype)
+    rec["halo"] = order >= n
     return rec, np.bincount(tiles, minlength=grid.count), np.bincount(owner, minlength=grid.count)
 
 
@@ -192,22 +254,27 @@ def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]]
     attrs = _attrs(group)
     tgrid = tiling_from_dict(attrs["grid"])
     names = [c[0] for c in attrs["columns"]]
-    dtype = _record_dtype(attrs["columns"])
+    dtype = _record_dtype(attrs["columns"], attrs.get("packing"))
     spill = path / "spill.bin"
     rows = np.zeros(tgrid.count, np.int64)
     owned = np.zeros(tgrid.count, np.int64)
     runs = _Runs()
-    with open(spill, "wb") as fh:
+    # the spill is written in a background thread (tofile releases the GIL) while the next chunk
+    # is sorted: one chunk's records in flight, no more
+    with open(spill, "wb") as fh, ThreadPoolExecutor(1, thread_name_prefix="pcstream-spill") as writer:
+        written = writer.submit(lambda: None)
         for source, chunks in sources:
             first = 0
-            for chunk in prefetched(chunks):
+            for chunk in prefetched(chunks, decode=attrs.get("packing") is None):
                 rec, counts, own = _sorted_records(tgrid, chunk, source, first, dtype, names)
                 runs.add(counts, int(rows.sum()))
-                rec.tofile(fh)
+                written.result()
+                written = writer.submit(rec.tofile, fh)
                 first += len(chunk)
                 rows += counts
                 owned += own
                 on_points(len(chunk))
+        written.result()
     _write_sorted(spill, group, rows, runs, dtype.itemsize, slab_bytes)
     group.attrs["tiled"] = True
     spill.unlink()
@@ -254,23 +321,22 @@ def _read_exactly(fd: int, buffer: memoryview, offset: int) -> None:
         buffer, offset = buffer[got:], offset + got
 
 
-def _next_decoded(chunks: Iterator[PointChunk]) -> PointChunk | None:
+def _next_decoded(chunks: Iterator[PointChunk], decode: bool) -> PointChunk | None:
     chunk = next(chunks, None)
-    if chunk is not None:
-        if isinstance(chunk.attrs, Columns):  # the tiler reads every attribute: decode them here, ahead
-            chunk.attrs.decode()
+    if chunk is not None and decode and isinstance(chunk.attrs, Columns):
+        chunk.attrs.decode()  # the caller reads every attribute: decode them here, ahead
     return chunk
 
 
-def prefetched(chunks: Iterator[PointChunk]) -> Iterator[PointChunk]:
-    """``chunks``, each read and fully decoded (attributes too) in a background thread while
-    the previous one is processed (the readers' decoding, lazrs included, releases the GIL).
-    One chunk ahead, no more."""
+def prefetched(chunks: Iterator[PointChunk], *, decode: bool = True) -> Iterator[PointChunk]:
+    """``chunks``, each read (and with ``decode`` its attributes decoded) in a background
+    thread while the previous one is processed (the readers' decoding, lazrs included,
+    releases the GIL). One chunk ahead, no more."""
     chunks = iter(chunks)
     with ThreadPoolExecutor(1, thread_name_prefix="pcstream-read") as pool:
-        ahead = pool.submit(_next_decoded, chunks)
+        ahead = pool.submit(_next_decoded, chunks, decode)
         while (chunk := ahead.result()) is not None:
-            ahead = pool.submit(_next_decoded, chunks)
+            ahead = pool.submit(_next_decoded, chunks, decode)
             yield chunk
 
 
