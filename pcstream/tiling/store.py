@@ -233,8 +233,10 @@ def _sorted_records(grid: Tiling, chunk: PointChunk, source: int, first: int, dt
         if chunk.packed is None or chunk.packed.itemsize != dtype["las"].itemsize:
             raise ValueError("the store keeps packed LAS records, but a chunk came without them (or with another layout)")
         rec = np.empty(len(rows), dtype)
-        # the records as opaque bytes, gathered straight into their field (no temporary)
-        np.take(chunk.packed.view(dtype["las"]), rows, out=rec["las"], mode="clip")
+        # gathered as rows of bytes into a contiguous array, then copied into their field: numpy's
+        # row gather is a memcpy per row, twice as fast as gathering opaque records or writing strided
+        packed = np.ascontiguousarray(chunk.packed).view(np.uint8).reshape(n, -1)
+        rec["las"] = np.take(packed, rows, axis=0).view(dtype["las"]).reshape(-1)
         rec["source"], rec["index"] = source, first + rows
     else:
         # whole records gathered as opaque bytes: numpy copies each one with a memcpy, not field by field
