@@ -175,8 +175,9 @@ def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: 
     and the rows' ``packing`` (see :func:`las_packing`; None: decoded columns)."""
     if path.exists():
         shutil.rmtree(path)
-    group = zarr.open_group(str(path), mode="w")
-    group.attrs.update({**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "packing": packing, "tiled": False})
+    zarr.open_group(str(path), mode="w",  # the attributes in one write of zarr.json, not one per key
+                    attributes={**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "packing": packing,
+                                "tiled": False})
 
 
 class _Runs:
