@@ -47,8 +47,10 @@ class RunOptions:
     threads: int | None = _opt(None, "threads per worker (default: planned)", "--threads", fingerprint=True)
     tile_points: int | None = _opt(None, "target points per tile (default: planned from --memory)",
                                    "--tile-points", fingerprint=True)
-    chunk_points: int = _opt(1_000_000, "points per read chunk while tiling", "--chunk-points",
-                             fingerprint=False)
+    # 2**18: tiling runs as fast as with 1 M-point chunks (16 M LAS points: 2.9-3.2 s either
+    # way) and the client's peak stops growing with the input sooner
+    chunk_points: int = _opt(2**18, "points per read chunk while tiling (at most: fewer when --memory is small)",
+                             "--chunk-points", fingerprint=False)
     scheduler: str = _opt("local", "'local' (a LocalCluster), 'sync' (in-process, for tests and debugging) "
                           "or tcp://HOST:PORT of a running Dask scheduler", "--scheduler", fingerprint=False)
     tile_store: str | None = _opt(None, "tile store directory (default: .<output>.tiles beside the output, "
