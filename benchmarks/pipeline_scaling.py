@@ -50,7 +50,8 @@ if __name__ == "__main__":
               "removed": report["stages"].get("tpdn", {{}}).get("removed", 0),
               "estimated_mib": int(est.replace(",", "")), "total_peak_mib": report["peak_rss_bytes"]["total"] / 2**20,
               "peaks_mib": [(k.split(" ")[0], round(v / 2**20))
-                            for k, v in report["peak_rss_bytes"]["processes"].items()]}}
+                            for k, v in report["peak_rss_bytes"]["processes"].items()],
+              "client_by_phase_mib": {{k: round(v / 2**20) for k, v in report["peak_rss_bytes"]["client_by_phase"].items()}}}}
 """
 
 
@@ -74,7 +75,8 @@ def _row(name: str, result: dict, memory: str) -> dict:
             **{f"{k}_task_s": v for k, v in stages.items()}, "removed": result["removed"],
             "output": result["output"], "estimated_MiB": result["estimated_mib"],
             "summed_peak_MiB": result["total_peak_mib"],
-            "peaks_MiB": " + ".join(f"{k} {v}" for k, v in result["peaks_mib"])}
+            "peaks_MiB": " + ".join(f"{k} {v}" for k, v in result["peaks_mib"]),
+            "client_after_MiB": " / ".join(f"{k} {v}" for k, v in result["client_by_phase_mib"].items())}
 
 
 def _failed(name: str, points: int, memory: str, exc: subprocess.CalledProcessError) -> dict:
