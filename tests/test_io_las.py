@@ -100,6 +100,22 @@ def test_crs_is_reported(name: str, epsg: int) -> None:
 
 
 @needs_data
+def test_a_files_crs_records_are_parsed_once_however_often_it_is_opened(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pcstream.io import las
+
+    monkeypatch.setattr(las, "_CRS_WKT", {})
+    calls = []
+    parse = laspy.LasHeader.parse_crs
+    monkeypatch.setattr(laspy.LasHeader, "parse_crs", lambda self, *a, **k: calls.append(1) or parse(self, *a, **k))
+    wkts = []
+    for name in ("fullwave.laz", "fullwave.laz", "epsg_4326.las", "fullwave.laz"):
+        with Reader(DATA / name) as reader:
+            wkts.append(reader.header.crs_wkt)
+    assert len(calls) == 2  # one parse per distinct set of CRS records
+    assert wkts[0] == wkts[1] == wkts[3] != wkts[2] and "4326" in wkts[2]
+
+
+@needs_data
 def test_unparsable_crs_reads_without_crs_and_warns(caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level(logging.WARNING, logger="pcstream"):
         with Reader(DATA / "warsaw_small.las") as reader:

@@ -47,6 +47,9 @@ _INT32 = np.iinfo(np.int32)
 _LAS_HEADER_MIN = 227
 
 
+_CRS_WKT: dict[tuple[object, ...], str | None] = {}  # CRS records → WKT (see Reader._crs_wkt)
+
+
 class Reader(base.Reader):
     """Chunked LAS/LAZ reader.
 
@@ -146,12 +149,21 @@ class Reader(base.Reader):
         return (np.asarray(h.mins) - h.offsets) / h.scales - 1, (np.asarray(h.maxs) - h.offsets) / h.scales + 1
 
     def _crs_wkt(self, h: laspy.LasHeader) -> str | None:
+        # pyproj takes ~50 ms per parse, and a survey of many tiles opens each file three times
+        # (survey, counting pass, tiling) with the same few CRS records: parse each set once
+        key = (bool(h.global_encoding.wkt),
+               tuple((v.user_id, v.record_id, v.record_data_bytes()) for v in h.vlrs if v.user_id == "LASF_Projection"))
+        if key in _CRS_WKT:
+            return _CRS_WKT[key]
         try:  # a CRS record that does not parse must not stop the points from being read
             crs = h.parse_crs()
-            return None if crs is None else str(crs.to_wkt())
+            wkt = None if crs is None else str(crs.to_wkt())
         except Exception as exc:  # noqa: BLE001 - pyproj and laspy's GeoTIFF parser raise many kinds
             log.warning("%s: the CRS records do not parse, reading without a CRS: %s", self.path, exc)
             return None
+        if len(_CRS_WKT) < 256:
+            _CRS_WKT[key] = wkt
+        return wkt
 
     def _chunks(self, n: int, packed: bool = False) -> Iterator[PointChunk]:
         done = 0
