@@ -3,12 +3,15 @@ one owner, halo copies equal a plain loop over the boxes, the row estimate bound
 rows, and a clustered cloud gets fewer, fuller tiles than any regular grid that fits."""
 from __future__ import annotations
 
+from unittest.mock import patch
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcstream.engine.tilesize import box_candidates, candidates, choose, split_tree
+from pcstream.tiling import boxes
 from pcstream.tiling.boxes import BoxTiling, tiling_from_dict
 from pcstream.tiling.grid import TileGrid, cubic_grid, tile_counts
 
@@ -74,9 +77,13 @@ def test_boxes_own_each_point_once_and_copy_halos_like_a_plain_loop(case: tuple)
         assert isinstance(tiling, BoxTiling)
         owners, halo = naive(tiling, xyz)
         own, copies = tiling.assign(xyz)
+        with patch.object(boxes, "NEAR_BLOCK", 3):  # near points tested a few at a time: the same pairs
+            blocked = tiling.assign(xyz)[1]
         assert [[int(t)] for t in own] == owners
-        assert set(zip(copies.point.tolist(), copies.tile.tolist())) == halo
-        assert len(halo) == len(copies.point)  # each pair once
+        pairs = list(zip(copies.point.tolist(), copies.tile.tolist()))
+        assert set(pairs) == halo and pairs == sorted(pairs)  # each pair once, sorted by point then tile
+        assert len(halo) == len(copies.point)
+        assert pairs == list(zip(blocked.point.tolist(), blocked.tile.tolist()))
         for p, t in halo:
             assert t in tiling.neighbours(int(own[p]))
         assert c.counts.tolist() == tile_counts(tiling, own).tolist()

@@ -23,7 +23,8 @@ from pcstream.tiling.grid import HaloCopies, TileGrid, _ivec, _vec
 
 __all__ = ["BoxTiling", "Tiling", "tiling_from_dict"]
 
-Box = tuple[int, int, int, int, int, int]  # half-open cell ranges: x0, y0, z0, x1, y1, z1
+Box = tuple[int, int, int, int, int, int]
+NEAR_BLOCK = 1 << 15  # near points whose halo candidates are tested at once  # half-open cell ranges: x0, y0, z0, x1, y1, z1
 
 
 @dataclass(frozen=True)
@@ -119,17 +120,29 @@ class BoxTiling:
         if not halo.any() or self.count == 1:
             return own, HaloCopies(np.empty(0, np.int64), np.empty(0, np.int64))
         lo, hi = self._bounds
-        near = np.flatnonzero(((q - halo < lo[:, own]) | (q + halo >= hi[:, own])).any(axis=0))
+        # one axis at a time, and the candidates (near points × their owner's neighbours, up to
+        # 8× the points in 2-D) a block of near points at a time: the chunk's temporaries stay
+        # (N,)-sized whatever its shape
+        near_mask = np.zeros(len(own), bool)
+        for axis in range(len(q)):
+            near_mask |= (q[axis] - halo[axis, 0] < lo[axis, own]) | (q[axis] + halo[axis, 0] >= hi[axis, own])
+        near = np.flatnonzero(near_mask)
         starts, flat = self._neighbours  # each near point against each neighbour of its owner
-        per_point = np.diff(starts)[own[near]]
-        point = np.repeat(near, per_point)
-        rank = np.arange(len(point)) - np.repeat(np.cumsum(per_point) - per_point, per_point)
-        tile = flat[np.repeat(starts[own[near]], per_point) + rank]
-        qp = q[:, point]
-        ok = ((qp + halo >= lo[:, tile]) & (qp - halo < hi[:, tile])).all(axis=0)
-        point, tile = point[ok], tile[ok]
-        order = np.lexsort((tile, point))
-        return own, HaloCopies(point[order], tile[order])
+        points, tiles = [np.empty(0, np.int64)], [np.empty(0, np.int64)]
+        for a in range(0, len(near), NEAR_BLOCK):
+            block = near[a:a + NEAR_BLOCK]
+            per_point = np.diff(starts)[own[block]]
+            point = np.repeat(block, per_point)
+            rank = np.arange(len(point)) - np.repeat(np.cumsum(per_point) - per_point, per_point)
+            tile = flat[np.repeat(starts[own[block]], per_point) + rank]
+            ok = np.ones(len(point), bool)
+            for axis in range(len(q)):
+                qp = q[axis, point]
+                ok &= (qp + halo[axis, 0] >= lo[axis, tile]) & (qp - halo[axis, 0] < hi[axis, tile])
+            points.append(point[ok])
+            tiles.append(tile[ok])
+        # sorted by (point, tile) as built: points ascend, and each point's neighbours ascend
+        return own, HaloCopies(np.concatenate(points), np.concatenate(tiles))
 
     def core_box(self, tile: int) -> tuple[FloatArray, FloatArray]:
         """(3,), (3,) float64 lower and upper corner of ``tile``'s core in coordinate units
