@@ -159,6 +159,10 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     dst = Path(dst)
     clock = {"start": time.perf_counter()}
     client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
+
+    def phase_done(name: str) -> None:
+        clock[name], client_peak[name] = time.perf_counter(), vm_hwm()
+
     stages = [get_stage(name) for name in opts.stages]
     store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
     cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
@@ -170,21 +174,21 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     if opts.dry_run:
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
-    clock["planning"], client_peak["planning"] = time.perf_counter(), vm_hwm()
+    phase_done("planning")
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
     if not open_for_resume(store, fp, restart=opts.restart):
         _tile(store, plan, fp, opts)
-    clock["tiling"], client_peak["tiling"] = time.perf_counter(), vm_hwm()
+    phase_done("tiling")
     cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
                      plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
     with executor(opts.scheduler, workers=plan.workers, threads=plan.threads, memory_limit=plan.memory_limit,
                   retries=opts.retries, store=store) as ex:
         infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
-    clock["processing"], client_peak["processing"] = time.perf_counter(), vm_hwm()
+    phase_done("processing")
     counts = _stitch(store, plan, infos, dst, opts)
     side = _side_outputs(store, plan, cfg, opts)
-    clock["stitching"], client_peak["stitching"] = time.perf_counter(), vm_hwm()
+    phase_done("stitching")
     peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
     attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
     report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,

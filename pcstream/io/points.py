@@ -121,8 +121,9 @@ class Columns(MutableMapping[str, np.ndarray]):
 class PointChunk:
     """``xyz: (N, 3) float64``; ``attrs``: name → ``(N,)`` or ``(N, k)`` array of any dtype,
     given as any mapping (values may be :class:`Deferred`) and kept as :class:`Columns`.
-    ``packed``: ``(N,)`` the source's own point records these points were decoded from (LAS),
-    when the reader has them, so that a consumer can move points without decoding them."""
+    ``packed``: ``(N,)`` the source's own point records these points were decoded from, set
+    by ``Reader.chunks(n, packed=True)`` where the format has them (LAS), so that a consumer
+    can move points without decoding them; None otherwise."""
 
     xyz: FloatArray
     attrs: MutableMapping[str, np.ndarray] = field(default_factory=dict)

@@ -23,8 +23,8 @@ from pcstream.tiling.grid import HaloCopies, TileGrid, _ivec, _vec
 
 __all__ = ["BoxTiling", "Tiling", "tiling_from_dict"]
 
-Box = tuple[int, int, int, int, int, int]
-NEAR_BLOCK = 1 << 15  # near points whose halo candidates are tested at once  # half-open cell ranges: x0, y0, z0, x1, y1, z1
+Box = tuple[int, int, int, int, int, int]  # half-open cell ranges: x0, y0, z0, x1, y1, z1
+NEAR_BLOCK = 1 << 15  # near points whose halo candidates are tested at once
 
 
 @dataclass(frozen=True)

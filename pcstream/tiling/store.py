@@ -257,7 +257,8 @@ def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]]
     attrs = _attrs(group)
     tgrid = tiling_from_dict(attrs["grid"])
     names = [c[0] for c in attrs["columns"]]
-    dtype = _record_dtype(attrs["columns"], attrs.get("packing"))
+    packing = attrs.get("packing")
+    dtype = _record_dtype(attrs["columns"], packing)
     spill = path / "spill.bin"
     rows = np.zeros(tgrid.count, np.int64)
     owned = np.zeros(tgrid.count, np.int64)
@@ -268,7 +269,7 @@ def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]]
         written = writer.submit(lambda: None)
         for source, chunks in sources:
             first = 0
-            for chunk in prefetched(chunks, decode=attrs.get("packing") is None):
+            for chunk in prefetched(chunks, decode=packing is None):
                 rec, counts, own = _sorted_records(tgrid, chunk, source, first, dtype, names)
                 runs.add(counts, int(rows.sum()))
                 written.result()
