@@ -7,6 +7,7 @@ import shutil
 import struct
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 import laspy
 import numpy as np
@@ -18,6 +19,7 @@ from pcstream.errors import InputError
 from pcstream.io import CloudHeader, PointChunk, WriteOptions, formats
 from pcstream.io.las import Reader, Writer, decode_las_meta, encode_las_meta
 from pcstream.io.las_meta import HeaderFixes, choose_quantisation, fix_header
+from pcstream.io.las_points import raw_xyz
 from pcstream.testing import las_records
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "las"
@@ -391,10 +393,12 @@ def test_quantisation_matches_naive_twin_and_fits_int32(pairs: list[tuple[float,
 def test_quantise_matches_a_plain_loop(values: list[float]) -> None:
     xyz = np.array([[v, -v, v / 3] for v in values])
     like = CloudHeader(format="npy", count=len(values), bounds=(xyz.min(axis=0), xyz.max(axis=0)))
-    with tempfile.TemporaryDirectory() as folder:
+    records = np.zeros(len(values), np.dtype("V20"))
+    with tempfile.TemporaryDirectory() as folder, mock.patch("pcstream.io.las.DECODE_BLOCK", 7):
         writer = Writer(Path(folder) / "never-written.las", like)
-        raw = writer._quantise(xyz)
+        writer._quantise_into(xyz, raw_xyz(records))  # blocks of 7 rows: most lists span several
         writer.abort()
+    raw = raw_xyz(records)
     for i, point in enumerate(xyz):
         for axis in range(3):
             assert raw[i, axis] == round((point[axis] - writer.chosen_offset[axis]) / writer.chosen_scale[axis])

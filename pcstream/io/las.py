@@ -18,7 +18,7 @@ import os
 import shutil
 import struct
 from collections.abc import Iterator
-from typing import BinaryIO
+from typing import BinaryIO, NoReturn
 
 import laspy
 import lazrs
@@ -33,7 +33,7 @@ from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_ext
                                   merge_extra_bytes_vlrs, new_layout, parse_records, read_template,
                                   template_layout, typed_records)
 from pcstream.io.las_points import Decoded, RecordDecoder, raw_xyz, sub_fields
-from pcstream.io.points import CloudHeader, PointChunk
+from pcstream.io.points import DECODE_BLOCK, CloudHeader, PointChunk
 
 __all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta", "record_decoder", "template_decoder"]
 
@@ -265,6 +265,7 @@ class Writer(base.Writer):
         self._clipped_intensity = 0
         self._file: BinaryIO | None = None
         self._las: laspy.LasWriter | None = None
+        self._records = np.zeros(0, np.uint8)
         bounds = like.bounds if like.bounds is not None and np.isfinite(np.asarray(like.bounds, np.float64)).all() else None
         # without bounds (or a source scale) the quantisation waits for the first chunk
         self._pending = "pcstream_las" not in like.meta and like.scale is None and bounds is None
@@ -323,8 +324,8 @@ class Writer(base.Writer):
             self._pending = False
             self._set_quantisation(self._quantisation(chunk.xyz.min(axis=0), chunk.xyz.max(axis=0), round_offset=True))
         point_format = self._layout.header.point_format
-        record = laspy.PackedPointRecord.zeros(len(chunk), point_format)
-        raw_xyz(record.array)[...] = self._quantise(chunk.xyz)
+        record = laspy.PackedPointRecord(self._record_buffer(len(chunk), point_format.dtype()), point_format)
+        self._quantise_into(chunk.xyz, raw_xyz(record.array))
         packed: dict[str, np.ndarray] = {}  # bit sub-fields or-ed into their byte, stored once
         for name in self.like.dims:
             dim = point_format.dimension_by_name(name)
@@ -342,11 +343,33 @@ class Writer(base.Writer):
             raise InputError(f"{self.path}: {exc}") from None
         self.count += len(chunk)
 
-    def _quantise(self, xyz: FloatArray) -> np.ndarray:
-        """``xyz: (N, 3) float64`` → ``(N, 3) int32`` raw LAS coordinates, or InputError on overflow."""
-        raw = np.round((xyz - self.chosen_offset) / self.chosen_scale)
-        if raw.min() >= _INT32.min and raw.max() <= _INT32.max:
-            return raw.astype(np.int32)
+    def _record_buffer(self, n: int, dtype: np.dtype) -> np.ndarray:
+        """``(n,)`` zeroed records of ``dtype``, in one buffer reused from chunk to chunk: a fresh
+        one costs a page fault per 4 KiB on first write (~15 % of a chunk's packing). Every
+        chunk writes the same fields, so the others stay zero."""
+        if len(self._records) < n or self._records.dtype != dtype:
+            self._records = np.zeros(n, dtype)
+        return self._records[:n]
+
+    def _quantise_into(self, xyz: FloatArray, raw: np.ndarray) -> None:
+        """``xyz: (N, 3) float64`` → ``raw: (N, 3) int32`` LAS coordinates (a view into the
+        records), one axis of :data:`DECODE_BLOCK` rows at a time: long inner loops over a
+        cache-resident buffer (whole-array (N, 3) arithmetic is ~6× slower); InputError on
+        int32 overflow."""
+        buffer = np.empty(min(len(xyz), DECODE_BLOCK))
+        for start in range(0, len(xyz), DECODE_BLOCK):
+            block = buffer[:min(DECODE_BLOCK, len(xyz) - start)]
+            rows = slice(start, start + len(block))
+            for axis in range(3):
+                np.subtract(xyz[rows, axis], self.chosen_offset[axis], out=block)
+                np.divide(block, self.chosen_scale[axis], out=block)
+                np.rint(block, out=block)
+                if block.min() < _INT32.min or block.max() > _INT32.max:
+                    self._overflow(xyz)
+                raw[rows, axis] = block
+
+    def _overflow(self, xyz: FloatArray) -> NoReturn:
+        raw = np.rint((xyz - self.chosen_offset) / self.chosen_scale)
         low, high = raw.min(axis=0), raw.max(axis=0)
         axis = np.flatnonzero((low < _INT32.min) | (high > _INT32.max))[0]
         raise InputError(f"{self.path}: {'xyz'[axis]} coordinates overflow the LAS int32 range at scale "
