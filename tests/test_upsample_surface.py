@@ -28,7 +28,8 @@ def test_points_near_a_plane_drop_onto_it_keeping_their_tangential_position():
     xyz = plane(600, 1)
     radius = mls_fit(xyz).radius
     rng = np.random.default_rng(3)
-    src = rng.integers(600, size=300)
+    inner = np.flatnonzero((np.minimum(xyz[:, :2], 1 - xyz[:, :2]) > 0.1).all(axis=1))  # the rim: see the support test
+    src = inner[rng.integers(len(inner), size=300)]
     offset = rng.uniform(-0.2, 0.2, (300, 3)) * radius[src, None]
     new = xyz[src] + offset
     out = project_to_surface(xyz, new)
@@ -72,6 +73,21 @@ def test_a_point_the_quadric_cannot_bring_back_is_pulled_within_reach():
     out = project_to_surface(xyz, tilted[None], reach=0.25)[0]
     assert np.linalg.norm(out - q) <= 0.5 * rq * (1 + 1e-9) and abs(out[2]) < 1e-9
     assert np.linalg.norm(project_to_surface(xyz, tilted[None])[0] - q) <= REACH * 2 * rq * (1 + 1e-9)
+
+
+def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():
+    side = np.arange(21) * 0.05
+    xyz = np.column_stack([np.repeat(side, 21), np.tile(side, 21), np.zeros(441)])  # a square grid, rim at x = 0
+    p = np.array([0.0, 0.5, 0.0])
+    new = p + np.array([[-0.015, 0.0, 0.0],    # straight out past the rim
+                        [-0.012, 0.009, 0.0],  # out and along
+                        [0.0, 0.015, 0.0],     # along the rim
+                        [0.012, -0.009, 0.0]])  # inwards
+    out = project_to_surface(xyz, new, support=True)
+    np.testing.assert_allclose(out[0], p, atol=1e-12)
+    np.testing.assert_allclose(out[1], [0.0, 0.5, 0.0], atol=1e-12)  # its extent that way is 0: back onto p
+    np.testing.assert_allclose(out[2:], new[2:], atol=1e-12)
+    np.testing.assert_allclose(project_to_surface(xyz, new, support=False), new, atol=1e-12)
 
 
 @settings(max_examples=10, deadline=None)

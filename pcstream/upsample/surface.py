@@ -16,30 +16,35 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
 
-__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "BLOCK_BYTES"]
+__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "BLOCK_BYTES"]
 
-# New points per projection block: the fits of a block's centres take ~2.5 kB each
+# New points per projection block: the fits of a block's centres take ~2.5 kB each, the support test ~0.6 kB
 # ((K + 1)-NN, offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud.
 _BLOCK = 16_384
-BLOCK_BYTES = 2_500 * _BLOCK
+BLOCK_BYTES = 3_100 * _BLOCK
 # Largest distance of a projected point from its nearest input point, in units of that
 # point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
 # set (procedural parts and the training meshes; results/upsample_reach.json): the score
 # there is flat from 0.5 up (no pull: 0.75) and rises below it; 0.5 is the tightest value
 # within 0.1 % of the best, a tie-break set after seeing the test set's Hausdorff distance.
 REACH = 0.5
+# Whether a projected point's tangential offset is kept within its anchor's neighbourhood
+# (see project_to_surface): chosen by benchmarks/upsample_reach.py, with REACH.
+SUPPORT = False
 
 
 class LocalFit(NamedTuple):
     """Per-point MLS frames: tangents ``t1, t2`` and ``normal: (N, 3)`` orthonormal;
     ``coeffs: (N, 6)`` of the height h(u, v) = c0 + c1·u + c2·v + c3·u² + c4·u·v + c5·v²
-    above the point along its normal; ``radius: (N,)`` the sampling-disk radius."""
+    above the point along its normal; ``radius: (N,)`` the sampling-disk radius;
+    ``neighbours: (N, K)`` int rows of the fitted cloud, each point's K nearest others."""
 
     t1: FloatArray
     t2: FloatArray
     normal: FloatArray
     coeffs: FloatArray
     radius: FloatArray
+    neighbours: np.ndarray
 
 
 def _design(u: FloatArray, v: FloatArray) -> FloatArray:
@@ -78,10 +83,11 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     lhs += 1e-12 * np.trace(lhs, axis1=1, axis2=2)[:, None, None] * np.eye(6)
     rhs = np.einsum("nk,nki,nk->ni", w, a, np.einsum("nkd,nd->nk", rel, normal))
     coeffs = np.linalg.solve(lhs, rhs[..., None])[..., 0]
-    return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing)
+    return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing, idx[:, 1:])
 
 
-def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH) -> FloatArray:
+def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH,
+                       support: bool = SUPPORT) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
     same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
     and r = s/2 p's sampling radius (about its Voronoi cell's): q is pulled toward p to
@@ -90,7 +96,11 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     extrapolated past a sharp edge would otherwise fling points off it), and last pulled
     back to within ``reach``·s of p: next to sharp edges and thin walls the quadric is
     wrong and the projected point leaves the surface (those points set the Hausdorff
-    distance on 4 of the 21 PU-GAN test meshes). Otherwise the tangential position is the
+    distance on 4 of the 21 PU-GAN test meshes). With ``support``, the tangential offset
+    is first cut back to the extent of p's neighbourhood in its direction (the support
+    function of p's k neighbours in p's tangent plane): a point moved away from every
+    neighbour of p — past a rim, a tip or a thin wall's edge, where nothing says that the
+    surface goes on — lands back on p's boundary. Otherwise the tangential position is the
     model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
@@ -109,10 +119,39 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         rel = _shorten(rel, limit)
         u = np.einsum("nd,nd->n", rel, fit.t1[row])
         v = np.einsum("nd,nd->n", rel, fit.t2[row])
+        if support:
+            keep = _supported(xyz[fit.neighbours[row]] - anchor[:, None], fit.t1[row], fit.t2[row], u, v)
+            rel -= ((1 - keep) * u)[:, None] * fit.t1[row] + ((1 - keep) * v)[:, None] * fit.t2[row]
+            u, v = keep * u, keep * v
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
         moved = rel + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
         out[start:start + _BLOCK] = anchor + _shorten(moved, 2 * reach * limit)
     return out
+
+
+def _supported(neighbours: FloatArray, t1: FloatArray, t2: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
+    """(M,) factor in [0, 1] that brings the tangential offsets (M,) ``u, v`` inside the
+    convex hull of the anchor and ``neighbours: (M, K, 3)`` (offsets from each anchor)
+    projected on the anchor's tangents ``t1, t2: (M, 3)``. The hull's extent along the ray
+    from the anchor through (u, v) is the farthest crossing of that ray with a segment
+    between two neighbours (the anchor is in the set, so the ray starts inside)."""
+    tiny = np.finfo(np.float64).tiny
+    length = np.hypot(u, v)
+    du, dv = u / np.maximum(length, tiny), v / np.maximum(length, tiny)
+    a_u, a_v = np.einsum("mkd,md->mk", neighbours, t1), np.einsum("mkd,md->mk", neighbours, t2)
+    extent = np.zeros(len(u))
+    for i in range(neighbours.shape[1] - 1):
+        seg_u, seg_v = a_u[:, i + 1:] - a_u[:, i:i + 1], a_v[:, i + 1:] - a_v[:, i:i + 1]
+        den = du[:, None] * seg_v - dv[:, None] * seg_u
+        safe = np.where(den == 0, 1.0, den)
+        along = (a_u[:, i:i + 1] * seg_v - a_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
+        at = (a_u[:, i:i + 1] * dv[:, None] - a_v[:, i:i + 1] * du[:, None]) / safe  # segment parameter
+        crossing = (den != 0) & (at >= 0) & (at <= 1) & (along >= 0)
+        extent = np.maximum(extent, np.where(crossing, along, 0.0).max(axis=1))
+    keep = np.ones(len(u))
+    outside = extent < length
+    keep[outside] = extent[outside] / length[outside]
+    return keep
 
 
 def _shorten(vectors: FloatArray, length: FloatArray) -> FloatArray:
