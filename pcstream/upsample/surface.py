@@ -18,8 +18,8 @@ from pcstream._typing import FloatArray, as_points
 
 __all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "BLOCK_BYTES"]
 
-# New points per projection block: the fits of a block's centres take ~2.5 kB each, the support test ~0.6 kB
-# ((K + 1)-NN, offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud.
+# New points per projection block: the fits of a block's centres take ~2.5 kB each ((K + 1)-NN,
+# offsets, weights, (K + 1, 6) design), the support test ~0.6 kB: ~50 MB per block whatever the cloud.
 _BLOCK = 16_384
 BLOCK_BYTES = 3_100 * _BLOCK
 # Largest distance of a projected point from its nearest input point, in units of that
@@ -29,7 +29,8 @@ BLOCK_BYTES = 3_100 * _BLOCK
 # within 0.1 % of the best, a tie-break set after seeing the test set's Hausdorff distance.
 REACH = 0.5
 # Whether a projected point's tangential offset is kept within its anchor's neighbourhood
-# (see project_to_surface): chosen by benchmarks/upsample_reach.py, with REACH.
+# (see project_to_surface): a candidate of benchmarks/upsample_reach.py, chosen with REACH;
+# off: on the selection set it costs HD on random inputs with holes and helps nowhere.
 SUPPORT = False
 
 
