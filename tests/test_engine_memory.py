@@ -95,7 +95,8 @@ def test_stages_working_sets_are_not_added_and_thread_memory_shrinks_tasks() -> 
     plan = make_plan(sv, [tpdn, punet], options, cores=2)
     lighter = make_plan(sv, [tpdn, replace(punet, thread_bytes=0.0)], options, cores=2)
     summed = make_plan(sv, [replace(tpdn, bytes_per_point=tpdn.bytes_per_point + punet.bytes_per_point,
-                                    thread_bytes=punet.thread_bytes, imports=punet.imports)], options, cores=2)
+                                    thread_bytes=max(tpdn.thread_bytes, punet.thread_bytes),
+                                    imports=punet.imports)], options, cores=2)
     assert plan.task_threads == 2
     assert plan.task_bytes(10_000) - lighter.task_bytes(10_000) <= 2 * punet.thread_bytes
     assert summed.task_bytes(10_000) > plan.task_bytes(10_000)

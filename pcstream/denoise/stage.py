@@ -18,11 +18,16 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
   so tiles match the untiled result up to rounding in the last bits of the limit.
 * radius: the search radius, ``radius`` spacings (≤ 10) → 10 s.
 
-bytes_per_point: TPDn's is the growth of a process's peak RSS (VmHWM) over one call on
-30 000 and 75 000 points (autzen_trim and a lone-star crop, LAS scans): 5.3 kB per point on
-one thread, 5.7–5.9 kB on two (each thread's (B, K) fan arrays, built in chunks of 65 536
-points), rounded up to 6 kB. An earlier tracemalloc figure (2.6 kB, which misses the
-allocator's slack and C++ memory) let a 1 GiB lone-star plan's workers be killed. SOR and
+bytes_per_point and thread_bytes: TPDn's come from the growth of a process's peak RSS
+(VmHWM) over one partial-pass call (the analysis, the larger pass) at two sizes, which
+separates what grows with the tile from what each thread's batch of fans costs (16 384
+centres a batch): autzen_trim 30 000 / 110 000 points 111 / 274 MiB on one thread, 170 /
+312 MiB on two; a lone-star crop 40 000 / 320 000 points 132 / 604 MiB on two. That is
+1.9–2.0 kB per point plus 55–60 MiB per thread, declared as 2.2 kB and 64 MiB. (Fan
+batches of 65 536 centres, before, made a thread's batch cost ~250 MiB, which the 6 kB per
+point declared then folded into the tile: 849 MiB at 320 000 points on two threads.) An
+earlier tracemalloc figure (2.6 kB, which misses the allocator's slack and C++ memory) let
+a 1 GiB lone-star plan's workers be killed. SOR and
 radius: tracemalloc peak on 100 000 points (camel, random sampling, σ 1 % + 5 % outliers)
 plus ~10 % for the k-d tree: SOR(20) 336, SOR(50) 816, radius 32 bytes per point.
 """
@@ -69,7 +74,8 @@ TPDN = Stage(
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
     run=_tpdn_run,
     halo=lambda spacing: 25.0 * spacing,
-    bytes_per_point=6000.0,
+    bytes_per_point=2200.0,
+    thread_bytes=64.0 * 2**20,
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain,
                            carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,

@@ -44,7 +44,7 @@ from pcstream.denoise.normals import NORMAL_K, Neighbours, NormalTerms, build_tr
 
 __all__ = ["Triangulation", "triangulate", "local_fans", "corner_cosines", "edge_adjacency", "count_edge_uses"]
 
-_CHUNK = 65_536  # centre rows per vectorised batch: bounds the (B, K) working arrays
+_CHUNK = 16_384  # centre rows per vectorised batch: bounds the (B, K) working arrays (~64 MiB a thread)
 _AFTER = 10.0  # polar angle that sorts after every real one (> pi)
 
 
