@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from pcstream.engine import RunOptions
 from pcstream.engine.plan import make_plan, survey
-from pcstream.engine.tilesize import Candidate, candidate, candidates, choose, makespan, prefix_sums
+from pcstream.engine.tilesize import THREAD_EFFICIENCY, Candidate, candidate, candidates, choose, makespan, prefix_sums
 from pcstream.stages import get_stage
 from pcstream.tiling.grid import TileGrid, cubic_grid, tile_counts
 
@@ -73,7 +73,8 @@ def test_choice_prefers_bigger_tiles_where_the_halo_dominates() -> None:
     assert (big_halo.counts > 0).sum() < (small_halo.counts > 0).sum()
     one = Candidate(fine.coarsen((64, 64, 64)), np.array([20_000]), np.array([20_000]))
     assert makespan(one, 2) == 20_000 + 5_000
-    assert makespan(one, 1, 2) == 20_000 / 1.5 + 5_000  # a second compute thread counts half, not the fixed cost
+    assert makespan(one, 1, 2) == 20_000 / (1 + THREAD_EFFICIENCY) + 5_000  # a second compute thread counts
+    assert 0 < THREAD_EFFICIENCY < 1  # less than a task of its own, and not the fixed cost
 
 
 def test_a_pair_that_fits_is_chosen_over_one_that_does_not() -> None:
@@ -86,8 +87,8 @@ def test_a_pair_that_fits_is_chosen_over_one_that_does_not() -> None:
 
 
 def test_the_bundled_example_plan_counts_halo_rows_and_fits_its_memory() -> None:
-    # 2 GiB: since TPDn's measured 6 kB per point and PU-Net's batches are counted, 1 GiB leaves
-    # the default stages ~120 MiB per task (25 tiles, +308 % halo; the plan's advice says so)
+    # 2 GiB: with TPDn's and PU-Net's per-thread batches counted, 1 GiB leaves the default stages
+    # little per task (many small tiles, the halo dominating; the plan's advice says so)
     options = RunOptions(memory="2GiB", stages=("tpdn", "punet"))
     plan = make_plan(survey([str(EXAMPLE)]), [get_stage(s) for s in options.stages], options, cores=2)
     assert plan.est_worker <= plan.memory_limit and plan.est_total <= plan.budget

@@ -28,7 +28,7 @@ __all__ = ["Candidate", "candidate", "candidates", "box_candidates", "split_tree
            "makespan", "choose", "TASK_OVERHEAD_ROWS"]
 
 TASK_OVERHEAD_ROWS = 5_000  # a task's fixed cost (scheduling, loading, model set-up) in rows of work
-THREAD_EFFICIENCY = 0.5  # what a task's second (third, ...) compute thread adds, in threads
+THREAD_EFFICIENCY = 0.4  # what a task's second (third, ...) compute thread adds, in threads
 MAKESPAN_SLACK = 0.05  # accept this much more estimated run time for a smaller largest tile
 LADDER_STEP = 1.25  # successive XY coarsening factors (and box row targets) differ by about this ratio
 
@@ -233,7 +233,11 @@ def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
     task-seconds where 119 smaller tasks of 1 thread took 958 (the second thread worth 1.3
     threads, bigger tiles included); the extra-byte file at 250 k, 4 tasks of 2 threads one at
     a time ran in 106 s, 8 tasks of 1 thread two at a time in 106.5 s (worth about 1; 0.16 while
-    distributed's profiler still ran in the workers). The fixed cost of a task (scheduling,
+    distributed's profiler still ran in the workers). Session 9, same VM and hour, lone-star
+    at 1.6 GiB: PU-Net took 180 task-seconds per million core points in 1-thread tasks (1 M,
+    19 tasks two at a time) and 125 in 2-thread tasks (4 M, 32 tasks one at a time): the
+    second thread worth 0.44, so 0.5 → 0.4; at 0.5 the 4 M plan ran one 2-thread task at a
+    time and took 4.99× the 1 M run. The fixed cost of a task (scheduling,
     loading, model set-up) does not shrink with threads.
     """
     tasks = int((c.counts > 0).sum())

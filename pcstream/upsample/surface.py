@@ -19,9 +19,10 @@ from pcstream._typing import FloatArray, as_points
 __all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "BLOCK_BYTES"]
 
 # New points per projection block: the fits of a block's centres take ~2.5 kB each ((K + 1)-NN,
-# offsets, weights, (K + 1, 6) design), the support test ~0.6 kB: ~50 MB per block whatever the cloud.
+# offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud; the support test
+# (off by default, not reachable from the engine) adds ~1.3 kB a point.
 _BLOCK = 16_384
-BLOCK_BYTES = 3_100 * _BLOCK
+BLOCK_BYTES = 2_500 * _BLOCK
 # Largest distance of a projected point from its nearest input point, in units of that
 # point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
 # set (procedural parts and the training meshes; results/upsample_reach.json): the score
@@ -98,8 +99,8 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     back to within ``reach``·s of p: next to sharp edges and thin walls the quadric is
     wrong and the projected point leaves the surface (those points set the Hausdorff
     distance on 4 of the 21 PU-GAN test meshes). With ``support``, the tangential offset
-    is first cut back to the extent of p's neighbourhood in its direction (the support
-    function of p's k neighbours in p's tangent plane): a point moved away from every
+    is first cut back to the extent, in its direction, of the convex hull of p and its k
+    neighbours in p's tangent plane: a point moved away from every
     neighbour of p — past a rim, a tip or a thin wall's edge, where nothing says that the
     surface goes on — lands back on p's boundary. Otherwise the tangential position is the
     model's. Returned unchanged when N ≤ k.
