@@ -119,14 +119,14 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         rel = block - anchor
         limit = fit.radius[row]
         rel = _shorten(rel, limit)
-        u = np.einsum("nd,nd->n", rel, fit.t1[row])
-        v = np.einsum("nd,nd->n", rel, fit.t2[row])
+        t1, t2, normal = fit.t1[row], fit.t2[row], fit.normal[row]
+        u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
         if support:
-            keep = _supported(xyz[fit.neighbours[row]] - anchor[:, None], fit.t1[row], fit.t2[row], u, v)
-            rel -= ((1 - keep) * u)[:, None] * fit.t1[row] + ((1 - keep) * v)[:, None] * fit.t2[row]
+            keep = _supported(xyz[fit.neighbours[row]] - anchor[:, None], t1, t2, u, v)
+            rel -= ((1 - keep) * u)[:, None] * t1 + ((1 - keep) * v)[:, None] * t2
             u, v = keep * u, keep * v
-        move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, fit.normal[row])
-        moved = rel + np.clip(move, -limit, limit)[:, None] * fit.normal[row]
+        move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, normal)
+        moved = rel + np.clip(move, -limit, limit)[:, None] * normal
         out[start:start + _BLOCK] = anchor + _shorten(moved, 2 * reach * limit)
     return out
 
