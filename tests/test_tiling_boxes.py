@@ -28,16 +28,22 @@ def box_bounds(tiling: BoxTiling, tile: int) -> list[tuple[float, float]]:
 
 
 def naive(tiling: BoxTiling, xyz: np.ndarray) -> tuple[list[list[int]], set[tuple[int, int]]]:
-    """Owners (every box containing each point) and halo pairs, by plain loops over the boxes."""
-    q = tiling.fine.frame(xyz)
+    """Owners (every box holding each point's fine cell) and halo pairs, by plain loops over
+    the boxes. A point's fine cell is floor((q - origin) / size) per axis, clamped, as the grid
+    defines it: on a float frame a point on a face can fall on either side of origin + k * size.
+    A zero-width halo holds nothing, even a point on a face it shares with its owner."""
+    fine = tiling.fine
+    q = fine.frame(xyz)
     owners, halo = [], set()
     for i, p in enumerate(q):
+        cell = [min(max(int(np.floor((p[a] - fine.origin[a]) / fine.size[a])), 0), fine.shape[a] - 1) for a in range(3)]
         inside = []
         for t in range(tiling.count):
-            box = box_bounds(tiling, t)
-            if all(lo <= p[a] < hi for a, (lo, hi) in enumerate(box)):
+            box = tiling.boxes[t]
+            if all(box[a] <= cell[a] < box[3 + a] for a in range(3)):
                 inside.append(t)
-            elif all(lo - tiling.halo[a] <= p[a] < hi + tiling.halo[a] for a, (lo, hi) in enumerate(box)):
+            elif any(tiling.halo) and all(lo - tiling.halo[a] <= p[a] < hi + tiling.halo[a]
+                                          for a, (lo, hi) in enumerate(box_bounds(tiling, t))):
                 halo.add((i, t))
         owners.append(inside)
     return owners, halo
