@@ -1,19 +1,25 @@
-"""Read / write throughput of LAS, LAZ, PLY and Parquet on a >= 5 M-point file from real data.
+"""Read / write throughput of LAS, LAZ, PLY and Parquet on >= 5 M-point files from real data.
 
-Builds the input by replicating ../shared/data/las/las_with_several_extra_byte_bloc.laz
-(697 721 points, LAS 1.4 point format 8 with extra bytes) side by side, then times each
-read (chunks of 500 k points) and write (1 M) in its own child process and records its peak RSS.
-For LAZ, a reference row times lazrs's parallel encoder alone on the same records.
-Peak RSS is also measured at a quarter of the size, to show it does not grow with the file.
+The main input replicates ../shared/data/las/las_with_several_extra_byte_bloc.laz (697 721
+points, LAS 1.4 point format 8 with extra bytes: 41-byte records, LAZ's slowest kind) side by
+side; a second replicates autzen_trim.laz (110 000 points, LAS 1.2 point format 3, 34 bytes,
+the common airborne layout) for LAS and LAZ only. Each read (chunks of 500 k points) and
+write (1 M) runs in its own child process, which records its peak RSS. For LAZ, reference
+rows time lazrs's parallel encoder and decoder alone (through laspy) on the same records.
+``convert from LAS`` is ``pcstream.convert`` from the uncompressed copy, the batch
+converter's job: LAS to LAS/LAZ passes the records through as read (no decode, no packing). Peak RSS of the main input is
+also measured at a quarter of the size, to show it does not grow with the file.
 
-Two read rows per format, because LAS and binary PLY chunks are lazy: ``xyz`` is decoded
+Three read rows per format, because LAS and binary PLY chunks are lazy: ``xyz`` is decoded
 when the chunk is made, every other attribute is a deferred column decoded (all of the
 chunk's columns together, in one pass) the first time any is accessed
 (:mod:`pcstream.io.points`). ``read`` is open + every chunk as returned, ``xyz`` included,
-attributes untouched: what a pass needing only coordinates costs (the read targets refer to
-it). ``read+attrs`` also accesses every attribute of every chunk, so each is decoded into its
-own array: what a user gets with everything. Each child opens the file once before the clock
-starts, so module imports (laspy, pyproj: ~0.2 s) are not counted; the file is in the page cache.
+attributes untouched. ``read+attrs`` also accesses every attribute of every chunk, so each is
+decoded into its own array: what a user gets with everything. ``coordinates`` is
+``Reader.coordinates``, what a pass needing only x/y/z uses (the engine's planning passes,
+``eval``): a LAZ of point format 6-10 then decompresses only its coordinate layers. Each
+child opens the file once before the clock starts, so module imports (laspy, pyproj: ~0.2 s)
+are not counted; the file is in the page cache.
 
     python benchmarks/io_throughput.py [--copies 8] [--force]
 """
@@ -27,18 +33,24 @@ from _common import require_quiet_machine, run_measured, save, table
 
 from pcstream.testing import replicate
 
-SOURCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "las_with_several_extra_byte_bloc.laz"
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "las"
+SOURCE = DATA / "las_with_several_extra_byte_bloc.laz"
+COMMON_SOURCE = DATA / "autzen_trim.laz"
+COMMON_COPIES = 50  # 5.5 M points
 
 READ = """
 import time, pcstream
 pcstream.open({path!r}).close()
 t = time.perf_counter(); n = 0
 with pcstream.open({path!r}) as r:
-    for c in r.chunks(500_000):
-        n += len(c)
-        if {attrs!r}:
-            for values in c.attrs.values():
-                pass
+    if {op!r} == "coordinates":
+        n = sum(len(xyz) for xyz in r.coordinates(500_000))
+    else:
+        for c in r.chunks(500_000):
+            n += len(c)
+            if {op!r} == "read+attrs":
+                for values in c.attrs.values():
+                    pass
 RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
 """
 
@@ -73,21 +85,50 @@ with laspy.open({dst!r}, mode="w", header=header, do_compress=True, laz_backend=
 RESULT = {{"points": total, "seconds": time.perf_counter() - t}}
 """
 
+# A conversion from the uncompressed copy, the batch converter's job: for LAS and LAZ targets
+# the records pass through as read (Writer.write_records), so only the encoder is left.
+CONVERT = """
+import time, pcstream
+from pcstream.convert import convert
+pcstream.open({src!r}).close()
+t = time.perf_counter()
+result = convert({src!r}, {dst!r}, chunk_size=1_000_000)
+RESULT = {{"points": result.points, "seconds": time.perf_counter() - t}}
+"""
 
-def measure(workdir: Path, copies: int) -> list[dict[str, object]]:
+# The LAZ decoder's own rate, for reference: laspy's lazrs parallel reader alone.
+DECODER = """
+import time, laspy
+laspy.open({path!r}).close()
+t = time.perf_counter(); n = 0
+with laspy.open({path!r}, laz_backend=laspy.LazBackend.LazrsParallel) as r:
+    for points in r.chunk_iterator(500_000):
+        n += len(points)
+RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
+"""
+
+
+def measure(workdir: Path, source: Path, copies: int,
+            formats: tuple[str, ...] = ("las", "laz", "ply", "parquet")) -> list[dict[str, object]]:
     base = workdir / f"base_{copies}.las"
-    replicate(SOURCE, base, copies)
+    replicate(source, base, copies)
     rows: list[dict[str, object]] = []
-    for fmt in ("las", "laz", "ply", "parquet"):
+    for fmt in formats:
         target = workdir / f"out_{copies}.{fmt}"
         results = {"write": run_measured(WRITE.format(src=str(base), dst=str(target)))}
+        if fmt in ("las", "laz"):
+            converted = workdir / f"converted.{fmt}"
+            results["convert from LAS"] = run_measured(CONVERT.format(src=str(base), dst=str(converted)))
+            converted.unlink()
         if fmt == "laz":
             results["write (lazrs alone)"] = run_measured(ENCODER.format(src=str(base), dst=str(workdir / "enc.laz")))
             (workdir / "enc.laz").unlink()
-        for op, attrs in (("read", False), ("read+attrs", True)):
-            results[op] = run_measured(READ.format(path=str(target), attrs=attrs))
+        for op in ("read", "read+attrs", "coordinates"):
+            results[op] = run_measured(READ.format(path=str(target), op=op))
+        if fmt == "laz":
+            results["read (lazrs alone)"] = run_measured(DECODER.format(path=str(target)))
         for op, result in results.items():
-            rows.append({"format": fmt, "op": op, "points": result["points"],
+            rows.append({"source": source.name, "format": fmt, "op": op, "points": result["points"],
                          "Mpts/s": result["points"] / result["seconds"] / 1e6,
                          "peak RSS MiB": result["peak_rss_mib"], "copies": copies})
         target.unlink()
@@ -102,13 +143,15 @@ def main() -> None:
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
     with tempfile.TemporaryDirectory() as tmp:
-        rows = measure(Path(tmp), args.copies)
-        small = measure(Path(tmp), max(1, args.copies // 4))
-    reads = [r for r in rows if not r["op"].startswith("write")]
+        rows = measure(Path(tmp), SOURCE, args.copies)
+        small = measure(Path(tmp), SOURCE, max(1, args.copies // 4))
+        common = measure(Path(tmp), COMMON_SOURCE, COMMON_COPIES, ("las", "laz"))
+    reads = [r for r in rows if str(r["op"]).startswith(("read", "coordinates"))]
     for row in reads:
         twin = next(s for s in small if s["format"] == row["format"] and s["op"] == row["op"])
         row["peak RSS MiB at 1/4 size"] = twin["peak RSS MiB"]
-    print(table(rows, ["format", "op", "points", "Mpts/s", "peak RSS MiB", "peak RSS MiB at 1/4 size"]))
+    rows += common
+    print(table(rows, ["source", "format", "op", "points", "Mpts/s", "peak RSS MiB", "peak RSS MiB at 1/4 size"]))
     print(save("io_throughput", rows + small, load))
 
 

@@ -44,7 +44,13 @@ def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     with open_reader(src) as reader:
         with open_writer(dst, reader.header, options) as writer, \
                 progress_bar(f"convert {src.name}", reader.count, quiet=quiet) as bar:
-            for chunk in reader.chunks(chunk_size):
-                writer.write(chunk)
+            # LAS to LAS of the same layout: the records go through as read, never decoded
+            # (their coordinates are still decoded, so the reader checks them against the bounds)
+            verbatim = writer.takes_records(reader.header)
+            for chunk in reader.chunks(chunk_size, packed=verbatim):
+                if verbatim and chunk.packed is not None:
+                    writer.write_records(chunk.packed)
+                else:
+                    writer.write(chunk)
                 bar.advance(len(chunk))
     return ConvertResult(src, dst, writer.count, writer.dropped_invalid)

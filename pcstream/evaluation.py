@@ -11,7 +11,7 @@ import os
 from typing import Any
 
 from pcstream._typing import FloatArray, PathLikeStr, as_points
-from pcstream.io import read
+from pcstream.io import read_coordinates
 from pcstream.meshio import Mesh, as_mesh, load_mesh
 from pcstream.metrics import cd, cd_l1, emd, fps, hd, nn_distances, nnd_cv, p2f, p2f_distances, vnnd
 
@@ -35,8 +35,7 @@ _DESCRIPTIONS = {
 
 def _points(name: str, value: FloatArray | PathLikeStr) -> FloatArray:
     if isinstance(value, (str, os.PathLike)):
-        chunk, _ = read(value)
-        value = chunk.xyz
+        value = read_coordinates(value)
     return as_points(name, value, allow_empty=False)
 
 

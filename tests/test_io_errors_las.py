@@ -26,9 +26,9 @@ def damaged(shared: Callable[..., Path], tmp_path: Path, name: str, damage: Call
     return path
 
 
-def read_all(path: Path, **options: object) -> int:
+def read_all(path: Path, *, coordinates: bool = False, **options: object) -> int:
     with Reader(path, **options) as reader:
-        return sum(len(c) for c in reader.chunks(20_000))
+        return sum(len(c) for c in (reader.coordinates(20_000) if coordinates else reader.chunks(20_000)))
 
 
 def test_wrong_magic_bytes(shared: Callable[..., Path], tmp_path: Path) -> None:
@@ -101,20 +101,30 @@ def flip(start: float, length: int) -> Callable[[bytearray], None]:
 
 @pytest.mark.parametrize("damage", [flip(0.5, 64), flip(0.05, 64), lambda b: b.__delitem__(slice(len(b) // 2, None))],
                          ids=["flipped-middle", "flipped-first-chunk", "cut-in-half"])
+@pytest.mark.parametrize("coordinates", [False, True], ids=["chunks", "coordinates"])
 def test_corrupt_laz_raises_format_error(shared: Callable[..., Path], tmp_path: Path,
-                                         damage: Callable[[bytearray], None]) -> None:
+                                         damage: Callable[[bytearray], None], coordinates: bool) -> None:
     path = damaged(shared, tmp_path, "autzen_trim.laz", damage)
     with pytest.raises(FormatError, match=r"damaged\.laz: "):
-        read_all(path)
+        read_all(path, coordinates=coordinates)
 
 
+@pytest.mark.parametrize("coordinates", [False, True], ids=["chunks", "coordinates"])
 def test_zeroed_laz_chunk_decoding_to_garbage_is_caught_by_the_bounds(shared: Callable[..., Path],
-                                                                       tmp_path: Path) -> None:
+                                                                       tmp_path: Path, coordinates: bool) -> None:
     path = damaged(shared, tmp_path, "autzen_trim.laz",
                    lambda b: b.__setitem__(slice(len(b) // 2, len(b) // 2 + 4096), bytes(4096)))
     with pytest.raises(FormatError, match=r"damaged\.laz: \d+ points after point \d+ decode outside the header bounds"):
-        read_all(path)
-    assert read_all(path, check_bounds=False) == 110_000
+        read_all(path, coordinates=coordinates)
+    assert read_all(path, coordinates=coordinates, check_bounds=False) == 110_000
+
+
+def test_a_layered_laz_whose_count_exceeds_its_data_fails_its_coordinates_pass(shared: Callable[..., Path],
+                                                                             tmp_path: Path) -> None:
+    path = damaged(shared, tmp_path, "las_with_several_extra_byte_bloc.laz",  # LAS 1.4: the 64-bit count
+                   lambda b: struct.pack_into("<Q", b, 247, 800_000))
+    with pytest.raises(FormatError, match=r"damaged\.laz: corrupt or truncated point data after point 680000 of 800000"):
+        read_all(path, coordinates=True)
 
 
 def test_stale_bounds_of_uncompressed_las_only_warn(shared: Callable[..., Path], tmp_path: Path,

@@ -1,5 +1,5 @@
-"""The reader / writer interface every format shares: ``chunks(n)`` checks ``n`` once in the base
-class, ``write`` checks each chunk against ``like.dims`` once in the base class,
+"""The reader / writer interface every format shares: ``chunks(n)`` and ``coordinates(n)`` check
+``n`` once in the base class, ``write`` checks each chunk against ``like.dims`` once in the base class,
 :meth:`PointChunk.rechunk` (with a naive twin), and the LAS record decoder and bit-field packing
 (with a per-point twin and laspy as references, on every point format)."""
 from __future__ import annotations
@@ -16,6 +16,7 @@ from laspy.point.dims import COMPOSED_FIELDS
 from pcstream.errors import FormatError, InputError
 from pcstream.io import CloudHeader, PointChunk, open_reader, read, write
 from pcstream.io.las_points import BLOCK, RecordDecoder
+from pcstream.testing import las_records
 
 SUFFIXES = [".las", ".laz", ".ply", ".pcd", ".txt", ".csv", ".npy", ".parquet"]
 
@@ -36,6 +37,19 @@ def test_every_reader_refuses_a_bad_chunk_size_naming_n(tmp_path: Path, suffix: 
         with pytest.raises(ValueError, match=r"^n: expected a positive number of points, got "):
             reader.chunks(n)  # type: ignore[arg-type]
         assert [len(c) for c in reader.chunks(np.int64(20))] == [20, 20, 10]
+        with pytest.raises(ValueError, match=r"^n: expected a positive number of points, got "):
+            reader.coordinates(n)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_every_readers_coordinates_are_its_chunks_xyz(tmp_path: Path, suffix: str) -> None:
+    chunk, like = sample(53)
+    write(tmp_path / f"a{suffix}", chunk, like)
+    with open_reader(tmp_path / f"a{suffix}") as reader:
+        xyz = [c.xyz for c in reader.chunks(20)]
+        coordinates = list(reader.coordinates(20))
+    assert [c.shape for c in coordinates] == [(20, 3), (20, 3), (13, 3)]
+    assert all(a.dtype == np.float64 and np.array_equal(a, b) for a, b in zip(coordinates, xyz))
 
 
 @pytest.mark.parametrize("suffix", SUFFIXES)
@@ -165,6 +179,16 @@ def test_writer_packs_every_dimension_as_laspy_reads_it(tmp_path: Path, point_fo
     a, b = laspy.read(tmp_path / "src.las"), laspy.read(tmp_path / "out.las")
     for name in a.point_format.dimension_names:
         assert np.array_equal(np.asarray(a[name]), np.asarray(b[name])), name
+    # the header sums (count, bounds, points by return, from random return numbers 0..7 or
+    # 0..15) and the extra-bytes VLR's min / max are pcstream's own: laspy's are the twin
+    assert b.header.point_count == a.header.point_count
+    assert b.header.mins.tolist() == a.header.mins.tolist() and b.header.maxs.tolist() == a.header.maxs.tolist()
+    assert b.header.number_of_points_by_return.tolist() == a.header.number_of_points_by_return.tolist()
+    assert las_records(tmp_path / "out.las") == las_records(tmp_path / "src.las")
+    # from a non-LAS header the extra-bytes VLR is new, its min / max pcstream's alone
+    write(tmp_path / "new.las", chunk, CloudHeader(format="ply", count=len(chunk), dims=like.dims))
+    laspy.read(tmp_path / "new.las").write(tmp_path / "twin.las")  # laspy recomputes the header sums
+    assert las_records(tmp_path / "new.las") == las_records(tmp_path / "twin.las")
 
 
 def test_las_that_shrinks_after_open_is_a_format_error(shared, tmp_path: Path) -> None:

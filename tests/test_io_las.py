@@ -50,6 +50,27 @@ def test_chunked_reading_equals_whole_file(name: str) -> None:
 
 
 @needs_data
+@pytest.mark.parametrize("name", FILES)
+def test_coordinates_equal_the_chunks_xyz(name: str) -> None:
+    with Reader(DATA / name) as reader:
+        xyz = [chunk.xyz for chunk in reader.chunks(4999)]
+        coordinates = list(reader.coordinates(4999))
+    assert [len(c) for c in coordinates] == [len(c) for c in xyz]
+    assert all(np.array_equal(a, b) for a, b in zip(coordinates, xyz))
+
+
+@needs_data
+def test_coordinates_of_a_layered_laz_leave_the_other_layers_compressed() -> None:
+    with Reader(DATA / LARGEST) as reader:  # point format 8
+        assert reader.header.meta["point_format"] == 8
+        full = next(reader._records(100_000))
+        selected = next(reader._records(100_000, coordinates_only=True))
+    assert all(np.array_equal(full[axis], selected[axis]) for axis in "XYZ")
+    assert not np.array_equal(full["intensity"], selected["intensity"])
+    assert not np.array_equal(full["gps_time"], selected["gps_time"])
+
+
+@needs_data
 @pytest.mark.parametrize("n", [4999, 50_000, 77_777])
 def test_chunks_across_laz_chunks_match_laspy(n: int) -> None:
     path = DATA / "autzen_trim.laz"
@@ -158,6 +179,40 @@ def test_header_carried_through_another_format_restores_the_file(tmp_path: Path)
                            meta={"pcstream_las": reader.header.meta["pcstream_las"]})
     formats.write(tmp_path / "out.las", cloud, like)
     assert (tmp_path / "out.las").read_bytes() == src.read_bytes()
+
+
+@needs_data
+@pytest.mark.parametrize("name", FILES)
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_conversion_passing_records_through_writes_the_bytes_of_decoding_them(tmp_path: Path, name: str,
+                                                                               suffix: str) -> None:
+    from pcstream.convert import convert
+
+    with Reader(DATA / name) as reader, Writer(tmp_path / f"probe{suffix}", reader.header) as writer:
+        assert writer.takes_records(reader.header)
+    convert(DATA / name, tmp_path / f"through{suffix}", chunk_size=4999)
+    with mock.patch.object(Writer, "takes_records", return_value=False) as refused:
+        convert(DATA / name, tmp_path / f"decoded{suffix}", chunk_size=4999)
+    assert refused.called
+    assert (tmp_path / f"through{suffix}").read_bytes() == (tmp_path / f"decoded{suffix}").read_bytes()
+
+
+@needs_data
+def test_records_of_another_layout_or_source_are_not_taken(tmp_path: Path) -> None:
+    with Reader(DATA / "extrabytes.las") as reader:
+        header, records = reader.header, next(reader.chunks(100, packed=True)).packed
+    wider = CloudHeader(format="ply", count=0, dims={**header.dims, "score": np.dtype(np.float32)},
+                        meta={"pcstream_las": header.meta["pcstream_las"]})
+    with Writer(tmp_path / "wider.las", wider) as writer:
+        assert not writer.takes_records(header)
+        with pytest.raises(ValueError, match="records of another layout"):
+            writer.write_records(records)
+    moved = CloudHeader(format="las", count=0, dims=header.dims, meta=header.meta, scale=header.scale,
+                        offset=header.offset + 1.0)
+    with Writer(tmp_path / "moved.las", header) as writer:
+        assert not writer.takes_records(moved)  # another offset: the same raw integers are other points
+    with Writer(tmp_path / "plain.las", CloudHeader(format="ply", count=0, dims=header.dims)) as writer:
+        assert not writer.takes_records(CloudHeader(format="ply", count=0, dims=header.dims))
 
 
 @needs_data

@@ -220,10 +220,10 @@ def _bounds(paths: list[str], headers: list[CloudHeader]) -> tuple[tuple[float, 
             his.append(np.asarray(header.bounds[1]))
             continue
         with open_reader(path) as reader:
-            for chunk in reader.chunks(SPACING_BLOCK):
-                if len(chunk):
-                    los.append(chunk.xyz.min(axis=0))
-                    his.append(chunk.xyz.max(axis=0))
+            for xyz in reader.coordinates(SPACING_BLOCK):
+                if len(xyz):
+                    los.append(xyz.min(axis=0))
+                    his.append(xyz.max(axis=0))
     if not los:
         raise InputError(f"{paths[0]}: the input holds no points")
     return tuple(np.min(los, axis=0).tolist()), tuple(np.max(his, axis=0).tolist())
@@ -232,13 +232,13 @@ def _bounds(paths: list[str], headers: list[CloudHeader]) -> tuple[tuple[float, 
 def _spacing(path: str, lo: tuple[float, ...], hi: tuple[float, ...], count: int) -> float:
     """Mean distance to the nearest other point, for a seeded sample of the first block."""
     with open_reader(path) as reader:
-        block = next(iter(reader.chunks(SPACING_BLOCK)), None)
+        block = next(reader.coordinates(SPACING_BLOCK), None)
     if block is None or len(block) < 2:
         extent = np.maximum(np.subtract(hi, lo)[:2], 1e-12)
         return float(math.sqrt(np.prod(extent) / max(count, 1)))
     rng = np.random.default_rng(0)
-    sample = block.xyz[rng.choice(len(block), min(SPACING_SAMPLE, len(block)), replace=False)]
-    dist, _ = cKDTree(block.xyz).query(sample, k=2)
+    sample = block[rng.choice(len(block), min(SPACING_SAMPLE, len(block)), replace=False)]
+    dist, _ = cKDTree(block).query(sample, k=2)
     spacing = float(dist[:, 1].mean())
     return spacing if spacing > 0 else float(np.subtract(hi, lo).max() / max(count, 1) or 1.0)
 
@@ -374,9 +374,9 @@ def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, f
     sample = _CentreSample(sv)
     for path in sv.paths:
         with open_reader(path) as reader:
-            for chunk in prefetched(reader.chunks(chunk_points)):
-                counts += tile_counts(fine, fine.owner(chunk.xyz))
-                sample.add(chunk.xyz)
+            for xyz in prefetched(reader.coordinates(chunk_points)):
+                counts += tile_counts(fine, fine.owner(xyz))
+                sample.add(xyz)
     return counts, sample.spacing() or sv.spacing
 
 

@@ -21,6 +21,7 @@ from types import TracebackType
 
 import numpy as np
 
+from pcstream._typing import FloatArray
 from pcstream.errors import FormatError, InputError
 from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
 
@@ -66,9 +67,17 @@ class Reader(ABC):
         naming ``n`` unless it is a positive integer. With ``packed``, each chunk also carries
         the source's own point records as :attr:`PointChunk.packed` where the format has them
         (LAS), held as long as the chunk lives."""
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-            raise ValueError(f"n: expected a positive number of points, got {n!r}")
-        return self._packed_chunks(int(n)) if packed else self._chunks(int(n))
+        return self._packed_chunks(_points(n)) if packed else self._chunks(_points(n))
+
+    def coordinates(self, n: int = DEFAULT_CHUNK_POINTS) -> Iterator[FloatArray]:
+        """The ``(m, 3) float64`` coordinates of the chunks of ``n`` points, in file order,
+        without their attributes: what a pass over the coordinates alone needs. Formats that
+        can skip the attributes do (a LAZ of point format 6–10 decompresses only its
+        coordinate layers)."""
+        return self._coordinates(_points(n))
+
+    def _coordinates(self, n: int) -> Iterator[FloatArray]:
+        return (chunk.xyz for chunk in self._chunks(n))
 
     @abstractmethod
     def _chunks(self, n: int) -> Iterator[PointChunk]:
@@ -90,6 +99,12 @@ class Reader(ABC):
     def fail(self, problem: str) -> FormatError:
         """A :class:`FormatError` naming this reader's file."""
         return FormatError(f"{self.path}: {problem}")
+
+
+def _points(n: object) -> int:
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n: expected a positive number of points, got {n!r}")
+    return int(n)
 
 
 class Writer(ABC):
@@ -118,6 +133,16 @@ class Writer(ABC):
     @abstractmethod
     def _write(self, chunk: PointChunk) -> None:
         """Append ``chunk``, whose attributes are ``like.dims`` in their declared dtypes."""
+
+    def takes_records(self, source: CloudHeader) -> bool:
+        """Whether :meth:`write_records` can append the point records of the reader of
+        ``source`` as they are (LAS to LAS of the same record layout and quantisation)."""
+        return False
+
+    def write_records(self, records: np.ndarray) -> None:
+        """Append ``records: (N,)``, a :attr:`PointChunk.packed` from a reader whose header
+        :meth:`takes_records` accepted, without decoding them."""
+        raise TypeError(f"{type(self).__name__} does not take point records")
 
     @abstractmethod
     def _finish(self) -> None:

@@ -6,11 +6,14 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
+from pcstream._typing import FloatArray
 from pcstream.errors import InputError
 from pcstream.io.base import Reader, WriteOptions, Writer
 from pcstream.io.points import CloudHeader, PointChunk
 
-__all__ = ["FORMATS", "format_of", "open_reader", "open_writer", "read", "write"]
+__all__ = ["FORMATS", "format_of", "open_reader", "open_writer", "read", "read_coordinates", "write"]
 
 # extension → (format name, module under pcstream.io that defines Reader / Writer classes)
 FORMATS: dict[str, tuple[str, str]] = {
@@ -70,3 +73,10 @@ def read(path: str | os.PathLike[str]) -> tuple[PointChunk, CloudHeader]:
     """Read a whole (small) file: all its points in one chunk, and its header."""
     with open_reader(path) as reader:
         return PointChunk.concat(reader.chunks(), reader.header.dims), reader.header
+
+
+def read_coordinates(path: str | os.PathLike[str]) -> FloatArray:
+    """A whole (small) file's coordinates, ``(N, 3) float64``, its attributes not read (see
+    :meth:`Reader.coordinates`)."""
+    with open_reader(path) as reader:
+        return np.concatenate([np.empty((0, 3)), *reader.coordinates()])

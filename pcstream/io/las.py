@@ -32,7 +32,7 @@ from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_ext
                                   crs_summary, decode_las_meta, describe, encode_las_meta, fix_header,
                                   merge_extra_bytes_vlrs, new_layout, parse_records, read_template,
                                   template_layout, typed_records)
-from pcstream.io.las_points import Decoded, RecordDecoder, raw_xyz, sub_fields
+from pcstream.io.las_points import RecordDecoder, raw_xyz, sub_fields
 from pcstream.io.points import DECODE_BLOCK, CloudHeader, PointChunk
 
 __all__ = ["Reader", "Writer", "encode_las_meta", "decode_las_meta", "record_decoder", "template_decoder"]
@@ -169,7 +169,7 @@ class Reader(base.Reader):
         done = 0
         for records in self._records(n):
             decoded = self._decoder.decode(records)
-            self._check_bounds(decoded, records, done)
+            self._check_bounds(decoded.raw_lo, decoded.raw_hi, records, done)
             if packed:
                 decoded.chunk.packed = np.asarray(records)  # a plain view: np.memmap's subclass stays inside
             yield decoded.chunk
@@ -178,10 +178,21 @@ class Reader(base.Reader):
     def _packed_chunks(self, n: int) -> Iterator[PointChunk]:
         return self._chunks(n, packed=True)
 
-    def _records(self, n: int) -> Iterator[np.ndarray]:
+    def _coordinates(self, n: int) -> Iterator[FloatArray]:
+        done = 0
+        for records in self._records(n, coordinates_only=True):
+            xyz, raw_lo, raw_hi = self._decoder.coordinates(records)
+            self._check_bounds(raw_lo, raw_hi, records, done)
+            yield xyz
+            done += len(records)
+
+    def _records(self, n: int, coordinates_only: bool = False) -> Iterator[np.ndarray]:
         """Raw record arrays of at most ``n`` points: memory-mapped one chunk at a time from an
         uncompressed file (no copy; each map covers one chunk's records and lives as long as
-        that chunk's undecoded columns), decompressed by lazrs from a LAZ."""
+        that chunk's undecoded columns), decompressed by lazrs from a LAZ. With
+        ``coordinates_only`` only X, Y, Z of a LAZ's records are defined: in point formats
+        6–10 lazrs skips every other layer (returns and channel excepted), leaving those
+        fields' bytes undefined."""
         h = self._las.header
         if h.point_count == 0:
             return
@@ -196,25 +207,44 @@ class Reader(base.Reader):
                     raise self.fail(f"truncated point data after point {start} of {h.point_count}: {exc}") from None
                 yield records
             return
-        records = self._las.chunk_iterator(n)
+        if coordinates_only:
+            yield from self._coordinate_records(n)
+            return
+        yield from self._decompressed(self._las, n)
+
+    def _coordinate_records(self, n: int) -> Iterator[np.ndarray]:
+        """A LAZ's records with only the X, Y, Z layers decompressed, read through a reader of its
+        own (its own file handle, so that it cannot move :attr:`_las`'s position)."""
+        selection = laspy.DecompressionSelection.xy_returns_channel() | laspy.DecompressionSelection.Z
+        with open(self.path, "rb") as fh:
+            try:
+                las = laspy.LasReader(fh, closefd=False, laz_backend=laspy.LazBackend.LazrsParallel,
+                                      read_evlrs=False, decompression_selection=selection)
+            except _LAS_ERRORS as exc:
+                raise self.fail(f"bad LAS header: {exc}") from None
+            yield from self._decompressed(las, n)
+
+    def _decompressed(self, las: laspy.LasReader, n: int) -> Iterator[np.ndarray]:
+        count = las.header.point_count
+        records = las.chunk_iterator(n)
         done = 0
         while True:
             try:
                 if done == 0:
-                    self._las.seek(0)
+                    las.seek(0)
                 record = next(records, None)
             except _LAS_ERRORS as exc:
-                raise self.fail(f"corrupt or truncated point data after point {done} of {h.point_count}: {exc}") from None
+                raise self.fail(f"corrupt or truncated point data after point {done} of {count}: {exc}") from None
             if record is None:
                 return
             yield record.array
             done += len(record)
 
-    def _check_bounds(self, decoded: Decoded, records: np.ndarray, done: int) -> None:
+    def _check_bounds(self, raw_lo: np.ndarray, raw_hi: np.ndarray, records: np.ndarray, done: int) -> None:
         if self._raw_bounds is None:
             return
         lo, hi = self._raw_bounds
-        if (decoded.raw_lo >= lo).all() and (decoded.raw_hi <= hi).all():
+        if (raw_lo >= lo).all() and (raw_hi <= hi).all():
             return
         raw = raw_xyz(records)
         outside = int(((raw < lo) | (raw > hi)).any(axis=1).sum())
@@ -325,7 +355,7 @@ class Writer(base.Writer):
             self._set_quantisation(self._quantisation(chunk.xyz.min(axis=0), chunk.xyz.max(axis=0), round_offset=True))
         point_format = self._layout.header.point_format
         record = laspy.PackedPointRecord(self._record_buffer(len(chunk), point_format.dtype()), point_format)
-        self._quantise_into(chunk.xyz, raw_xyz(record.array))
+        raw_lo, raw_hi = self._quantise_into(chunk.xyz, raw_xyz(record.array))
         packed: dict[str, np.ndarray] = {}  # bit sub-fields or-ed into their byte, stored once
         for name in self.like.dims:
             dim = point_format.dimension_by_name(name)
@@ -337,11 +367,47 @@ class Writer(base.Writer):
                 record.array[name] = values
         for composed, byte in packed.items():
             record.array[composed] = byte
-        try:
-            self._writer().write_points(record)
-        except laspy.errors.LaspyException as exc:
-            raise InputError(f"{self.path}: {exc}") from None
-        self.count += len(chunk)
+        self._append(record.array, raw_lo, raw_hi)
+
+    def takes_records(self, source: CloudHeader) -> bool:
+        """True when ``source``'s LAS records have this file's record layout, scale and offset,
+        so that written as they are they keep every raw X/Y/Z and dimension."""
+        decoder = record_decoder(source)
+        header = self._layout.header
+        return (decoder is not None and not self._pending and decoder.point_format.dtype() == header.point_format.dtype()
+                and np.array_equal(decoder.scale, header.scales) and np.array_equal(decoder.offset, header.offsets))
+
+    def write_records(self, records: np.ndarray) -> None:
+        point_format = self._layout.header.point_format
+        if records.dtype != point_format.dtype():
+            raise ValueError(f"{self.path}: records of another layout than point format {point_format.id}'s")
+        if len(records):
+            raw = raw_xyz(records)
+            self._append(records, np.array([raw[:, a].min() for a in range(3)]), np.array([raw[:, a].max() for a in range(3)]))
+
+    def _append(self, records: np.ndarray, raw_lo: np.ndarray, raw_hi: np.ndarray) -> None:
+        """Hand ``records: (N,)`` (N ≥ 1) whose raw X/Y/Z span ``raw_lo..raw_hi`` ((3,)) to laspy's
+        point writer, growing the header's count, bounds and points by return here: laspy's
+        ``LasWriter.write_points`` does the same checks and sums but counts the returns with
+        ``np.unique`` (a sort) and rescans X/Y/Z, ~65 ms per million points, a third of
+        writing uncompressed LAS."""
+        las = self._writer()
+        header = las.header
+        if header.max_point_count() - header.point_count < len(records):
+            raise InputError(f"{self.path}: {header.point_count + len(records)} points would exceed the "
+                             f"{header.max_point_count()} a LAS {header.version} file can hold")
+        # laspy's formula, raw * scale + offset, on the extremes: the same float64 bounds
+        header.mins = np.minimum(header.mins, raw_lo * header.scales + header.offsets)
+        header.maxs = np.maximum(header.maxs, raw_hi * header.scales + header.offsets)
+        composed, shift, mask = sub_fields(header.point_format.id)["return_number"]
+        returns = np.bincount((records[composed] >> shift) & mask, minlength=16)
+        header.number_of_points_by_return[:15] += returns[1:16].astype(np.uint64)  # return number 0 counts nowhere
+        header.point_count += len(records)
+        record = laspy.PackedPointRecord(records, header.point_format)
+        for extra_bytes in header.vlrs.get("ExtraBytesVlr")[:1]:  # its dimensions' min / max, as laspy keeps them
+            extra_bytes.grow(record)
+        las.point_writer.write_points(record)
+        self.count += len(records)
 
     def _record_buffer(self, n: int, dtype: np.dtype) -> np.ndarray:
         """``(n,)`` zeroed records of ``dtype``, in one buffer reused from chunk to chunk: a fresh
@@ -351,12 +417,13 @@ class Writer(base.Writer):
             self._records = np.zeros(n, dtype)
         return self._records[:n]
 
-    def _quantise_into(self, xyz: FloatArray, raw: np.ndarray) -> None:
-        """``xyz: (N, 3) float64`` → ``raw: (N, 3) int32`` LAS coordinates (a view into the
-        records), one axis of :data:`DECODE_BLOCK` rows at a time: long inner loops over a
-        cache-resident buffer (whole-array (N, 3) arithmetic is ~6× slower); InputError on
-        int32 overflow."""
+    def _quantise_into(self, xyz: FloatArray, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``xyz: (N, 3) float64`` (N ≥ 1) → ``raw: (N, 3) int32`` LAS coordinates (a view into
+        the records), one axis of :data:`DECODE_BLOCK` rows at a time: long inner loops over a
+        cache-resident buffer (whole-array (N, 3) arithmetic is ~6× slower). Returns the raw
+        range, ``(3,)`` lowest and highest; InputError on int32 overflow."""
         buffer = np.empty(min(len(xyz), DECODE_BLOCK))
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for start in range(0, len(xyz), DECODE_BLOCK):
             block = buffer[:min(DECODE_BLOCK, len(xyz) - start)]
             rows = slice(start, start + len(block))
@@ -364,9 +431,12 @@ class Writer(base.Writer):
                 np.subtract(xyz[rows, axis], self.chosen_offset[axis], out=block)
                 np.divide(block, self.chosen_scale[axis], out=block)
                 np.rint(block, out=block)
-                if block.min() < _INT32.min or block.max() > _INT32.max:
+                low, high = block.min(), block.max()
+                if low < _INT32.min or high > _INT32.max:
                     self._overflow(xyz)
+                lo[axis], hi[axis] = min(lo[axis], low), max(hi[axis], high)
                 raw[rows, axis] = block
+        return lo, hi
 
     def _overflow(self, xyz: FloatArray) -> NoReturn:
         raw = np.rint((xyz - self.chosen_offset) / self.chosen_scale)

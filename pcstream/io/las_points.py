@@ -121,6 +121,15 @@ class RecordDecoder:
         """``records: (N,)`` of ``point_format.dtype()`` → the chunk (``xyz`` decoded, every other
         dimension deferred over a view of ``records``) and its raw X/Y/Z range."""
         records = np.asarray(records)  # a plain view: np.memmap's subclass must not leak into columns
+        xyz, raw_lo, raw_hi = self.coordinates(records)
+        columns = Columns({name: Deferred(decode, records[field], self.dims[name])
+                           for name, (field, decode) in self._columns.items()})
+        return Decoded(PointChunk(xyz, columns), raw_lo, raw_hi)
+
+    def coordinates(self, records: np.ndarray) -> tuple[FloatArray, np.ndarray, np.ndarray]:
+        """``records: (N,)`` with fields X, Y, Z → ``xyz: (N, 3) float64`` and the raw X/Y/Z
+        range, ``(3,) int64`` lowest and highest."""
+        records = np.asarray(records)  # np.memmap's subclass makes every block's slicing slower
         n = len(records)
         xyz = np.empty((n, 3))
         ints = raw_xyz(records)
@@ -133,10 +142,8 @@ class RecordDecoder:
             _fold_range(flat, lo, hi)
             np.multiply(flat, self._scale[:flat.size], out=flat)
             np.add(flat, self._offset[:flat.size], out=flat)
-        columns = Columns({name: Deferred(decode, records[field], self.dims[name])
-                           for name, (field, decode) in self._columns.items()})
         raw_lo, raw_hi = lo.reshape(-1, 3).min(axis=0), hi.reshape(-1, 3).max(axis=0)
-        return Decoded(PointChunk(xyz, columns), raw_lo.astype(np.int64), raw_hi.astype(np.int64))
+        return xyz, raw_lo.astype(np.int64), raw_hi.astype(np.int64)
 
 
 def _fold_range(flat: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:

@@ -38,7 +38,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 import zarr
@@ -56,6 +56,7 @@ CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
 SLAB_BYTES = 16 * 2**20  # pass 2's write buffer (rounded down to whole Zarr chunks)
 MIN_ROW_CHUNK = 4_096
 PACK_BLOCK = 1 << 14  # records packed per block: the block stays in cache while every column is copied in
+_Item = TypeVar("_Item")
 
 
 class TileData(NamedTuple):
@@ -325,23 +326,24 @@ def _read_exactly(fd: int, buffer: memoryview, offset: int) -> None:
         buffer, offset = buffer[got:], offset + got
 
 
-def _next_decoded(chunks: Iterator[PointChunk], decode: bool) -> PointChunk | None:
-    chunk = next(chunks, None)
-    if chunk is not None and decode and isinstance(chunk.attrs, Columns):
-        chunk.attrs.decode()  # the caller reads every attribute: decode them here, ahead
-    return chunk
+def _next_decoded(items: Iterator[_Item], decode: bool) -> _Item | None:
+    item = next(items, None)
+    if decode and isinstance(item, PointChunk) and isinstance(item.attrs, Columns):
+        item.attrs.decode()  # the caller reads every attribute: decode them here, ahead
+    return item
 
 
-def prefetched(chunks: Iterator[PointChunk], *, decode: bool = True) -> Iterator[PointChunk]:
-    """``chunks``, each read (and with ``decode`` its attributes decoded) in a background
-    thread while the previous one is processed (the readers' decoding, lazrs included,
-    releases the GIL). One chunk ahead, no more."""
-    chunks = iter(chunks)
+def prefetched(items: Iterable[_Item], *, decode: bool = True) -> Iterator[_Item]:
+    """``items`` (point chunks, or coordinate arrays from ``Reader.coordinates``), each read in a
+    background thread while the previous one is processed (the readers' decoding, lazrs
+    included, releases the GIL); with ``decode`` a chunk's attributes are decoded there too.
+    One item ahead, no more."""
+    items = iter(items)
     with ThreadPoolExecutor(1, thread_name_prefix="pcstream-read") as pool:
-        ahead = pool.submit(_next_decoded, chunks, decode)
-        while (chunk := ahead.result()) is not None:
-            ahead = pool.submit(_next_decoded, chunks, decode)
-            yield chunk
+        ahead = pool.submit(_next_decoded, items, decode)
+        while (item := ahead.result()) is not None:
+            ahead = pool.submit(_next_decoded, items, decode)
+            yield item
 
 
 # --- per-tile results -------------------------------------------------------------------
