@@ -183,16 +183,17 @@ def test_header_carried_through_another_format_restores_the_file(tmp_path: Path)
 
 @needs_data
 @pytest.mark.parametrize("name", FILES)
-@pytest.mark.parametrize("suffix", [".las", ".laz"])
+@pytest.mark.parametrize(("suffix", "version"), [(".las", None), (".laz", None), (".laz", "1.4")])
 def test_conversion_passing_records_through_writes_the_bytes_of_decoding_them(tmp_path: Path, name: str,
-                                                                               suffix: str) -> None:
+                                                                               suffix: str, version: str | None) -> None:
     from pcstream.convert import convert
 
-    with Reader(DATA / name) as reader, Writer(tmp_path / f"probe{suffix}", reader.header) as writer:
+    options = WriteOptions(las_version=version)
+    with Reader(DATA / name) as reader, Writer(tmp_path / f"probe{suffix}", reader.header, options) as writer:
         assert writer.takes_records(reader.header)
-    convert(DATA / name, tmp_path / f"through{suffix}", chunk_size=4999)
+    convert(DATA / name, tmp_path / f"through{suffix}", chunk_size=4999, options=options)
     with mock.patch.object(Writer, "takes_records", return_value=False) as refused:
-        convert(DATA / name, tmp_path / f"decoded{suffix}", chunk_size=4999)
+        convert(DATA / name, tmp_path / f"decoded{suffix}", chunk_size=4999, options=options)
     assert refused.called
     assert (tmp_path / f"through{suffix}").read_bytes() == (tmp_path / f"decoded{suffix}").read_bytes()
 
