@@ -108,11 +108,14 @@ def test_the_tile_store_is_kept_on_request_and_sorted_by_tile(tmp_path: Path, sh
     assert store.attrs["fingerprint"]["options"]["tile_points"] == _tile_points(src)
 
 
-def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, shared, capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(("scheduler", "processes"), [("sync", "memory of this process"),
+                                                      ("local", "memory per worker")])
+def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, shared, capsys: pytest.CaptureFixture,
+                                                     scheduler: str, processes: str) -> None:
     src = shared("las", "autzen_trim.laz")
-    report = _identity(src, tmp_path / "out.laz", dry_run=True)
+    report = _identity(src, tmp_path / "out.laz", dry_run=True, scheduler=scheduler)
     text = capsys.readouterr().out
-    for word in ("tiles:", "points per tile", "halo", "workers", "memory per worker", "memory total", "disk"):
+    for word in ("tiles:", "points per tile", "halo", "workers", processes, "memory total", "disk"):
         assert word in text
     assert report["dry_run"] and list(tmp_path.iterdir()) == []
 

@@ -7,8 +7,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -17,7 +19,7 @@ import dask
 import numpy as np
 import pytest
 
-from pcstream.engine import RunOptions
+from pcstream.engine import RunOptions, run
 from pcstream.engine.plan import MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
 from pcstream.engine.schedule import executor
 from pcstream.errors import InputError, ProcessingError
@@ -64,8 +66,11 @@ def test_a_budget_below_one_minimal_tile_is_refused_naming_what_it_needs(shared)
         make_plan(sv, stages, RunOptions(stages=("none",), memory="200MiB"), cores=2)
     need = int(re.search(r"needs at least ([\d,]+) MiB", str(info.value)).group(1).replace(",", ""))
     assert 200 < need < 1024
-    plan = make_plan(sv, stages, RunOptions(stages=("none",), memory=f"{need + 1}MiB", workers=1, threads=1), cores=2)
+    plan = make_plan(sv, stages, RunOptions(stages=("none",), memory=f"{need + 1}MiB"), cores=2)
     assert plan.est_total <= plan.budget and len(plan.tasks) >= 1
+    assert plan.workers == 0  # that little fits only with the tasks in this process
+    with pytest.raises(InputError, match=r"too small"):  # a worker process costs more
+        make_plan(sv, stages, RunOptions(stages=("none",), memory=f"{need + 1}MiB", workers=1, threads=1), cores=2)
 
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "data" / "part_scan.laz"
@@ -146,3 +151,48 @@ def test_the_disk_estimate_counts_what_the_tpdn_partial_pass_carries() -> None:
     assert np.array_equal(plan.rows, bare.rows) and tpdn.global_stat.carry_bytes == 32.0
     assert abs(plan.est_disk - bare.est_disk - 32.0 * plan.rows.sum()) <= 1
     assert f"temporary disk: up to {plan.est_disk / MIB:,.0f} MiB" in plan.describe()
+
+
+def test_a_small_budget_runs_the_tasks_in_this_process_for_bigger_tiles(shared) -> None:
+    """Without --workers / --threads the plan may run the tasks here: no worker process's fixed
+    cost, so bigger tiles and less halo when the budget is what limits the tiles."""
+    sv = survey([str(shared("las", "lone-star.laz"))])
+    stages = [get_stage("tpdn"), get_stage("punet")]
+    small = make_plan(sv, stages, RunOptions(memory="1GiB"), cores=2)
+    forced = make_plan(sv, stages, RunOptions(memory="1GiB", workers=1, threads=1), cores=2)
+    assert small.workers == 0 and forced.workers == 1
+    assert small.est_rows > forced.est_rows and small.halo_fraction < forced.halo_fraction
+    assert small.client_bytes == small.est_total <= small.budget * SAFETY
+    assert small.memory_limit * TERMINATE_FRACTION == pytest.approx(small.budget, abs=1)  # the watchdog's line
+    assert "the tasks run in this process" in small.describe()
+    roomy = make_plan(sv, stages, RunOptions(memory="1.6GiB"), cores=2)
+    assert roomy.workers >= 1 and roomy.workers * roomy.threads == 2  # two tasks at a time beat one
+
+
+def test_an_in_process_run_past_its_memory_limit_stops_with_an_actionable_error() -> None:
+    with executor("sync", workers=0, threads=1, memory_limit=int(300 * MIB / TERMINATE_FRACTION), retries=0,
+                  store=Path(".")) as ex:
+        assert dict(ex.map(np.ones, [1_000], keys=["small"]))[1_000].shape == (1_000,)
+        with pytest.raises(ProcessingError, match=r"80000000: this process reached [\d,]+ MiB running it, past 95% "
+                                                  r"of its 316 MiB memory limit; rerun with a larger --memory"):
+            list(ex.map(_hold, [80_000_000], keys=["hog"]))  # 610 MiB of float64
+        assert list(ex.map(_hold, [1_000], keys=["after"])) == [(1_000, 1_000.0)]  # the watch is over
+    assert signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL
+
+
+def _hold(n: int) -> float:
+    values = np.ones(n)
+    time.sleep(0.5)  # longer than the watchdog's poll
+    return float(values.sum())
+
+
+def test_a_local_run_whose_budget_fits_no_worker_runs_in_this_process(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")
+    sv = survey([str(src)])
+    with pytest.raises(InputError, match=r"needs at least ([\d,]+) MiB") as info:
+        make_plan(sv, [get_stage("none")], RunOptions(stages=("none",), memory="200MiB"), cores=2)
+    need = int(re.search(r"needs at least ([\d,]+) MiB", str(info.value)).group(1).replace(",", ""))
+    report = run(src, tmp_path / "out.laz", stages=("none",), memory=f"{need + 16}MiB", quiet=True)
+    assert "the tasks run in this process" in report["plan"]
+    assert report["output_points"] == 110_000
+    assert list(report["peak_rss_bytes"]["processes"]) == [next(iter(report["peak_rss_bytes"]["processes"]))]

@@ -181,8 +181,9 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     phase_done("tiling")
     cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
                      plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
-    with executor(opts.scheduler, workers=plan.workers, threads=plan.threads, memory_limit=plan.memory_limit,
-                  retries=opts.retries, store=store) as ex:
+    # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
+    with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
+                  memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
         infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
     phase_done("processing")

@@ -175,10 +175,17 @@ class Plan:
             f"points per tile: min {int(nonempty.min()) if len(nonempty) else 0:,}, "
             f"median {int(np.median(nonempty)) if len(nonempty) else 0:,}, max {int(self.counts.max()):,} "
             f"(+{self.halo_fraction:.0%} halo; largest task {self.est_rows:,} rows with its halo)",
+        ] + ([
+            f"workers: none, the tasks run in this process one at a time, {self.task_threads} compute "
+            f"thread(s) each (that saves a worker process's {WORKER_MIB} MiB for bigger tiles)",
+            f"memory of this process: estimated {self.client_bytes / MIB:,.0f} MiB with its tasks, stopped past "
+            f"{self.memory_limit * TERMINATE_FRACTION / MIB:,.0f} MiB",
+        ] if self.workers == 0 else [
             f"workers: {self.workers} process(es) x {self.threads} thread(s), {self.task_threads} "
             f"compute thread(s) per task",
             f"memory per worker: estimated {self.est_worker / MIB:,.0f} MiB (fixed {self.worker_fixed / MIB:,.0f}"
             f" MiB), limit {self.memory_limit / MIB:,.0f} MiB; client: {self.client_bytes / MIB:,.0f} MiB",
+        ]) + [
             f"memory total: estimated {self.est_total / MIB:,.0f} MiB of a {self.budget / MIB:,.0f} MiB budget",
             f"temporary disk: up to {self.est_disk / MIB:,.0f} MiB",
         ] + ([f"note: {self.advice}"] if self.advice else [])
@@ -293,32 +300,39 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         (float(TASK_ROWS * sv.row_bytes), 0.0),)
     sync = options.scheduler == "sync"
     worker_fixed = WORKER_MIB * MIB + imports
-    client_fixed = CLIENT_MIB * MIB + (imports if sync else 0)
+    client_fixed = CLIENT_MIB * MIB
     chunk_cost = CHUNK_ROWS * sv.row_bytes * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density)) + READ_OVERHEAD_BYTES
     free = budget * SAFETY - client_fixed
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
     client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
+    # (worker processes, threads each); 0 processes: the tasks run in this process, one at a time
     if cluster:
         configs = [cluster]
     elif sync:
-        configs = [(1, 1)]
+        configs = [(0, 1)]
     else:
         configs = _configs(cores, options.workers, options.threads)
+        if options.workers is None and options.threads is None:
+            configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
     min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
 
     def task_threads(w: int, t: int) -> int:
-        return max(1, cores // (w * t))
+        return max(1, cores // (max(w, 1) * t))
+
+    def fixed(w: int) -> float:
+        """What the config's processes cost before any task: this process imports the stages'
+        libraries when it runs the tasks; a remote cluster's workers are not ours."""
+        return imports if w == 0 else 0 if cluster else w * worker_fixed
 
     fits = []
     for w, t in configs:
-        workers_fixed = 0 if sync or cluster else w * worker_fixed
-        per_task = (free - client_work - workers_fixed) / (w * t)
+        per_task = (free - client_work - fixed(w)) / (max(w, 1) * t)
         rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
         if rows_fit >= min_rows:
             fits.append((w, t, rows_fit))
     if not fits:
-        need = min(client_fixed + client_work + (0 if sync or cluster else w * worker_fixed)
-                   + w * t * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
+        need = min(client_fixed + client_work + fixed(w)
+                   + max(w, 1) * t * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
@@ -340,18 +354,21 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     else:
         tilings = candidates(fine, fine_counts, widths) + box_candidates(
             fine, fine_counts, widths, sorted({rows for _, _, rows in fits}),
-            least=sv.count / (BOX_WAVES * max(w * t for w, t, _ in fits)))
+            least=sv.count / (BOX_WAVES * max(max(w, 1) * t for w, t, _ in fits)))
         chosen, workers, threads, rows_max = choose(tilings, fits, cores)
     grid, counts, rows = chosen
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
     largest_task = _task_bytes(costs, out_rows, task_threads(workers, threads))
-    # sync runs the tasks in the client too (freed memory is not always returned: add, not max)
-    client_bytes = int(client_fixed + client_work + (largest_task if sync else 0))
+    in_process = workers == 0
+    # in-process tasks run in the client too (freed memory is not always returned: add, not max)
+    client_bytes = int(client_fixed + client_work + (imports + largest_task if in_process else 0))
+    # in-process, the watchdog stops the run past the whole budget (see schedule.Executor)
+    memory_limit = _memory_limit(budget, 0, 1) if in_process else _memory_limit(budget, client_bytes, workers)
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
-                0 if sync else workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
-                client_bytes, 0 if sync else _memory_limit(budget, client_bytes, workers), budget,
+                workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
+                client_bytes, memory_limit, budget,
                 sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None))
 
 

@@ -13,8 +13,11 @@ store's path; both are checked before any work is submitted.
 """
 from __future__ import annotations
 
+import _thread
 import logging
 import os
+import signal
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -44,7 +47,10 @@ class Executor:
     """Runs one function over many items; yields (item, result) as tasks complete.
 
     memory_limit: the workers' limit in bytes (0: unknown), for the message when a task's
-    worker keeps dying.
+    worker keeps dying. Without a client the items run here, one at a time, and past
+    ``TERMINATE_FRACTION`` of ``memory_limit`` (when set) a watchdog stops the run as the
+    nanny would stop a worker: this process's resident memory is polled every
+    ``WATCH_S`` seconds.
     """
 
     def __init__(self, client: Any = None, retries: int = 0, memory_limit: int = 0) -> None:
@@ -55,7 +61,12 @@ class Executor:
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
         if self.client is None:
             for item in items:
-                yield item, fn(*args, item)
+                try:
+                    with _watchdog(int(self.memory_limit * TERMINATE_FRACTION)):
+                        result = fn(*args, item)
+                except _OverMemory as over:
+                    raise ProcessingError(_over_message(item, over.rss, self.memory_limit)) from None
+                yield item, result
             return
         from distributed import KilledWorker, as_completed
 
@@ -79,6 +90,63 @@ class Executor:
             for address, value in self.client.run(vm_hwm).items():
                 peaks[f"worker {address}"] = value
         return peaks
+
+
+WATCH_S = 0.05
+
+
+def vm_rss() -> int:
+    """Resident memory of this process in bytes (Linux; 0 where unavailable)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+class _OverMemory(Exception):
+    def __init__(self, rss: int) -> None:
+        super().__init__(rss)
+        self.rss = rss
+
+
+@contextmanager
+def _watchdog(limit: int) -> Iterator[None]:
+    """While the block runs, raise :class:`_OverMemory` in it (through a SIGUSR1 handler) once
+    this process's resident memory passes ``limit`` bytes (0: no watch). Only from the main
+    thread, which alone receives signals."""
+    if limit <= 0 or not vm_rss() or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    done = threading.Event()
+    seen: list[int] = []
+
+    def raise_over(signum: int, frame: Any) -> None:
+        raise _OverMemory(seen[0])
+
+    def watch() -> None:
+        while not done.wait(WATCH_S):
+            rss = vm_rss()
+            if rss > limit:
+                seen.append(rss)
+                _thread.interrupt_main(signal.SIGUSR1)
+                return
+
+    previous = signal.signal(signal.SIGUSR1, raise_over)
+    watcher = threading.Thread(target=watch, name="pcstream-memory-watchdog", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        done.set()
+        watcher.join()
+        signal.signal(signal.SIGUSR1, previous)
+
+
+def _over_message(item: Any, rss: int, memory_limit: int) -> str:
+    return (f"{item}: this process reached {rss / MIB:,.0f} MiB running it, past {TERMINATE_FRACTION:.0%} of its "
+            f"{memory_limit / MIB:,.0f} MiB memory limit; rerun with a larger --memory, or a smaller "
+            f"--tile-points so each task holds fewer points")
 
 
 def _killed_message(item: Any, memory_limit: int) -> str:
@@ -143,13 +211,13 @@ def worker_environ() -> dict[str, Any]:
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
              store: Path) -> Iterator[Executor]:
-    """An :class:`Executor` for ``scheduler`` ('sync', 'local' or tcp://HOST:PORT).
+    """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT).
 
     Leaving the block (also by KeyboardInterrupt) closes the client and stops every worker
     process this call started.
     """
     if scheduler == "sync":
-        yield Executor()
+        yield Executor(memory_limit=memory_limit)
         return
     if scheduler != "local":
         client = _connect(scheduler)

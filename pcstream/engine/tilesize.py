@@ -251,7 +251,8 @@ def choose(options: list[Candidate], configs: list[tuple[int, int, float]],
     """The (candidate, workers, threads, rows_max) to run: among the pairs whose largest tile
     fits ``rows_max``, the one with the smallest largest tile whose makespan is within
     MAKESPAN_SLACK of the least; ``configs``: (workers, threads, rows_max) candidates, each
-    task running on ``cores // (workers * threads)`` compute threads (at least one).
+    task running on ``cores // (workers * threads)`` compute threads (at least one); 0
+    workers: the tasks run in the planning process, ``threads`` at a time.
 
     The slack keeps tiles from growing with the input: past a few hundred thousand rows a
     bigger tile saves less than the slack, so the largest task (and each process's peak
@@ -260,8 +261,8 @@ def choose(options: list[Candidate], configs: list[tuple[int, int, float]],
     When no pair fits, the candidate whose largest tile is smallest, with the config that
     allows the most rows per task (the tasks then split that tile by index).
     """
-    fitting = [(makespan(c, w * t, max(1, cores // (w * t))), int(c.rows.max(initial=0)), -w * t, w, t, rows_max,
-                number) for number, c in enumerate(options) for w, t, rows_max in configs
+    fitting = [(makespan(c, max(w, 1) * t, max(1, cores // (max(w, 1) * t))), int(c.rows.max(initial=0)),
+                -max(w, 1) * t, w, t, rows_max, number) for number, c in enumerate(options) for w, t, rows_max in configs
                if c.rows.max(initial=0) <= rows_max]
     if fitting:
         least = min(f[0] for f in fitting)
