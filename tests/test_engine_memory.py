@@ -1,7 +1,8 @@
 """Memory: the job's summed peak RSS stays under --memory and flat in the input size; a budget
 that cannot hold one minimal tile is refused before any work; the plan counts per-thread
 working memory; a worker the nanny keeps killing ends the run with an actionable error
-instead of distributed's KilledWorker."""
+instead of distributed's KilledWorker; a small budget runs the tasks in this process, whose
+watchdog stops the run past the budget with the same kind of error."""
 from __future__ import annotations
 
 import json
@@ -21,7 +22,7 @@ import pytest
 
 from pcstream.engine import RunOptions, run
 from pcstream.engine.plan import MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
-from pcstream.engine.schedule import executor
+from pcstream.engine.schedule import executor, vm_rss
 from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
 from pcstream.testing import replicate
@@ -170,11 +171,12 @@ def test_a_small_budget_runs_the_tasks_in_this_process_for_bigger_tiles(shared) 
 
 
 def test_an_in_process_run_past_its_memory_limit_stops_with_an_actionable_error() -> None:
-    with executor("sync", workers=0, threads=1, memory_limit=int(300 * MIB / TERMINATE_FRACTION), retries=0,
+    limit = vm_rss() + 300 * MIB  # above what this test process already holds
+    with executor("sync", workers=0, threads=1, memory_limit=int(limit / TERMINATE_FRACTION), retries=0,
                   store=Path(".")) as ex:
         assert dict(ex.map(np.ones, [1_000], keys=["small"]))[1_000].shape == (1_000,)
         with pytest.raises(ProcessingError, match=r"80000000: this process reached [\d,]+ MiB running it, past 95% "
-                                                  r"of its 316 MiB memory limit; rerun with a larger --memory"):
+                                                  r"of its [\d,]+ MiB memory limit; rerun with a larger --memory"):
             list(ex.map(_hold, [80_000_000], keys=["hog"]))  # 610 MiB of float64
         assert list(ex.map(_hold, [1_000], keys=["after"])) == [(1_000, 1_000.0)]  # the watch is over
     assert signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL

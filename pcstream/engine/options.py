@@ -51,7 +51,8 @@ class RunOptions:
     # way) and the client's peak stops growing with the input sooner
     chunk_points: int = _opt(2**18, "points per read chunk while tiling (at most: fewer when --memory is small)",
                              "--chunk-points", fingerprint=False)
-    scheduler: str = _opt("local", "'local' (a LocalCluster), 'sync' (in-process, for tests and debugging) "
+    scheduler: str = _opt("local", "'local' (a LocalCluster, or this process when the plan finds that "
+                          "faster), 'sync' (always this process, one task at a time) "
                           "or tcp://HOST:PORT of a running Dask scheduler", "--scheduler", fingerprint=False)
     tile_store: str | None = _opt(None, "tile store directory (default: .<output>.tiles beside the output, "
                                   "removed on success)", "--tile-store", fingerprint=False)
