@@ -138,9 +138,11 @@ def _watchdog(limit: int) -> Iterator[None]:
     try:
         yield
     finally:
-        done.set()
-        watcher.join()
-        signal.signal(signal.SIGUSR1, previous)
+        try:  # the handler may fire in here too: the old one is put back whatever happens
+            done.set()
+            watcher.join()
+        finally:
+            signal.signal(signal.SIGUSR1, previous)
 
 
 def _over_message(item: Any, rss: int, memory_limit: int) -> str:
