@@ -22,7 +22,8 @@ import pytest
 
 from pcstream.engine import RunOptions, run
 from pcstream.engine.plan import MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
-from pcstream.engine.schedule import executor, vm_rss
+from pcstream.engine.schedule import executor
+from pcstream.engine.tasks import vm_rss
 from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
 from pcstream.testing import replicate

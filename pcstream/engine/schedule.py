@@ -26,7 +26,7 @@ from typing import Any
 from pcstream import __version__
 from pcstream.errors import InputError, ProcessingError
 from pcstream.engine.plan import MIB, TERMINATE_FRACTION
-from pcstream.engine.tasks import vm_hwm
+from pcstream.engine.tasks import vm_hwm, vm_rss
 
 __all__ = ["Executor", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
 
@@ -93,15 +93,6 @@ class Executor:
 
 
 WATCH_S = 0.05
-
-
-def vm_rss() -> int:
-    """Resident memory of this process in bytes (Linux; 0 where unavailable)."""
-    try:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return 0
 
 
 class _OverMemory(Exception):

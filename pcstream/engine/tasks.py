@@ -28,7 +28,8 @@ from pcstream.errors import PcstreamError, ProcessingError
 from pcstream.stages import Partial, Stage, StageContext, StageResult, get_stage
 from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
 
-__all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm"]
+__all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm",
+           "vm_rss"]
 
 NOISE_CLASSES = (7, 18)
 
@@ -76,14 +77,24 @@ class _Points:
                        np.concatenate([self.index, other.index]))
 
 
-def vm_hwm() -> int:
-    """Peak resident memory of this process in bytes (Linux VmHWM; 0 where unavailable)."""
+def _status_bytes(field: str) -> int:
+    """Field ``field`` (a size in kB) of this process's /proc status, in bytes; 0 where unavailable."""
     try:
         status = Path("/proc/self/status").read_text()
     except OSError:
         return 0
-    match = re.search(r"VmHWM:\s+(\d+) kB", status)
+    match = re.search(rf"{field}:\s+(\d+) kB", status)
     return int(match.group(1)) * 1024 if match else 0
+
+
+def vm_hwm() -> int:
+    """Peak resident memory of this process in bytes (Linux VmHWM; 0 where unavailable)."""
+    return _status_bytes("VmHWM")
+
+
+def vm_rss() -> int:
+    """Resident memory of this process now, in bytes (Linux VmRSS; 0 where unavailable)."""
+    return _status_bytes("VmRSS")
 
 
 def eligible(points: _Points, classes: tuple[int, ...] | None) -> np.ndarray:
