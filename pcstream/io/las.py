@@ -389,8 +389,8 @@ class Writer(base.Writer):
         """Hand ``records: (N,)`` (N ≥ 1) whose raw X/Y/Z span ``raw_lo..raw_hi`` ((3,)) to laspy's
         point writer, growing the header's count, bounds and points by return here: laspy's
         ``LasWriter.write_points`` does the same checks and sums but counts the returns with
-        ``np.unique`` (a sort) and rescans X/Y/Z, ~65 ms per million points, a third of
-        writing uncompressed LAS."""
+        ``np.unique`` (a sort) and rescans X/Y/Z, ~65 ms per million points (writing uncompressed
+        LAS to memory took 152–175 ms per million points with it, 126–137 without)."""
         las = self._writer()
         header = las.header
         if header.max_point_count() - header.point_count < len(records):
