@@ -5,7 +5,11 @@ Protocol (``pcstream.synth.make_case``, unit-sphere frame): the 21 PU-GAN test m
 1 %, 2 % of the diagonal, σ = 1 % + 5 % outliers, σ = 0.05 (absolute) + 5 % outliers,
 seeds 0-2. Methods: the noisy input, SOR with Open3D's tutorial (20, 2.0) and PCL's
 tutorial (50, 1.0) settings, radius outlier removal (radius 5 × the median
-nearest-neighbour distance, 8 points: the stage default), TPDn. Per level and size, means
+nearest-neighbour distance, 8 points: the stage default), TPDn, and oracles that drop the
+points truly farthest from the mesh: as many as TPDn drops, as many as SOR (50, 1.0) drops,
+and 3 % (what the retention target allows at σ = 1 %): the best P2F any subset of that
+size reaches, so a method's gap to its oracle is its selection's fault and the 3 % oracle
+bounds every method that keeps 97 % of the points. Per level and size, means
 over meshes and seeds: fraction removed, outlier recall (all injected outliers, and the
 far ones: > 4 σ from the surface, the only ones any denoiser can tell from noisy surface
 points), inlier retention, CD, P2F mean and p95. JSON to
@@ -67,6 +71,22 @@ def methods(xyz: np.ndarray) -> dict[str, np.ndarray]:
             "tpdn": denoise(xyz).keep}
 
 
+def oracles(case: synth.SynthCase, masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Keep masks that no denoiser can beat on P2F at their removal: each drops the points
+    truly farthest from the mesh, as many as TPDn (``oracle@tpdn``) and SOR (50, 1.0)
+    (``oracle@sor50/1.0``) drop, and 3 % of the input (``oracle@3%``: the most any method may
+    drop of σ = 1 % points and keep the retention target)."""
+    order = np.argsort(metrics.p2f_distances(case.input_points, case.mesh), kind="stable")
+    counts = {"oracle@tpdn": int((~masks["tpdn"]).sum()), "oracle@sor50/1.0": int((~masks["sor50/1.0"]).sum()),
+              "oracle@3%": int(np.ceil(0.03 * len(order)))}
+    out = {}
+    for name, drop in counts.items():
+        keep = np.ones(len(order), bool)
+        keep[order[len(order) - drop:]] = False
+        out[name] = keep
+    return out
+
+
 def score(case: synth.SynthCase, keep: np.ndarray) -> dict[str, float]:
     removed = ~keep
     kept = case.input_points[keep]
@@ -99,7 +119,8 @@ def _mesh_rows(name: str, sizes: list[int], seeds: list[int],
                 start = time.perf_counter()
                 case = synth.make_case(mesh, n_input=size, sigma=sigma, sigma_mode=mode,
                                        outlier_fraction=outliers, seed=seed, n_gt=8192)
-                for method, keep in methods(case.input_points).items():
+                masks = methods(case.input_points)
+                for method, keep in (masks | oracles(case, masks)).items():
                     rows[(level, size, method)].append(score(case, keep))
                 seconds[seed] += time.perf_counter() - start
     print(f"{name}: done in {sum(seconds.values()):.0f} s", flush=True)

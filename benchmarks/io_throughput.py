@@ -19,15 +19,19 @@ decoded into its own array: what a user gets with everything. ``coordinates`` is
 ``Reader.coordinates``, what a pass needing only x/y/z uses (the engine's planning passes,
 ``eval``): a LAZ of point format 6-10 then decompresses only its coordinate layers. Each
 child opens the file once before the clock starts, so module imports (laspy, pyproj: ~0.2 s)
-are not counted; the file is in the page cache.
+are not counted; the file is in the page cache. Every row runs ``--repeats`` times (3) and
+holds the median rate with the slowest and fastest run's (the VM's speed moves single runs by
+up to a third); the quarter-size input, there for its peak RSS, runs once.
 
-    python benchmarks/io_throughput.py [--copies 8] [--force]
+    python benchmarks/io_throughput.py [--copies 8] [--repeats 3] [--force]
 """
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from _common import require_quiet_machine, run_measured, save, table
 
@@ -108,29 +112,41 @@ RESULT = {{"points": n, "seconds": time.perf_counter() - t}}
 """
 
 
+def _repeated(code: str, repeats: int) -> dict[str, Any]:
+    """``code`` run ``repeats`` times, each in a fresh child: the median time, the highest peak
+    RSS and the slowest and fastest run's seconds."""
+    runs = [run_measured(code) for _ in range(repeats)]
+    seconds = [r["seconds"] for r in runs]
+    return {"points": runs[0]["points"], "seconds": statistics.median(seconds), "slowest_s": max(seconds),
+            "fastest_s": min(seconds), "peak_rss_mib": max(r["peak_rss_mib"] for r in runs)}
+
+
 def measure(workdir: Path, source: Path, copies: int,
-            formats: tuple[str, ...] = ("las", "laz", "ply", "parquet")) -> list[dict[str, object]]:
+            formats: tuple[str, ...] = ("las", "laz", "ply", "parquet"), repeats: int = 1) -> list[dict[str, object]]:
     base = workdir / f"base_{copies}.las"
     replicate(source, base, copies)
     rows: list[dict[str, object]] = []
     for fmt in formats:
         target = workdir / f"out_{copies}.{fmt}"
-        results = {"write": run_measured(WRITE.format(src=str(base), dst=str(target)))}
+        results = {"write": _repeated(WRITE.format(src=str(base), dst=str(target)), repeats)}
         if fmt in ("las", "laz"):
             converted = workdir / f"converted.{fmt}"
-            results["convert from LAS"] = run_measured(CONVERT.format(src=str(base), dst=str(converted)))
+            results["convert from LAS"] = _repeated(CONVERT.format(src=str(base), dst=str(converted)), repeats)
             converted.unlink()
         if fmt == "laz":
-            results["write (lazrs alone)"] = run_measured(ENCODER.format(src=str(base), dst=str(workdir / "enc.laz")))
+            results["write (lazrs alone)"] = _repeated(ENCODER.format(src=str(base), dst=str(workdir / "enc.laz")),
+                                                       repeats)
             (workdir / "enc.laz").unlink()
         for op in ("read", "read+attrs", "coordinates"):
-            results[op] = run_measured(READ.format(path=str(target), op=op))
+            results[op] = _repeated(READ.format(path=str(target), op=op), repeats)
         if fmt == "laz":
-            results["read (lazrs alone)"] = run_measured(DECODER.format(path=str(target)))
+            results["read (lazrs alone)"] = _repeated(DECODER.format(path=str(target)), repeats)
         for op, result in results.items():
             rows.append({"source": source.name, "format": fmt, "op": op, "points": result["points"],
                          "Mpts/s": result["points"] / result["seconds"] / 1e6,
-                         "peak RSS MiB": result["peak_rss_mib"], "copies": copies})
+                         "slowest": result["points"] / result["slowest_s"] / 1e6,
+                         "fastest": result["points"] / result["fastest_s"] / 1e6,
+                         "peak RSS MiB": result["peak_rss_mib"], "copies": copies, "repeats": repeats})
         target.unlink()
     base.unlink()
     return rows
@@ -139,19 +155,22 @@ def measure(workdir: Path, source: Path, copies: int,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--copies", type=int, default=8, help="replicas of the source (8 → 5.58 M points)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs of each row, each in a fresh process; the row holds their median rate")
     parser.add_argument("--force", action="store_true", help="record even on a loaded machine")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
     with tempfile.TemporaryDirectory() as tmp:
-        rows = measure(Path(tmp), SOURCE, args.copies)
-        small = measure(Path(tmp), SOURCE, max(1, args.copies // 4))
-        common = measure(Path(tmp), COMMON_SOURCE, COMMON_COPIES, ("las", "laz"))
+        rows = measure(Path(tmp), SOURCE, args.copies, repeats=args.repeats)
+        small = measure(Path(tmp), SOURCE, max(1, args.copies // 4))  # peak RSS only: one run each
+        common = measure(Path(tmp), COMMON_SOURCE, COMMON_COPIES, ("las", "laz"), repeats=args.repeats)
     reads = [r for r in rows if str(r["op"]).startswith(("read", "coordinates"))]
     for row in reads:
         twin = next(s for s in small if s["format"] == row["format"] and s["op"] == row["op"])
         row["peak RSS MiB at 1/4 size"] = twin["peak RSS MiB"]
     rows += common
-    print(table(rows, ["source", "format", "op", "points", "Mpts/s", "peak RSS MiB", "peak RSS MiB at 1/4 size"]))
+    print(table(rows, ["source", "format", "op", "points", "Mpts/s", "slowest", "fastest", "peak RSS MiB",
+                       "peak RSS MiB at 1/4 size"]))
     print(save("io_throughput", rows + small, load))
 
 
