@@ -12,7 +12,12 @@ and every worker). Targets: time(4 M) / time(1 M) <= 4.4; summed peak RSS under 
 and flat in the size; a 1 M-point input gives its ~4 M-point output within 5 minutes.
 
     python benchmarks/pipeline_scaling.py [--sizes 0.25 1 4] [--files lone-star las_with_several_extra_byte_bloc]
-        [--memory 1GiB 1.6GiB] [--force]
+        [--memory 1GiB 1.6GiB] [--bracket] [--force]
+
+With ``--bracket`` every size below the largest runs again after the largest, and the ratio
+takes the mean of its two runs: the VM's speed drifts by up to a third within the hour (a
+1 M run took 95 s, and 123 s 50 minutes later, with the same plan and code), which a ratio of
+two runs minutes apart takes in whole.
 
 The full matrix (3 sizes x 2 files x 2 budgets) takes about 1.5 h on 2 cores. A run that
 fails is recorded as a row with its error (the job's last message) and the matrix goes on;
@@ -85,17 +90,22 @@ def _failed(name: str, points: int, memory: str, exc: subprocess.CalledProcessEr
 
 
 def _verdicts(rows: list[dict]) -> list[str]:
+    """The targets per (file, budget): a size run more than once (``--bracket``) counts with the
+    mean of its runs for the ratio and its slowest run for the 5-minute target."""
     lines = [f"{r['file']} {r['points']:,} @ {r['budget']}: FAILED: {r['error']}" for r in rows if "error" in r]
     rows = [r for r in rows if "error" not in r]
     for (name, memory) in sorted({(r["file"], r["budget"]) for r in rows}):
-        group = {round(r["points"] / 1e6, 2): r for r in rows if r["file"] == name and r["budget"] == memory}
-        if 1.0 in group and 4.0 in group:
-            lines.append(f"{name} @ {memory}: time(4 M)/time(1 M) = {group[4.0]['seconds'] / group[1.0]['seconds']:.2f}"
-                         " (target <= 4.4)")
-        if 1.0 in group:
-            lines.append(f"{name} @ {memory}: 1 M -> {group[1.0]['output']:,} points in {group[1.0]['seconds']:.0f} s"
+        mine = [r for r in rows if r["file"] == name and r["budget"] == memory]
+        runs = {size: [r for r in mine if round(r["points"] / 1e6, 2) == size] for size in {round(r["points"] / 1e6, 2) for r in mine}}
+        mean = {size: sum(r["seconds"] for r in group) / len(group) for size, group in runs.items()}
+        if 1.0 in runs and 4.0 in runs:
+            lines.append(f"{name} @ {memory}: time(4 M)/time(1 M) = {mean[4.0] / mean[1.0]:.2f} (target <= 4.4; 1 M: "
+                         + " / ".join(f"{r['seconds']:.0f}" for r in runs[1.0]) + " s)")
+        if 1.0 in runs:
+            slowest = max(runs[1.0], key=lambda r: r["seconds"])
+            lines.append(f"{name} @ {memory}: 1 M -> {slowest['output']:,} points in {slowest['seconds']:.0f} s"
                          " (target <= 300 s)")
-        peaks = [r["summed_peak_MiB"] for r in group.values()]
+        peaks = [r["summed_peak_MiB"] for r in mine]
         lines.append(f"{name} @ {memory}: summed peak RSS {min(peaks):.0f}-{max(peaks):.0f} MiB (budget {memory})")
     return lines
 
@@ -106,24 +116,33 @@ def main() -> None:
     parser.add_argument("--files", nargs="+", choices=list(FILES), default=list(FILES))
     parser.add_argument("--memory", nargs="+", default=["1GiB", "1.6GiB"])
     parser.add_argument("--out", default="pipeline_scaling", help="results name under benchmarks/results/")
+    parser.add_argument("--bracket", action="store_true",
+                        help="run every size below the largest again after it; the ratio uses the mean")
     parser.add_argument("--force", action="store_true", help="run on a loaded machine (a smoke run: nothing recorded)")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.files:
-            for size in args.sizes:
-                src = build_input(DATA / FILES[name], round(size * 1e6), Path(tmp) / f"{name}_{size}M.las")
+            inputs = {size: build_input(DATA / FILES[name], round(size * 1e6), Path(tmp) / f"{name}_{size}M.las")
+                      for size in args.sizes}
+            # with --bracket the sizes below the largest run again after it: the VM's speed drifts
+            # by up to a third within the hour, and the mean of a run before and one after cancels
+            # a steady drift out of the ratio
+            again = sorted(args.sizes)[:-1] if args.bracket else []
+            for size in list(args.sizes) + again:
                 for memory in args.memory:
                     try:
-                        result = run_measured(RUN.format(src=str(src), dst=str(Path(tmp) / "out.las"), memory=memory))
+                        result = run_measured(RUN.format(src=str(inputs[size]), dst=str(Path(tmp) / "out.las"),
+                                                         memory=memory))
                         rows.append(_row(name, result, memory))
                     except subprocess.CalledProcessError as exc:
                         rows.append(_failed(name, round(size * 1e6), memory, exc))
                     print(table(rows[-1:], list(rows[-1])), flush=True)
                     if not args.force:
                         save(args.out, rows, load, {"sources": list(FILES.values()), "complete": False})
-                src.unlink()
+            for path in inputs.values():
+                path.unlink()
     columns = list(dict.fromkeys(k for row in rows for k in row))
     print(table(rows, columns))
     print("\n".join(_verdicts(rows)))

@@ -49,7 +49,7 @@ def _summed_peak(src: Path, dst: Path) -> tuple[int, dict[str, int], int]:
 def test_summed_peak_rss_stays_under_budget_and_flat_in_input_size(tmp_path: Path, shared) -> None:
     src = shared("las", "autzen_trim.laz")  # 110,000 points
     peaks = {}
-    for copies in (12, 46):  # 1.32 M and 5.06 M points
+    for copies in (46, 184):  # 5.06 M and 4 x that, 20.24 M points
         path = tmp_path / f"x{copies}.las"
         replicate(src, path, copies)
         points, processes, total = _summed_peak(path, tmp_path / "out.las")
@@ -58,7 +58,7 @@ def test_summed_peak_rss_stays_under_budget_and_flat_in_input_size(tmp_path: Pat
         assert total < 512 * MIB, processes
         peaks[copies] = total
         path.unlink()
-    assert abs(peaks[46] / peaks[12] - 1) <= 0.15, peaks
+    assert abs(peaks[184] / peaks[46] - 1) <= 0.15, peaks
 
 
 def test_a_budget_below_one_minimal_tile_is_refused_naming_what_it_needs(shared) -> None:
