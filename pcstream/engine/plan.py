@@ -34,7 +34,8 @@ from pcstream.errors import InputError
 from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.stages import Stage
-from pcstream.engine.tilesize import Candidate, box_candidates, candidate, candidates, choose, prefix_sums
+from pcstream.engine.tilesize import (Candidate, box_candidates, candidate, candidates, choose, compute_threads,
+                                      prefix_sums, task_slots)
 from pcstream.tiling.boxes import Tiling
 from pcstream.tiling.grid import TileGrid, cubic_grid, grid_for, halo_widths, tile_counts
 from pcstream.tiling.store import SLAB_BYTES, prefetched
@@ -317,7 +318,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
 
     def task_threads(w: int, t: int) -> int:
-        return max(1, cores // (max(w, 1) * t))
+        return compute_threads(w, t, cores)
 
     def fixed(w: int) -> float:
         """What the config's processes cost before any task: this process imports the stages'
@@ -326,13 +327,13 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
 
     fits = []
     for w, t in configs:
-        per_task = (free - client_work - fixed(w)) / (max(w, 1) * t)
+        per_task = (free - client_work - fixed(w)) / task_slots(w, t)
         rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
         if rows_fit >= min_rows:
             fits.append((w, t, rows_fit))
     if not fits:
         need = min(client_fixed + client_work + fixed(w)
-                   + max(w, 1) * t * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
+                   + task_slots(w, t) * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {need / MIB:,.0f} MiB")
@@ -354,7 +355,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     else:
         tilings = candidates(fine, fine_counts, widths) + box_candidates(
             fine, fine_counts, widths, sorted({rows for _, _, rows in fits}),
-            least=sv.count / (BOX_WAVES * max(max(w, 1) * t for w, t, _ in fits)))
+            least=sv.count / (BOX_WAVES * max(task_slots(w, t) for w, t, _ in fits)))
         chosen, workers, threads, rows_max = choose(tilings, fits, cores)
     grid, counts, rows = chosen
     tasks = _tasks(counts, rows, rows_max)

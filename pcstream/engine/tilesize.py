@@ -25,7 +25,7 @@ from pcstream.tiling.boxes import BoxTiling, Tiling
 from pcstream.tiling.grid import TileGrid
 
 __all__ = ["Candidate", "candidate", "candidates", "box_candidates", "split_tree", "SplitNode", "prefix_sums",
-           "makespan", "choose", "TASK_OVERHEAD_ROWS"]
+           "makespan", "choose", "task_slots", "compute_threads", "TASK_OVERHEAD_ROWS"]
 
 TASK_OVERHEAD_ROWS = 5_000  # a task's fixed cost (scheduling, loading, model set-up) in rows of work
 THREAD_EFFICIENCY = 0.4  # what a task's second (third, ...) compute thread adds, in threads
@@ -224,6 +224,17 @@ def box_candidates(fine: TileGrid, counts: IntArray, halo: tuple[float, float, f
     return out
 
 
+def task_slots(workers: int, threads: int) -> int:
+    """Tasks a config of ``workers`` processes × ``threads`` threads each runs at once (0
+    processes: the tasks run in the planning process, ``threads`` at a time)."""
+    return max(workers, 1) * threads
+
+
+def compute_threads(workers: int, threads: int, cores: int) -> int:
+    """Compute threads each task of that config gets on ``cores`` cores (at least one)."""
+    return max(1, cores // task_slots(workers, threads))
+
+
 def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
     """Estimated run time of ``c``'s tasks on ``slots`` concurrent tasks of ``task_threads``
     compute threads each, in rows of work.
@@ -261,8 +272,8 @@ def choose(options: list[Candidate], configs: list[tuple[int, int, float]],
     When no pair fits, the candidate whose largest tile is smallest, with the config that
     allows the most rows per task (the tasks then split that tile by index).
     """
-    fitting = [(makespan(c, max(w, 1) * t, max(1, cores // (max(w, 1) * t))), int(c.rows.max(initial=0)),
-                -max(w, 1) * t, w, t, rows_max, number) for number, c in enumerate(options) for w, t, rows_max in configs
+    fitting = [(makespan(c, task_slots(w, t), compute_threads(w, t, cores)), int(c.rows.max(initial=0)),
+                -task_slots(w, t), w, t, rows_max, number) for number, c in enumerate(options) for w, t, rows_max in configs
                if c.rows.max(initial=0) <= rows_max]
     if fitting:
         least = min(f[0] for f in fitting)
