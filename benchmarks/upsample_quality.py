@@ -12,8 +12,9 @@ output = 8 192 points. Methods:
   -sqr_gauss_param, -polynomial_order), so this small numpy MLS stands in;
 - ``punet``: ``pcstream.upsample(xyz, target_count=8192)``, as shipped: voxel seeds, 256-NN
   patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, each pulled
-  to within s/2 of its nearest input and moved along the normal onto that input's MLS
-  quadric (``refine``, the move clipped to s/2);
+  to within s/2 of its nearest input, kept inside the hull of that input's 32 nearest in
+  its tangent plane and moved along the normal onto that input's MLS quadric (``refine``,
+  the move clipped to s/2);
 - ``punet-raw``: the same without ``refine``: the model's own points;
 - ``punet-pugan``: the same weights through PU-GAN's own test pipeline (``pc_prediction``):
   3N/256 = 24 FPS seeds, 256-NN patches, all 24 × 1 024 outputs pooled, FPS down to 8 192.

@@ -27,6 +27,9 @@ from pcstream.engine.tasks import vm_rss
 from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
 from pcstream.testing import replicate
+from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
+from pcstream.upsample.registry import get_upsampler
+from pcstream.upsample.surface import BLOCK_BYTES
 
 # each run in a fresh interpreter: VmHWM counts from the process start, so pytest's own memory stays out
 RUN = """
@@ -84,7 +87,8 @@ def test_punet_plans_count_each_compute_threads_inference_batch(memory: str) -> 
     stages = [get_stage(s) for s in options.stages]
     plan = make_plan(survey([str(EXAMPLE)]), stages, options, cores=2)
     punet = get_stage("punet")
-    assert punet.thread_bytes >= 32 * MIB
+    batch = BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT
+    assert punet.thread_bytes >= max(batch, BLOCK_BYTES) >= 25 * MIB  # an inference batch or a projection block
     rows = plan.est_rows
     per_stage = [s.bytes_per_point * rows + s.thread_bytes * plan.task_threads for s in stages]
     assert plan.task_bytes(rows) >= max(per_stage)  # the stages' working sets, one at a time

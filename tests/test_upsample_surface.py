@@ -83,11 +83,26 @@ def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():
                         [-0.012, 0.009, 0.0],  # out and along
                         [0.0, 0.015, 0.0],     # along the rim
                         [0.012, -0.009, 0.0]])  # inwards
-    out = project_to_surface(xyz, new, support=True)
-    np.testing.assert_allclose(out[0], p, atol=1e-12)
-    np.testing.assert_allclose(out[1], [0.0, 0.5, 0.0], atol=1e-12)  # its extent that way is 0: back onto p
-    np.testing.assert_allclose(out[2:], new[2:], atol=1e-12)
-    np.testing.assert_allclose(project_to_surface(xyz, new, support=False), new, atol=1e-12)
+    for hull in (16, 32, 48):
+        out = project_to_surface(xyz, new, support=hull)
+        np.testing.assert_allclose(out[0], p, atol=1e-12)
+        np.testing.assert_allclose(out[1], [0.0, 0.5, 0.0], atol=1e-12)  # its extent that way is 0: back onto p
+        np.testing.assert_allclose(out[2:], new[2:], atol=1e-12)
+    np.testing.assert_allclose(project_to_surface(xyz, new, support=0), new, atol=1e-12)
+
+
+def test_a_wider_support_hull_spans_a_hole_that_a_narrow_one_does_not():
+    rings = []
+    for radius in 0.4 + 0.05 * np.arange(12):  # a flat annulus sampled every 0.05: a hole of radius 0.4
+        angle = np.arange(round(2 * np.pi * radius / 0.05)) * 2 * np.pi / round(2 * np.pi * radius / 0.05)
+        rings.append(np.column_stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(len(angle))]))
+    xyz = np.concatenate(rings)
+    p = np.array([0.4, 0.0, 0.0])  # on the hole's rim
+    into = p + [-0.02, 0.0, 0.0]  # toward the hole's centre, where the surface goes on
+    narrow = project_to_surface(xyz, into[None], support=16)[0]
+    wide = project_to_surface(xyz, into[None], support=32)[0]
+    assert 0.0 < p[0] - narrow[0] < 0.015  # the chord between its 16 nearest rim points stops it
+    np.testing.assert_allclose(wide, into, atol=1e-12)  # the 32 nearest reach farther round the rim: kept
 
 
 @settings(max_examples=10, deadline=None)

@@ -34,7 +34,7 @@ HALO_SPACINGS = 16.0
 # activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 1024.0
 # Each compute thread runs one inference batch at a time, whatever the tile: its activations
-# (~33 MB), or after inference the projection onto the MLS surface (refine) in ~41 MB blocks.
+# (~33 MB), or after inference the projection onto the MLS surface (refine) in ~29 MB blocks.
 THREAD_BYTES = float(max(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT, BLOCK_BYTES))
 
 

@@ -18,35 +18,36 @@ from pcstream._typing import FloatArray, as_points
 
 __all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "BLOCK_BYTES"]
 
-# New points per projection block: the fits of a block's centres take ~2.5 kB each ((K + 1)-NN,
-# offsets, weights, (K + 1, 6) design), ~40 MB per block whatever the cloud; the support test
-# (off by default, not reachable from the engine) adds ~1.3 kB a point.
-_BLOCK = 16_384
-BLOCK_BYTES = 2_500 * _BLOCK
+# New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
+# (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
+# plane, one crossing step's (SUPPORT,) rows) peak at 3.2 kB a point (tracemalloc, 8 192 new
+# points about 20 000 inputs; 2.5 kB without support): ~29 MB a block whatever the cloud.
+_BLOCK = 8_192
+BLOCK_BYTES = 3_500 * _BLOCK
 # Largest distance of a projected point from its nearest input point, in units of that
 # point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
 # set (procedural parts and the training meshes; results/upsample_reach.json): the score
 # there is flat from 0.5 up (no pull: 0.75) and rises below it; 0.5 is the tightest value
 # within 0.1 % of the best, a tie-break set after seeing the test set's Hausdorff distance.
 REACH = 0.5
-# Whether a projected point's tangential offset is kept within its anchor's neighbourhood
-# (see project_to_surface): a candidate of benchmarks/upsample_reach.py, chosen with REACH;
-# off: on the selection set it costs HD on random inputs with holes and helps nowhere.
-SUPPORT = False
+# How many of its anchor's nearest inputs bound a projected point's tangential offset (the
+# convex hull of their tangent-plane projections, see project_to_surface; 0: no bound):
+# chosen with REACH by the same run and tie-break, among 0, 16, 32 and 48. 32 and 48 score as
+# no bound does there (1.5596, 1.5595 against 1.5594 at reach 0.5: no case's HD moves), 16
+# worse (1.5706: it stops points filling the holes of random inputs); 32 is the tighter.
+SUPPORT = 32
 
 
 class LocalFit(NamedTuple):
     """Per-point MLS frames: tangents ``t1, t2`` and ``normal: (N, 3)`` orthonormal;
     ``coeffs: (N, 6)`` of the height h(u, v) = c0 + c1·u + c2·v + c3·u² + c4·u·v + c5·v²
-    above the point along its normal; ``radius: (N,)`` the sampling-disk radius;
-    ``neighbours: (N, K)`` int rows of the fitted cloud, each point's K nearest others."""
+    above the point along its normal; ``radius: (N,)`` the sampling-disk radius."""
 
     t1: FloatArray
     t2: FloatArray
     normal: FloatArray
     coeffs: FloatArray
     radius: FloatArray
-    neighbours: np.ndarray
 
 
 def _design(u: FloatArray, v: FloatArray) -> FloatArray:
@@ -59,9 +60,11 @@ def height(fit: LocalFit, rows: np.ndarray, u: FloatArray, v: FloatArray) -> Flo
 
 
 def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
-            tree: cKDTree | None = None) -> LocalFit:
+            tree: cKDTree | None = None, query: tuple[FloatArray, np.ndarray] | None = None) -> LocalFit:
     """xyz: (N, 3) float64 → :class:`LocalFit`: a weighted quadric over each point's k-NN
-    (``centres``: (C,) int rows of xyz to fit at instead of all; ``tree``: ``cKDTree(xyz)``).
+    (``centres``: (C,) int rows of xyz to fit at instead of all; ``tree``: ``cKDTree(xyz)``;
+    ``query``: the (C, ≥ k + 1) distances and rows of the centres' nearest points, themselves
+    first, when already at hand).
 
     Gaussian weights exp(−d²/h²) with h = 0.75 s, s the local spacing (mean distance to
     the 6 nearest other points): a wider h (s, or the k-th neighbour's distance) rounds
@@ -73,7 +76,8 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     """
     xyz = as_points("xyz", xyz)
     at = xyz if centres is None else xyz[centres]
-    dist, idx = (cKDTree(xyz) if tree is None else tree).query(at, k=k + 1)
+    dist, idx = (cKDTree(xyz) if tree is None else tree).query(at, k=k + 1) if query is None else query
+    dist, idx = dist[:, :k + 1], idx[:, :k + 1]
     rel = xyz[idx] - at[:, None]
     spacing = dist[:, 1:7].mean(1)
     w = np.exp(-(dist / np.maximum(0.75 * spacing, np.finfo(np.float64).tiny)[:, None]) ** 2)
@@ -85,11 +89,11 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     lhs += 1e-12 * np.trace(lhs, axis1=1, axis2=2)[:, None, None] * np.eye(6)
     rhs = np.einsum("nk,nki,nk->ni", w, a, np.einsum("nkd,nd->nk", rel, normal))
     coeffs = np.linalg.solve(lhs, rhs[..., None])[..., 0]
-    return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing, idx[:, 1:])
+    return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing)
 
 
 def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH,
-                       support: bool = SUPPORT) -> FloatArray:
+                       support: int = SUPPORT) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
     same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
     and r = s/2 p's sampling radius (about its Voronoi cell's): q is pulled toward p to
@@ -98,12 +102,13 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     extrapolated past a sharp edge would otherwise fling points off it), and last pulled
     back to within ``reach``·s of p: next to sharp edges and thin walls the quadric is
     wrong and the projected point leaves the surface (those points set the Hausdorff
-    distance on 4 of the 21 PU-GAN test meshes). With ``support``, the tangential offset
-    is first cut back to the extent, in its direction, of the convex hull of p and its k
-    neighbours in p's tangent plane: a point moved away from every
+    distance on 4 of the 21 PU-GAN test meshes). With ``support`` > 0, the tangential
+    offset is first cut back to the extent, in its direction, of the convex hull of p and
+    its ``support`` nearest inputs in p's tangent plane: a point moved away from every
     neighbour of p — past a rim, a tip or a thin wall's edge, where nothing says that the
-    surface goes on — lands back on p's boundary. Otherwise the tangential position is the
-    model's. Returned unchanged when N ≤ k.
+    surface goes on — lands back on p's boundary. A hull of twice the fit's k spans the
+    holes of randomly sampled inputs, where a point moving into the hole fills it usefully.
+    Otherwise the tangential position is the model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if len(xyz) <= k or len(new) == 0:
@@ -114,15 +119,17 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         block = new[start:start + _BLOCK]
         _, nearest = tree.query(block)
         centres, row = np.unique(nearest, return_inverse=True)
-        fit = mls_fit(xyz, k=k, centres=centres, tree=tree)
+        dist, idx = tree.query(xyz[centres], k=min(max(k, support), len(xyz) - 1) + 1)  # fit and hull
+        fit = mls_fit(xyz, k=k, centres=centres, query=(dist, idx))
         anchor = xyz[nearest]
         rel = block - anchor
         limit = fit.radius[row]
         rel = _shorten(rel, limit)
         t1, t2, normal = fit.t1[row], fit.t2[row], fit.normal[row]
         u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
-        if support:
-            keep = _supported(xyz[fit.neighbours[row]] - anchor[:, None], t1, t2, u, v)
+        if support > 0:
+            hull = xyz[idx[:, 1:support + 1]] - xyz[centres][:, None]  # per centre, then per new point
+            keep = _supported(np.einsum("ckd,cd->ck", hull, fit.t1)[row], np.einsum("ckd,cd->ck", hull, fit.t2)[row], u, v)
             rel -= ((1 - keep) * u)[:, None] * t1 + ((1 - keep) * v)[:, None] * t2
             u, v = keep * u, keep * v
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, normal)
@@ -131,28 +138,42 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     return out
 
 
-def _supported(neighbours: FloatArray, t1: FloatArray, t2: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
+def _supported(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
     """(M,) factor in [0, 1] that brings the tangential offsets (M,) ``u, v`` inside the
-    convex hull of the anchor and ``neighbours: (M, K, 3)`` (offsets from each anchor)
-    projected on the anchor's tangents ``t1, t2: (M, 3)``. The hull's extent along the ray
+    convex hull of the anchor (the origin) and its neighbours at tangent-plane coordinates
+    ``a_u, a_v: (M, K)``. The hull's extent along the ray
     from the anchor through (u, v) is the farthest crossing of that ray with a segment
-    between two neighbours (the anchor is in the set, so the ray starts inside)."""
+    between two neighbours (the anchor is in the set, so the ray starts inside).
+
+    Every such crossing is a lower bound on the extent, so the rows where the segment
+    between the two neighbours nearest in angle on either side of the ray already reaches
+    past the offset (inside the surface, nearly all) keep it without the O(K²) search."""
     tiny = np.finfo(np.float64).tiny
     length = np.hypot(u, v)
     du, dv = u / np.maximum(length, tiny), v / np.maximum(length, tiny)
-    a_u, a_v = np.einsum("mkd,md->mk", neighbours, t1), np.einsum("mkd,md->mk", neighbours, t2)
-    extent = np.zeros(len(u))
-    for i in range(neighbours.shape[1] - 1):
+    ahead = a_u * du[:, None] + a_v * dv[:, None]  # along the ray
+    side = a_v * du[:, None] - a_u * dv[:, None]  # across it, > 0 on its left
+    angle = np.arctan2(side, ahead)
+    left = np.where(angle > 0, angle, np.inf).argmin(axis=1)[:, None]
+    right = np.where(angle < 0, -angle, np.inf).argmin(axis=1)[:, None]
+    a_l, s_l, g_l = (np.take_along_axis(x, left, axis=1)[:, 0] for x in (ahead, side, angle))
+    a_r, s_r, g_r = (np.take_along_axis(x, right, axis=1)[:, 0] for x in (ahead, side, angle))
+    straddle = (g_l > 0) & (g_r < 0) & (g_l - g_r < np.pi)  # both sides found, the pair's segment crosses ahead
+    near = (s_l * a_r - a_l * s_r) / np.where(straddle, s_l - s_r, 1.0)
+    keep = np.ones(len(u))
+    hard = np.flatnonzero(~(straddle & (near >= length)))
+    extent = np.zeros(len(hard))
+    a_u, a_v, du, dv = a_u[hard], a_v[hard], du[hard, None], dv[hard, None]
+    for i in range(a_u.shape[1] - 1):
         seg_u, seg_v = a_u[:, i + 1:] - a_u[:, i:i + 1], a_v[:, i + 1:] - a_v[:, i:i + 1]
-        den = du[:, None] * seg_v - dv[:, None] * seg_u
+        den = du * seg_v - dv * seg_u
         safe = np.where(den == 0, 1.0, den)
         along = (a_u[:, i:i + 1] * seg_v - a_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
-        at = (a_u[:, i:i + 1] * dv[:, None] - a_v[:, i:i + 1] * du[:, None]) / safe  # segment parameter
+        at = (a_u[:, i:i + 1] * dv - a_v[:, i:i + 1] * du) / safe  # segment parameter
         crossing = (den != 0) & (at >= 0) & (at <= 1) & (along >= 0)
         extent = np.maximum(extent, np.where(crossing, along, 0.0).max(axis=1))
-    keep = np.ones(len(u))
-    outside = extent < length
-    keep[outside] = extent[outside] / length[outside]
+    outside = extent < length[hard]
+    keep[hard[outside]] = extent[outside] / length[hard][outside]
     return keep
 
 
