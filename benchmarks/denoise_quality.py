@@ -5,7 +5,9 @@ Protocol (``pcstream.synth.make_case``, unit-sphere frame): the 21 PU-GAN test m
 1 %, 2 % of the diagonal, σ = 1 % + 5 % outliers, σ = 0.05 (absolute) + 5 % outliers,
 seeds 0-2. Methods: the noisy input, SOR with Open3D's tutorial (20, 2.0) and PCL's
 tutorial (50, 1.0) settings, radius outlier removal (radius 5 × the median
-nearest-neighbour distance, 8 points: the stage default), TPDn, and oracles that drop the
+nearest-neighbour distance, 8 points: the stage default), TPDn, TPDn's ranking at SOR
+(50, 1.0)'s removal (``tpdn@sor50/1.0``: as many points as SOR drops, those of highest TPDn
+score; is TPDn's choice of points better than SOR's at equal count?), and oracles that drop the
 points truly farthest from the mesh: as many as TPDn drops, as many as SOR (50, 1.0) drops,
 and 3 % (what the retention target allows at σ = 1 %): the best P2F any subset of that
 size reaches, so a method's gap to its oracle is its selection's fault and the 3 % oracle
@@ -61,14 +63,25 @@ TABLE1 = ROOT / "benchmarks" / "results" / "denoise_table1.json"
 R = TypeVar("R")
 
 
+def drop_largest(values: np.ndarray, count: int) -> np.ndarray:
+    """(N,) keep mask without the ``count`` points of largest ``values`` ((N,); ties: the later go first)."""
+    keep = np.ones(len(values), dtype=bool)
+    keep[np.argsort(values, kind="stable")[len(values) - count:]] = False
+    return keep
+
+
 def methods(xyz: np.ndarray) -> dict[str, np.ndarray]:
-    """Keep masks of every method on one input."""
+    """Keep masks of every method on one input; ``tpdn@sor50/1.0`` drops as many points as
+    SOR (50, 1.0), those of highest TPDn score: TPDn's ranking at SOR's removal."""
     spacing = reference_spacing(xyz)
+    sor50 = sor(xyz, k=50, std_ratio=1.0)
+    tpdn = denoise(xyz)
     return {"input": np.ones(len(xyz), dtype=bool),
             "sor20/2.0": sor(xyz, k=20, std_ratio=2.0),
-            "sor50/1.0": sor(xyz, k=50, std_ratio=1.0),
+            "sor50/1.0": sor50,
             "radius5s/8": radius_outlier(xyz, radius=5 * spacing, min_points=8),
-            "tpdn": denoise(xyz).keep}
+            "tpdn": tpdn.keep,
+            "tpdn@sor50/1.0": drop_largest(tpdn.scores, int((~sor50).sum()))}
 
 
 def oracles(case: synth.SynthCase, masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -76,15 +89,10 @@ def oracles(case: synth.SynthCase, masks: dict[str, np.ndarray]) -> dict[str, np
     truly farthest from the mesh, as many as TPDn (``oracle@tpdn``) and SOR (50, 1.0)
     (``oracle@sor50/1.0``) drop, and 3 % of the input (``oracle@3%``: the most any method may
     drop of σ = 1 % points and keep the retention target)."""
-    order = np.argsort(metrics.p2f_distances(case.input_points, case.mesh), kind="stable")
+    distance = metrics.p2f_distances(case.input_points, case.mesh)
     counts = {"oracle@tpdn": int((~masks["tpdn"]).sum()), "oracle@sor50/1.0": int((~masks["sor50/1.0"]).sum()),
-              "oracle@3%": int(np.ceil(0.03 * len(order)))}
-    out = {}
-    for name, drop in counts.items():
-        keep = np.ones(len(order), bool)
-        keep[order[len(order) - drop:]] = False
-        out[name] = keep
-    return out
+              "oracle@3%": int(np.ceil(0.03 * len(distance)))}
+    return {name: drop_largest(distance, drop) for name, drop in counts.items()}
 
 
 def score(case: synth.SynthCase, keep: np.ndarray) -> dict[str, float]:
@@ -151,11 +159,11 @@ def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: l
 
 def print_table(summary: dict[str, Any]) -> None:
     keys = ("removed", "recall", "recall_far", "retention", "cd", "p2f_mean", "p2f_p95")
-    print(f"{'level':28} {'method':11} " + " ".join(f"{k:>10}" for k in keys))
+    print(f"{'level':28} {'method':16} " + " ".join(f"{k:>10}" for k in keys))
     for level, by_method in summary.items():
         for method, vals in by_method.items():
             cells = " ".join(f"{'-':>10}" if vals[k] is None else f"{vals[k]:10.5f}" for k in keys)
-            print(f"{level:28} {method:11} {cells}")
+            print(f"{level:28} {method:16} {cells}")
 
 
 def _table1_rows(name: str, size: int, seeds: list[int],
