@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial import ConvexHull
 
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
-from pcstream.upsample.surface import REACH, mls_fit, project_to_surface
+from pcstream.upsample.surface import REACH, _supported, mls_fit, project_to_surface
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -89,6 +90,8 @@ def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():
         np.testing.assert_allclose(out[1], [0.0, 0.5, 0.0], atol=1e-12)  # its extent that way is 0: back onto p
         np.testing.assert_allclose(out[2:], new[2:], atol=1e-12)
     np.testing.assert_allclose(project_to_surface(xyz, new, support=0), new, atol=1e-12)
+    with pytest.raises(ValueError, match="support"):
+        project_to_surface(xyz, new, support=-1)
 
 
 def test_a_wider_support_hull_spans_a_hole_that_a_narrow_one_does_not():
@@ -103,6 +106,32 @@ def test_a_wider_support_hull_spans_a_hole_that_a_narrow_one_does_not():
     wide = project_to_surface(xyz, into[None], support=32)[0]
     assert 0.0 < p[0] - narrow[0] < 0.015  # the chord between its 16 nearest rim points stops it
     np.testing.assert_allclose(wide, into, atol=1e-12)  # the 32 nearest reach farther round the rim: kept
+
+
+def _hull_extent(points: np.ndarray, direction: np.ndarray) -> float:
+    """How far the ray from the origin along unit ``direction`` stays inside the convex hull
+    of the origin and (K, 2) ``points``: the least positive crossing of its facet lines."""
+    hull = ConvexHull(np.vstack([[0.0, 0.0], points]))
+    normals, offsets = hull.equations[:, :2], hull.equations[:, 2]  # n·x + c <= 0 inside
+    rate = normals @ direction
+    ahead = rate > 1e-15
+    return float(np.min(-offsets[ahead] / rate[ahead])) if ahead.any() else np.inf
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.integers(6, 40), st.floats(0.0, 2.0), st.booleans())
+def test_support_factor_equals_the_convex_hull_extent(seed, k, reach, one_sided):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(k, 2))
+    if one_sided:  # the anchor on the rim: every neighbour in one half-plane
+        points[:, 0] = np.abs(points[:, 0]) + 1e-3
+    angles = rng.uniform(0, 2 * np.pi, 32)
+    lengths = reach * rng.random(32) + 1e-3
+    u, v = lengths * np.cos(angles), lengths * np.sin(angles)
+    factor = _supported(np.tile(points[:, 0], (32, 1)), np.tile(points[:, 1], (32, 1)), u, v)
+    for f, a, length in zip(factor, angles, lengths):
+        extent = _hull_extent(points, np.array([np.cos(a), np.sin(a)]))
+        assert f == pytest.approx(min(1.0, extent / length), rel=1e-9, abs=1e-9)  # the hull's own round-off
 
 
 @settings(max_examples=10, deadline=None)

@@ -111,6 +111,8 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     Otherwise the tangential position is the model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
+    if support < 0:
+        raise ValueError(f"support: expected 0 (no bound) or a number of inputs, got {support}")
     if len(xyz) <= k or len(new) == 0:
         return new.copy()
     tree = cKDTree(xyz)
