@@ -121,7 +121,8 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         block = new[start:start + _BLOCK]
         _, nearest = tree.query(block)
         centres, row = np.unique(nearest, return_inverse=True)
-        dist, idx = tree.query(xyz[centres], k=min(max(k, support), len(xyz) - 1) + 1)  # fit and hull
+        at = xyz[centres]
+        dist, idx = tree.query(at, k=min(max(k, support), len(xyz) - 1) + 1)  # fit and hull
         fit = mls_fit(xyz, k=k, centres=centres, query=(dist, idx))
         anchor = xyz[nearest]
         rel = block - anchor
@@ -130,7 +131,7 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         t1, t2, normal = fit.t1[row], fit.t2[row], fit.normal[row]
         u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
         if support > 0:
-            hull = xyz[idx[:, 1:support + 1]] - xyz[centres][:, None]  # per centre, then per new point
+            hull = xyz[idx[:, 1:support + 1]] - at[:, None]  # per centre, then per new point
             keep = _supported(np.einsum("ckd,cd->ck", hull, fit.t1)[row], np.einsum("ckd,cd->ck", hull, fit.t2)[row], u, v)
             rel -= ((1 - keep) * u)[:, None] * t1 + ((1 - keep) * v)[:, None] * t2
             u, v = keep * u, keep * v
