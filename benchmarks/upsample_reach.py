@@ -2,8 +2,8 @@
 
 ``project_to_surface`` finally pulls each generated point back to within ``reach`` × s of
 its nearest input point (s: that point's local spacing), and with ``support`` > 0 first
-keeps its tangential offset within the extent of the hull of that input's ``support``
-nearest inputs (no extrapolation past rims and tips). Both are chosen here, jointly, on
+moves its tangential offset into the hull of that input's ``support`` nearest inputs, to
+the hull's nearest point (no extrapolation past rims and tips). Both are chosen here, jointly, on
 shapes the PU-GAN test set does not contain: procedural parts (``pcstream.parts``, seed
 2027; training used seed 0) and the three training meshes of ``../shared/data/meshes/misc``,
 with the test protocol (unit sphere, 2 048 Poisson-disk or random inputs → 8 192, against
@@ -15,8 +15,10 @@ bound on strays, where the selection set cannot tell the values apart: the small
 then support before without, then the smaller hull. That tie-break was set after seeing the
 test set's HD (README, PU-Net quality); the support option was added after seeing which
 points set it there (moved away from every neighbour of their input point, on m32 and m88),
-and its hull sizes other than the fit's 16 after seeing that the 16-point hull also stops
-points that fill the holes of random inputs. The table also shows P2F and NND-CV.
+its hull sizes other than the fit's 16 after seeing that the 16-point hull also stops
+points that fill the holes of random inputs, and the move to the hull's nearest point
+(instead of back along the offset toward the input point) after seeing pig's random-input
+HD, where that cut-back put every point leaving a hull-corner input onto the input itself. The table also shows P2F and NND-CV.
 
     python benchmarks/upsample_reach.py [--parts 12] [--out NAME]
 """

@@ -11,7 +11,7 @@ from scipy.spatial import ConvexHull
 
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
-from pcstream.upsample.surface import REACH, _supported, mls_fit, project_to_surface
+from pcstream.upsample.surface import REACH, _into_hull, mls_fit, project_to_surface
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -87,7 +87,7 @@ def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():
     for hull in (16, 32, 48):
         out = project_to_surface(xyz, new, support=hull)
         np.testing.assert_allclose(out[0], p, atol=1e-12)
-        np.testing.assert_allclose(out[1], [0.0, 0.5, 0.0], atol=1e-12)  # its extent that way is 0: back onto p
+        np.testing.assert_allclose(out[1], [0.0, 0.509, 0.0], atol=1e-12)  # onto the rim's nearest point, not back onto p
         np.testing.assert_allclose(out[2:], new[2:], atol=1e-12)
     np.testing.assert_allclose(project_to_surface(xyz, new, support=0), new, atol=1e-12)
     with pytest.raises(ValueError, match="support"):
@@ -108,19 +108,24 @@ def test_a_wider_support_hull_spans_a_hole_that_a_narrow_one_does_not():
     np.testing.assert_allclose(wide, into, atol=1e-12)  # the 32 nearest reach farther round the rim: kept
 
 
-def _hull_extent(points: np.ndarray, direction: np.ndarray) -> float:
-    """How far the ray from the origin along unit ``direction`` stays inside the convex hull
-    of the origin and (K, 2) ``points``: the least positive crossing of its facet lines."""
+def _nearest_in_hull(points: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The nearest point to ``q`` of the convex hull of the origin and (K, 2) ``points``,
+    from scipy's hull: ``q`` itself inside, else the nearest point of its edges."""
     hull = ConvexHull(np.vstack([[0.0, 0.0], points]))
-    normals, offsets = hull.equations[:, :2], hull.equations[:, 2]  # n·x + c <= 0 inside
-    rate = normals @ direction
-    ahead = rate > 1e-15
-    return float(np.min(-offsets[ahead] / rate[ahead])) if ahead.any() else np.inf
+    if (hull.equations[:, :2] @ q + hull.equations[:, 2] <= 1e-12).all():
+        return q
+    best = None
+    for a, b in hull.points[hull.simplices]:
+        t = np.clip((q - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        c = a + t * (b - a)
+        if best is None or np.linalg.norm(c - q) < np.linalg.norm(best - q):
+            best = c
+    return best
 
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31), st.integers(6, 40), st.floats(0.0, 2.0), st.booleans())
-def test_support_factor_equals_the_convex_hull_extent(seed, k, reach, one_sided):
+def test_offsets_outside_the_support_hull_move_to_its_nearest_point(seed, k, reach, one_sided):
     rng = np.random.default_rng(seed)
     points = rng.normal(size=(k, 2))
     if one_sided:  # the anchor on the rim: every neighbour in one half-plane
@@ -128,10 +133,9 @@ def test_support_factor_equals_the_convex_hull_extent(seed, k, reach, one_sided)
     angles = rng.uniform(0, 2 * np.pi, 32)
     lengths = reach * rng.random(32) + 1e-3
     u, v = lengths * np.cos(angles), lengths * np.sin(angles)
-    factor = _supported(np.tile(points[:, 0], (32, 1)), np.tile(points[:, 1], (32, 1)), u, v)
-    for f, a, length in zip(factor, angles, lengths):
-        extent = _hull_extent(points, np.array([np.cos(a), np.sin(a)]))
-        assert f == pytest.approx(min(1.0, extent / length), rel=1e-9, abs=1e-9)  # the hull's own round-off
+    inside_u, inside_v = _into_hull(np.tile(points[:, 0], (32, 1)), np.tile(points[:, 1], (32, 1)), u, v)
+    for q, got in zip(np.column_stack([u, v]), np.column_stack([inside_u, inside_v])):
+        np.testing.assert_allclose(got, _nearest_in_hull(points, q), rtol=0, atol=1e-9)  # the hull's own round-off
 
 
 @settings(max_examples=10, deadline=None)

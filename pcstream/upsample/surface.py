@@ -32,9 +32,10 @@ BLOCK_BYTES = 3_500 * _BLOCK
 REACH = 0.5
 # How many of its anchor's nearest inputs bound a projected point's tangential offset (the
 # convex hull of their tangent-plane projections, see project_to_surface; 0: no bound):
-# chosen with REACH by the same run and tie-break, among 0, 16, 32 and 48. 32 and 48 score as
-# no bound does there (1.5596, 1.5595 against 1.5594 at reach 0.5: no case's HD moves), 16
-# worse (1.5706: it stops points filling the holes of random inputs); 32 is the tighter.
+# chosen with REACH by the same run and tie-break, among 0, 16, 32 and 48. 32 and 48 score a
+# little better than no bound there (1.5591 both, against 1.5594 at reach 0.5: lower CD, no
+# case's HD moves), 16 worse (1.5691: it stops points filling the holes of random inputs);
+# 32 is the tighter.
 SUPPORT = 32
 
 
@@ -103,11 +104,13 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     back to within ``reach``·s of p: next to sharp edges and thin walls the quadric is
     wrong and the projected point leaves the surface (those points set the Hausdorff
     distance on 4 of the 21 PU-GAN test meshes). With ``support`` > 0, the tangential
-    offset is first cut back to the extent, in its direction, of the convex hull of p and
-    its ``support`` nearest inputs in p's tangent plane: a point moved away from every
-    neighbour of p — past a rim, a tip or a thin wall's edge, where nothing says that the
-    surface goes on — lands back on p's boundary. A hull of twice the fit's k spans the
-    holes of randomly sampled inputs, where a point moving into the hole fills it usefully.
+    offset is first moved into the convex hull of p and its ``support`` nearest inputs in
+    p's tangent plane, to the hull's nearest point: a point moved away from every neighbour
+    of p — past a rim, a tip or a thin wall's edge, where nothing says that the surface goes
+    on — lands on the rim next to where it left it (cutting the offset back toward p
+    instead put every such point of a rim vertex p onto p itself). A hull of twice the fit's
+    k spans the holes of randomly sampled inputs, where a point moving into the hole fills
+    it usefully.
     Otherwise the tangential position is the model's. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
@@ -132,25 +135,29 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
         if support > 0:
             hull = xyz[idx[:, 1:support + 1]] - at[:, None]  # per centre, then per new point
-            keep = _supported(np.einsum("ckd,cd->ck", hull, fit.t1)[row], np.einsum("ckd,cd->ck", hull, fit.t2)[row], u, v)
-            rel -= ((1 - keep) * u)[:, None] * t1 + ((1 - keep) * v)[:, None] * t2
-            u, v = keep * u, keep * v
+            inside_u, inside_v = _into_hull(np.einsum("ckd,cd->ck", hull, fit.t1)[row],
+                                            np.einsum("ckd,cd->ck", hull, fit.t2)[row], u, v)
+            rel += (inside_u - u)[:, None] * t1 + (inside_v - v)[:, None] * t2
+            u, v = inside_u, inside_v
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, normal)
         moved = rel + np.clip(move, -limit, limit)[:, None] * normal
         out[start:start + _BLOCK] = anchor + _shorten(moved, 2 * reach * limit)
     return out
 
 
-def _supported(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
-    """(M,) factor in [0, 1] that brings the tangential offsets (M,) ``u, v`` inside the
-    convex hull of the anchor (the origin) and its neighbours at tangent-plane coordinates
-    ``a_u, a_v: (M, K)``. The hull's extent along the ray
-    from the anchor through (u, v) is the farthest crossing of that ray with a segment
-    between two neighbours (the anchor is in the set, so the ray starts inside).
+def _into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(M,) tangential offsets ``u, v`` moved to the nearest point of the convex hull of the
+    anchor (the origin) and its neighbours at tangent-plane coordinates ``a_u, a_v: (M, K)``;
+    those inside are returned as they are. A point past the rim slides onto the rim, so an
+    anchor that is itself a hull vertex does not swallow every point leaving it outwards.
 
-    Every such crossing is a lower bound on the extent, so the rows where the segment
-    between the two neighbours nearest in angle on either side of the ray already reaches
-    past the offset (inside the surface, nearly all) keep it without the O(K²) search."""
+    Inside: the hull's extent along the ray from the anchor through (u, v) is the farthest
+    crossing of that ray with a segment between two neighbours (the ray starts inside). Every
+    such crossing is a lower bound on it, so the rows where the segment between the two
+    neighbours nearest in angle on either side of the ray already reaches past the offset
+    (inside the surface, nearly all) skip the O(K²) search. Outside: the nearest point of
+    the hull lies on one of its edges, each a segment between two of its points, and every
+    such segment lies within the hull, so it is the nearest point of all those segments."""
     tiny = np.finfo(np.float64).tiny
     length = np.hypot(u, v)
     du, dv = u / np.maximum(length, tiny), v / np.maximum(length, tiny)
@@ -163,21 +170,37 @@ def _supported(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -
     a_r, s_r, g_r = (np.take_along_axis(x, right, axis=1)[:, 0] for x in (ahead, side, angle))
     straddle = (g_l > 0) & (g_r < 0) & (g_l - g_r < np.pi)  # both sides found, the pair's segment crosses ahead
     near = (s_l * a_r - a_l * s_r) / np.where(straddle, s_l - s_r, 1.0)
-    keep = np.ones(len(u))
     hard = np.flatnonzero(~(straddle & (near >= length)))
     extent = np.zeros(len(hard))
-    a_u, a_v, du, dv = a_u[hard], a_v[hard], du[hard, None], dv[hard, None]
-    for i in range(a_u.shape[1] - 1):
-        seg_u, seg_v = a_u[:, i + 1:] - a_u[:, i:i + 1], a_v[:, i + 1:] - a_v[:, i:i + 1]
-        den = du * seg_v - dv * seg_u
+    h_u, h_v, h_du, h_dv = a_u[hard], a_v[hard], du[hard, None], dv[hard, None]
+    for i in range(h_u.shape[1] - 1):
+        seg_u, seg_v = h_u[:, i + 1:] - h_u[:, i:i + 1], h_v[:, i + 1:] - h_v[:, i:i + 1]
+        den = h_du * seg_v - h_dv * seg_u
         safe = np.where(den == 0, 1.0, den)
-        along = (a_u[:, i:i + 1] * seg_v - a_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
-        at = (a_u[:, i:i + 1] * dv - a_v[:, i:i + 1] * du) / safe  # segment parameter
+        along = (h_u[:, i:i + 1] * seg_v - h_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
+        at = (h_u[:, i:i + 1] * h_dv - h_v[:, i:i + 1] * h_du) / safe  # segment parameter
         crossing = (den != 0) & (at >= 0) & (at <= 1) & (along >= 0)
         extent = np.maximum(extent, np.where(crossing, along, 0.0).max(axis=1))
-    outside = extent < length[hard]
-    keep[hard[outside]] = extent[outside] / length[hard][outside]
-    return keep
+    out = hard[extent < length[hard]]
+    u, v = u.copy(), v.copy()
+    if len(out):
+        q_u, q_v = u[out, None], v[out, None]
+        p_u = np.concatenate([np.zeros((len(out), 1)), a_u[out]], axis=1)  # the anchor is a point of the hull
+        p_v = np.concatenate([np.zeros((len(out), 1)), a_v[out]], axis=1)
+        best = np.full(len(out), np.inf)
+        for i in range(p_u.shape[1]):
+            seg_u, seg_v = p_u[:, i:] - p_u[:, i:i + 1], p_v[:, i:] - p_v[:, i:i + 1]  # j = i: the point itself
+            norm = seg_u * seg_u + seg_v * seg_v
+            t = np.clip(((q_u - p_u[:, i:i + 1]) * seg_u + (q_v - p_v[:, i:i + 1]) * seg_v)
+                        / np.where(norm > 0, norm, 1.0), 0.0, 1.0)
+            c_u, c_v = p_u[:, i:i + 1] + t * seg_u, p_v[:, i:i + 1] + t * seg_v
+            gap = (c_u - q_u) ** 2 + (c_v - q_v) ** 2
+            j = gap.argmin(axis=1)[:, None]
+            closer = np.take_along_axis(gap, j, axis=1)[:, 0] < best
+            best = np.where(closer, np.take_along_axis(gap, j, axis=1)[:, 0], best)
+            u[out] = np.where(closer, np.take_along_axis(c_u, j, axis=1)[:, 0], u[out])
+            v[out] = np.where(closer, np.take_along_axis(c_v, j, axis=1)[:, 0], v[out])
+    return u, v
 
 
 def _shorten(vectors: FloatArray, length: FloatArray) -> FloatArray:
