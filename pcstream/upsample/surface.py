@@ -187,7 +187,7 @@ def _into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -
         q_u, q_v = u[out, None], v[out, None]
         p_u = np.concatenate([np.zeros((len(out), 1)), a_u[out]], axis=1)  # the anchor is a point of the hull
         p_v = np.concatenate([np.zeros((len(out), 1)), a_v[out]], axis=1)
-        best = np.full(len(out), np.inf)
+        best, best_u, best_v = np.full(len(out), np.inf), u[out], v[out]
         for i in range(p_u.shape[1]):
             seg_u, seg_v = p_u[:, i:] - p_u[:, i:i + 1], p_v[:, i:] - p_v[:, i:i + 1]  # j = i: the point itself
             norm = seg_u * seg_u + seg_v * seg_v
@@ -196,10 +196,12 @@ def _into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -
             c_u, c_v = p_u[:, i:i + 1] + t * seg_u, p_v[:, i:i + 1] + t * seg_v
             gap = (c_u - q_u) ** 2 + (c_v - q_v) ** 2
             j = gap.argmin(axis=1)[:, None]
-            closer = np.take_along_axis(gap, j, axis=1)[:, 0] < best
-            best = np.where(closer, np.take_along_axis(gap, j, axis=1)[:, 0], best)
-            u[out] = np.where(closer, np.take_along_axis(c_u, j, axis=1)[:, 0], u[out])
-            v[out] = np.where(closer, np.take_along_axis(c_v, j, axis=1)[:, 0], v[out])
+            nearest = np.take_along_axis(gap, j, axis=1)[:, 0]
+            closer = nearest < best
+            best = np.where(closer, nearest, best)
+            best_u = np.where(closer, np.take_along_axis(c_u, j, axis=1)[:, 0], best_u)
+            best_v = np.where(closer, np.take_along_axis(c_v, j, axis=1)[:, 0], best_v)
+        u[out], v[out] = best_u, best_v
     return u, v
 
 
