@@ -1,6 +1,7 @@
 """Projection of new points onto the input's local MLS surface (PU-Net's ``refine`` step)."""
 from __future__ import annotations
 
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,8 @@ from scipy.spatial import ConvexHull
 
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
-from pcstream.upsample.surface import REACH, _into_hull, mls_fit, project_to_surface
+from pcstream.upsample import surface
+from pcstream.upsample.surface import BLOCK_BYTES, REACH, _into_hull, mls_fit, project_to_surface
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -136,6 +138,36 @@ def test_offsets_outside_the_support_hull_move_to_its_nearest_point(seed, k, rea
     inside_u, inside_v = _into_hull(np.tile(points[:, 0], (32, 1)), np.tile(points[:, 1], (32, 1)), u, v)
     for q, got in zip(np.column_stack([u, v]), np.column_stack([inside_u, inside_v])):
         np.testing.assert_allclose(got, _nearest_in_hull(points, q), rtol=0, atol=1e-9)  # the hull's own round-off
+
+
+def thin_curve(n: int, seed: int) -> np.ndarray:
+    """A helix with 1e-4 of scatter: its tangent-plane hulls are slivers, so nearly every
+    offset leaves its hull and takes the exact search."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.random(n)) * 20
+    return np.column_stack([np.cos(t), np.sin(t), 0.05 * t]) + rng.normal(scale=1e-4, size=(n, 3))
+
+
+def test_the_exact_hull_search_gives_the_same_points_in_any_row_chunks(monkeypatch):
+    xyz = thin_curve(3000, 5)
+    rng = np.random.default_rng(6)
+    new = xyz[rng.integers(len(xyz), size=2000)] + rng.normal(scale=2e-3, size=(2000, 3))
+    whole = project_to_surface(xyz, new)
+    monkeypatch.setattr(surface, "_EXACT_ROWS", 7)
+    np.testing.assert_array_equal(project_to_surface(xyz, new), whole)
+
+
+def test_a_projection_block_stays_within_block_bytes_when_every_offset_leaves_its_hull():
+    xyz = thin_curve(20_000, 0)
+    rng = np.random.default_rng(0)
+    new = xyz[rng.integers(len(xyz), size=surface._BLOCK)] + rng.normal(scale=2e-3, size=(surface._BLOCK, 3))
+    tracemalloc.start()
+    try:
+        project_to_surface(xyz, new)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak <= BLOCK_BYTES  # the engine budgets a projecting thread by it
 
 
 @settings(max_examples=10, deadline=None)

@@ -21,9 +21,12 @@ __all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPP
 # New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
 # (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
 # plane, one crossing step's (SUPPORT,) rows) peak at 3.2 kB a point (tracemalloc, 8 192 new
-# points about 20 000 inputs; 2.5 kB without support): ~29 MB a block whatever the cloud.
+# points about 20 000 inputs; 2.5 kB without support), also on a thin curve where nearly
+# every offset leaves its hull (the exact searches run _EXACT_ROWS rows at a time; all
+# rows at once peaked at 6.0 kB): ~29 MB a block whatever the cloud.
 _BLOCK = 8_192
 BLOCK_BYTES = 3_500 * _BLOCK
+_EXACT_ROWS = 1_024  # rows per pass of the O(K²) hull searches: their (rows, K) temporaries stay small
 # Largest distance of a projected point from its nearest input point, in units of that
 # point's local spacing: chosen by benchmarks/upsample_reach.py on shapes outside the test
 # set (procedural parts and the training meshes; results/upsample_reach.json): the score
@@ -171,17 +174,28 @@ def _into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -
     straddle = (g_l > 0) & (g_r < 0) & (g_l - g_r < np.pi)  # both sides found, the pair's segment crosses ahead
     near = (s_l * a_r - a_l * s_r) / np.where(straddle, s_l - s_r, 1.0)
     hard = np.flatnonzero(~(straddle & (near >= length)))
-    extent = np.zeros(len(hard))
-    h_u, h_v, h_du, h_dv = a_u[hard], a_v[hard], du[hard, None], dv[hard, None]
-    for i in range(h_u.shape[1] - 1):
-        seg_u, seg_v = h_u[:, i + 1:] - h_u[:, i:i + 1], h_v[:, i + 1:] - h_v[:, i:i + 1]
-        den = h_du * seg_v - h_dv * seg_u
+    u, v = u.copy(), v.copy()
+    for start in range(0, len(hard), _EXACT_ROWS):
+        rows = hard[start:start + _EXACT_ROWS]
+        u[rows], v[rows] = _exact_into_hull(a_u[rows], a_v[rows], u[rows], v[rows])
+    return u, v
+
+
+def _exact_into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`_into_hull` by the O(K²) searches alone, for (R, K) ``a_u, a_v`` and (R,) ``u, v``."""
+    tiny = np.finfo(np.float64).tiny
+    length = np.hypot(u, v)
+    du, dv = (u / np.maximum(length, tiny))[:, None], (v / np.maximum(length, tiny))[:, None]
+    extent = np.zeros(len(u))
+    for i in range(a_u.shape[1] - 1):
+        seg_u, seg_v = a_u[:, i + 1:] - a_u[:, i:i + 1], a_v[:, i + 1:] - a_v[:, i:i + 1]
+        den = du * seg_v - dv * seg_u
         safe = np.where(den == 0, 1.0, den)
-        along = (h_u[:, i:i + 1] * seg_v - h_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
-        at = (h_u[:, i:i + 1] * h_dv - h_v[:, i:i + 1] * h_du) / safe  # segment parameter
+        along = (a_u[:, i:i + 1] * seg_v - a_v[:, i:i + 1] * seg_u) / safe  # ray parameter at the crossing
+        at = (a_u[:, i:i + 1] * dv - a_v[:, i:i + 1] * du) / safe  # segment parameter
         crossing = (den != 0) & (at >= 0) & (at <= 1) & (along >= 0)
         extent = np.maximum(extent, np.where(crossing, along, 0.0).max(axis=1))
-    out = hard[extent < length[hard]]
+    out = np.flatnonzero(extent < length)
     u, v = u.copy(), v.copy()
     if len(out):
         q_u, q_v = u[out, None], v[out, None]
