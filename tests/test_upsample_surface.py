@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import tracemalloc
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +139,16 @@ def test_offsets_outside_the_support_hull_move_to_its_nearest_point(seed, k, rea
     inside_u, inside_v = _into_hull(np.tile(points[:, 0], (32, 1)), np.tile(points[:, 1], (32, 1)), u, v)
     for q, got in zip(np.column_stack([u, v]), np.column_stack([inside_u, inside_v])):
         np.testing.assert_allclose(got, _nearest_in_hull(points, q), rtol=0, atol=1e-9)  # the hull's own round-off
+
+
+def test_duplicated_inputs_give_finite_points_without_a_warning():
+    rng = np.random.default_rng(7)
+    xyz = np.repeat(plane(40, 7), 10, axis=0)  # each point ten times: its local spacing is 0
+    new = xyz[rng.integers(len(xyz), size=300)] + rng.normal(scale=0.01, size=(300, 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = project_to_surface(xyz, new)
+    assert np.isfinite(out).all() and np.abs(out[:, 2]).max() < 1e-9
 
 
 def thin_curve(n: int, seed: int) -> np.ndarray:

@@ -84,7 +84,9 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     dist, idx = dist[:, :k + 1], idx[:, :k + 1]
     rel = xyz[idx] - at[:, None]
     spacing = dist[:, 1:7].mean(1)
-    w = np.exp(-(dist / np.maximum(0.75 * spacing, np.finfo(np.float64).tiny)[:, None]) ** 2)
+    # Capped at 30 widths, where the weight is already 0.0 in float64: a spacing of 0
+    # (duplicated points) would overflow the square.
+    w = np.exp(-np.minimum(dist / np.maximum(0.75 * spacing, np.finfo(np.float64).tiny)[:, None], 30.0) ** 2)
     centred = rel - np.einsum("nk,nkd->nd", w, rel)[:, None] / w.sum(1)[:, None, None]
     _, vecs = np.linalg.eigh(np.einsum("nk,nki,nkj->nij", w, centred, centred))
     t1, t2, normal = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
