@@ -7,6 +7,7 @@ test on a real scan.
 """
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ class Replicate(nn.Module):
         return x.repeat(1, self.ratio, 1)
 
 
-register(Upsampler(name="replicate-test", build=Replicate, ratio=4, patch_size=256, weights=None))
+register(Upsampler(name="replicate-test", build=Replicate, ratio=4, patch_size=256, weights=None, min_points=8))
 
 
 @pytest.fixture
@@ -231,6 +232,34 @@ def test_stage_declaration_and_run(replicate):
     ctx = StageContext(core=np.ones(2000, dtype=bool), spacing=0.02, options={"ratio": 2.0, **replicate})
     result = stage.run(cloud, {}, ctx)
     assert result.generated.shape == (2000, 3) and result.keep is None
+
+
+def test_pu_net_upsamples_its_smallest_patch_and_refuses_fewer_points_by_name():
+    assert upsample(sphere(24, 9)).shape == (96, 3)  # 24: levels of 24, 12, 6, 3 points, 3-NN from the last
+    for n in (8, 17, 23):
+        with pytest.raises(ValueError, match="punet needs at least 24 points"):
+            upsample(sphere(n, 9))
+
+
+@pytest.mark.parametrize("model,n", [("punet", 23), ("replicate-test", 7)])
+def test_a_tile_too_small_to_upsample_passes_through_with_a_warning(model, n, replicate, caplog):
+    options = {"ratio": 4.0, **(replicate if model == "replicate-test" else {})}
+    ctx = StageContext(core=np.ones(n, dtype=bool), spacing=0.1, options=options)
+    with caplog.at_level(logging.WARNING, logger="pcstream.upsample.stage"):
+        result = get_stage("punet").run(sphere(n, 10), {}, ctx)
+    assert result.generated.shape == (0, 3) and result.keep is None
+    assert f"a tile of {n} points" in caplog.text and "no points generated" in caplog.text
+
+
+def test_upsampling_a_file_of_fewer_points_than_a_patch_succeeds_and_says_so(tmp_path, capsys):
+    from pcstream.cli import main
+
+    xyz = sphere(20, 11) * 10 + [5000.0, 7000.0, 100.0]  # projected-looking metres
+    np.savetxt(tmp_path / "tiny.xyz", xyz, fmt="%.6f")
+    assert main(["upsample", str(tmp_path / "tiny.xyz"), "-o", str(tmp_path / "out.xyz"), "--scheduler", "sync"]) == 0
+    out = np.loadtxt(tmp_path / "out.xyz", skiprows=1, ndmin=2)[:, :3]  # "x y z" header
+    np.testing.assert_allclose(out[np.lexsort(out.T)], xyz[np.lexsort(xyz.T)], atol=1e-6)  # the input, nothing added
+    assert "a tile of 20 points with its halo, fewer than the 24 punet needs" in capsys.readouterr().err
 
 
 def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):

@@ -35,7 +35,7 @@ class Counting(torch.nn.Module):
         return x.repeat(1, self.ratio, 1)
 
 
-register(Upsampler(name="counting-test", build=Counting, ratio=4, patch_size=256, weights=None))
+register(Upsampler(name="counting-test", build=Counting, ratio=4, patch_size=256, weights=None, min_points=8))
 
 
 @pytest.fixture

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
 from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
-from pcstream.upsample.registry import build_model, get_upsampler
+from pcstream.upsample.registry import Upsampler, build_model, get_upsampler
 from pcstream.upsample.surface import project_to_surface
 
 if TYPE_CHECKING:
@@ -81,7 +81,7 @@ def load_model(weights: str, *, name: str = "punet", device: str = "cpu") -> nn.
 
 
 def _check(xyz: object, ratio: float, target_count: int | None, threads: int | None,
-           memory_mb: float, region: object) -> tuple[FloatArray, int, BoolArray | None]:
+           memory_mb: float, region: object, up: Upsampler) -> tuple[FloatArray, int, BoolArray | None]:
     xyz = as_points("xyz", xyz)
     if region is not None:
         region = np.asarray(region)
@@ -91,8 +91,8 @@ def _check(xyz: object, ratio: float, target_count: int | None, threads: int | N
             raise ValueError("target_count: cannot be combined with region (the count follows the region)")
     if not np.isfinite(xyz).all():
         raise ValueError("xyz: coordinates must be finite")
-    if len(xyz) < 8:
-        raise ValueError(f"xyz: PU-Net needs at least 8 points, got {len(xyz)}")
+    if len(xyz) < up.min_points:
+        raise ValueError(f"xyz: {up.name} needs at least {up.min_points} points, got {len(xyz)}")
     if not memory_mb > 0:
         raise ValueError(f"memory_mb: expected > 0, got {memory_mb}")
     if not ratio >= 1.0:
@@ -170,7 +170,8 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     refine: move the new points along the normal onto the input's local MLS surface
     (:func:`pcstream.upsample.surface.project_to_surface`); False gives the model's raw points.
     """
-    xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region)
+    up = get_upsampler(model)
+    xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region, up)
     if total == len(xyz) or (region is not None and not region.any()):
         return np.empty((0, 3), dtype=np.float64)
     import torch
@@ -180,7 +181,6 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
-    up = get_upsampler(model)
     merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
                                  patch_size=up.patch_size)
     want = total - len(xyz) if region is None else round((ratio - 1) * served)

@@ -18,13 +18,15 @@ __all__ = ["Upsampler", "register", "get_upsampler", "build_model", "upsampler_n
 
 
 class Upsampler(NamedTuple):
-    """build(ratio) → module; weights: file name in pcstream/upsample/weights (or None)."""
+    """build(ratio) → module; weights: file name in pcstream/upsample/weights (or None);
+    min_points: the fewest input points the model can upsample (its smallest patch)."""
 
     name: str
     build: Callable[[int], "nn.Module"]
     ratio: int
     patch_size: int
     weights: str | None
+    min_points: int
 
 
 _REGISTRY: dict[str, Upsampler] = {}
@@ -58,4 +60,6 @@ def _punet(ratio: int) -> "nn.Module":
     return PUNet(ratio)
 
 
-register(Upsampler(name="punet", build=_punet, ratio=4, patch_size=256, weights="punet_x4.pt"))
+# PU-Net's patches hold a multiple of 8 points (levels N, N/2, N/4, N/8), and the coarsest
+# level feeds a 3-NN interpolation: N/8 ≥ 3.
+register(Upsampler(name="punet", build=_punet, ratio=4, patch_size=256, weights="punet_x4.pt", min_points=24))

@@ -17,6 +17,8 @@ also runs) lies about one cell radius further out, its outputs in the core are f
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from pcstream._typing import FloatArray
@@ -27,6 +29,8 @@ from pcstream.upsample.registry import get_upsampler
 from pcstream.upsample.surface import BLOCK_BYTES
 
 __all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
+
+log = logging.getLogger(__name__)
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
@@ -45,6 +49,11 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
     refine = o.get("refine", True)
     if not isinstance(refine, bool):
         raise InputError(f"punet.refine: expected true or false, got {refine!r}")
+    up = get_upsampler(str(o.get("model", "punet")))
+    if len(xyz) < up.min_points:  # an isolated cluster, a tiny input: pass it through, not fail the run
+        log.warning("punet: a tile of %d points with its halo, fewer than the %d %s needs: no points generated there",
+                    len(xyz), up.min_points, up.name)
+        return StageResult(generated=np.empty((0, 3), dtype=np.float64))
     new = generate(xyz, float(o.get("ratio", 4.0)), region=ctx.core, device=str(o.get("device", "cpu")),
                    weights=o.get("weights"), threads=ctx.threads, seed=int(o.get("seed", 0)),
                    memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")), refine=refine)
