@@ -148,6 +148,14 @@ def test_a_plan_whose_halo_dominates_says_so() -> None:
     assert cramped.describe().endswith(f"note: {cramped.advice}")
 
 
+def test_a_cloud_of_one_repeated_point_plans_and_runs(tmp_path: Path) -> None:
+    # no extent: the halo estimate blew the minimal tile up past any budget ("needs 10,067 MiB")
+    src, out = tmp_path / "same.xyz", tmp_path / "out.xyz"
+    np.savetxt(src, np.tile([5000.0, 7000.0, 100.0], (500, 1)), fmt="%.3f")
+    report = run(src, out, stages=("tpdn", "punet"), scheduler="sync", memory="4GiB", quiet=True)
+    assert report["input_points"] == 500 and report["output_points"] == 2000  # TPDn keeps all, PU-Net ×4
+
+
 def test_the_disk_estimate_counts_what_the_tpdn_partial_pass_carries() -> None:
     options = RunOptions(memory="2GiB", stages=("tpdn",))
     sv = survey([str(EXAMPLE)])

@@ -241,6 +241,12 @@ def test_pu_net_upsamples_its_smallest_patch_and_refuses_fewer_points_by_name():
             upsample(sphere(n, 9))
 
 
+def test_a_cloud_of_one_repeated_point_is_upsampled_in_several_passes():
+    # one voxel seed, one 256-point patch: 1 024 outputs for 6 000 asked, then the next passes
+    out = upsample(np.tile([5.0, 6.0, 7.0], (2000, 1)))
+    assert out.shape == (8000, 3) and np.isfinite(out).all()
+
+
 @pytest.mark.parametrize("model,n", [("punet", 23), ("replicate-test", 7)])
 def test_a_tile_too_small_to_upsample_passes_through_with_a_warning(model, n, replicate, caplog):
     options = {"ratio": 4.0, **(replicate if model == "replicate-test" else {})}

@@ -315,7 +315,9 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         configs = _configs(cores, options.workers, options.threads)
         if options.workers is None and options.threads is None:
             configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
-    min_rows = MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density))
+    # a task never holds more rows than the inputs have points (all identical points: no
+    # extent, a fallback spacing, a halo that the area estimate blows up)
+    min_rows = min(MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density)), max(sv.count, 1))
 
     def task_threads(w: int, t: int) -> int:
         return compute_threads(w, t, cores)

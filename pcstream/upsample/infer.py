@@ -184,7 +184,9 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
                                  patch_size=up.patch_size)
     want = total - len(xyz) if region is None else round((ratio - 1) * served)
-    new = pick(merged, min(want, (up.ratio - 1) * served), seed=seed)
+    # fewer outputs than (ratio - 1) per served point when a cell outgrows its patch (e.g. a
+    # cloud of one repeated point: one seed, one 256-point patch): the next pass tops up
+    new = pick(merged, min(want, (up.ratio - 1) * served, len(merged.own) + len(merged.spare)), seed=seed)
     if len(new) < want:
         grown = np.concatenate([xyz, new])
         again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model,
