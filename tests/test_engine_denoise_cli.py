@@ -143,3 +143,12 @@ def test_a_carry_is_used_only_for_the_input_it_was_made_from(tmp_path: Path) -> 
     assert load_carry(tmp_path, spec, 1, digest) is None  # another stage
     drop_carries(tmp_path, spec)
     assert load_carry(tmp_path, spec, 0, digest) is None
+
+
+def test_a_run_that_removes_every_point_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Open3D's SOR drops a point whose k nearest all coincide with it: a cloud of one repeated point goes
+    src, out = tmp_path / "same.xyz", tmp_path / "out.xyz"
+    np.savetxt(src, np.tile([5000.0, 7000.0, 100.0], (300, 1)), fmt="%.3f")
+    assert main(["denoise", str(src), "-o", str(out), "--method", "sor", *COMMON]) == 0
+    assert "every one of the 300 input points was judged noise (sor 300)" in capsys.readouterr().err
+    assert out.read_text().splitlines() == ["x y z"]  # a valid file with its header and no rows

@@ -199,6 +199,10 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
                           client_peak_by_phase=client_peak,
                           config=opts.as_dict())
     report.update(side)
+    if report["input_points"] and not report["output_points"]:  # a valid, empty file: say so loudly
+        removed = ", ".join(f"{name} {int(t['removed']):,}" for name, t in report["stages"].items() if t["removed"])
+        log.warning("every one of the %s input points was judged noise (%s): %s holds no points",
+                    f"{report['input_points']:,}", removed, dst)
     if opts.report:
         write_report(opts.report, report)
     if not opts.keep_tiles:
