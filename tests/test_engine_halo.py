@@ -14,10 +14,12 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from pcstream.engine import RunOptions, run
-from pcstream.engine.stitch import seam_duplicates
+from pcstream.engine.stitch import seam_duplicates, spread
 from pcstream.errors import ProcessingError
 from pcstream.stages import STAGE_MODULES, GlobalStat, Stage, StageContext, StageResult
 from pcstream.tiling.grid import TileGrid
@@ -212,3 +214,13 @@ def test_a_failing_stage_names_itself_and_the_tile_and_writes_no_output(tmp_path
         run(src, tmp_path / "o.las", stages=("t_bad",), scheduler="sync", quiet=True, tile_points=100,
             tile_store=str(tmp_path / "store"))
     assert not (tmp_path / "o.las").exists() and (tmp_path / "store").exists()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 10_000), min_size=1, max_size=40), st.floats(0.0, 1.0))
+def test_the_surplus_spreads_exactly_and_never_past_what_a_task_holds(kept, fraction):
+    kept_arr = np.array(kept, dtype=np.int64)
+    extra = int(fraction * kept_arr.sum())
+    quota = spread(extra, kept_arr)
+    assert quota.sum() == extra and (quota >= 0).all() and (quota <= kept_arr).all()
+    assert (np.abs(quota - extra * kept_arr / max(kept_arr.sum(), 1)) < 1).all()  # proportional, rounded

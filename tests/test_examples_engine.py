@@ -48,7 +48,7 @@ def test_run_on_cluster_drops_outliers_on_its_own_cluster(tmp_path: Path, name: 
 def test_summary_states_the_report() -> None:
     report = {"input_points": 1000, "output_points": 990, "outputs": {"o.las": 990},
               "stages": {"sor": {"seconds": 1.25, "input": 1000, "removed": 10, "generated": 0}},
-              "tiles": {"tasks": 4, "resumed": 1, "retries": 0}, "deduplicated_generated": 0,
+              "tiles": {"tasks": 4, "resumed": 1, "retries": 0}, "deduplicated_generated": 0, "surplus_generated": 0,
               "seconds": {"planning": 0.5, "tiling": 1.0}, "peak_rss_bytes": {"processes": {"a": 2**20, "b": 2**21},
                                                                              "total": 3 * 2**20}}
     assert summary(report).splitlines() == [
@@ -58,3 +58,6 @@ def test_summary_states_the_report() -> None:
         "seconds: planning 0.5, tiling 1.0",
         "peak memory: 3 MiB summed over 2 process(es)",
     ]
+    exact = {**report, "surplus_generated": 1234}  # an upsampling run asked for an exact count
+    assert summary(exact).splitlines()[2] == ("tiles: 4 tasks, 1 resumed, 0 retried; 0 seam duplicates dropped, "
+                                              "1,234 surplus generated points thinned")

@@ -7,6 +7,7 @@ test on a real scan.
 """
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -266,6 +267,29 @@ def test_upsampling_a_file_of_fewer_points_than_a_patch_succeeds_and_says_so(tmp
     out = np.loadtxt(tmp_path / "out.xyz", skiprows=1, ndmin=2)[:, :3]  # "x y z" header
     np.testing.assert_allclose(out[np.lexsort(out.T)], xyz[np.lexsort(xyz.T)], atol=1e-6)  # the input, nothing added
     assert "a tile of 20 points with its halo, fewer than the 24 punet needs" in capsys.readouterr().err
+
+
+def test_target_count_through_the_engine_writes_exactly_that_many_points(tmp_path, shared):
+    from pcstream.cli import main
+    from pcstream.engine import run
+    from pcstream.errors import InputError
+
+    laspy = pytest.importorskip("laspy")
+    src, out, report = shared("las", "simple.las"), tmp_path / "out.las", tmp_path / "r.json"
+    assert main(["upsample", str(src), "-o", str(out), "--target-count", "5000", "--tile-points", "150",
+                 "--scheduler", "sync", "--report", str(report), "-q"]) == 0
+    before, after = laspy.read(src), laspy.read(out)
+    synthetic = np.asarray(after.synthetic, dtype=bool)
+    assert after.header.point_count == 5000 and int(synthetic.sum()) == 5000 - before.header.point_count
+    real = ~synthetic
+    assert sorted(zip(after.X[real], after.Y[real], after.Z[real])) == sorted(zip(before.X, before.Y, before.Z))
+    rep = json.loads(report.read_text())
+    assert rep["tiles"]["tasks"] >= 8 and rep["surplus_generated"] > 0
+    assert main(["upsample", str(src), "-o", str(tmp_path / "x.las"), "--target-count", "1000", "-q"]) == 2  # < inputs
+    with pytest.raises(InputError, match="only when punet runs alone"):  # TPDn's removals are known only at the end
+        run(src, tmp_path / "y.las", stages=("tpdn", "punet"), stage_options={"punet": {"target_count": 5000}},
+            scheduler="sync", quiet=True)
+    assert not (tmp_path / "y.las").exists()
 
 
 def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):

@@ -41,6 +41,10 @@ __all__ = ["run", "RunOptions", "Plan", "summary"]
 
 LAS_LEGACY_MAX = 2**32 - 1
 GENERATED_RATIO = 4  # output points per input point assumed for a generating stage (PU-Net x4)
+# An exact count is met by generating more and thinning at the stitch: 2 % more (tiles' own
+# counts round, seam duplicates drop out), and at least 64 a task.
+TARGET_SURPLUS = 0.02
+TARGET_SURPLUS_POINTS = 64
 
 
 def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
@@ -169,6 +173,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     sv = survey(paths)
     _check_request(sv, stages, opts, dst)
     plan = make_plan(sv, stages, opts, cluster=cluster)
+    stage_options, generated_total = _exact_count(opts, plan)
     if plan.advice and not opts.dry_run:
         log.warning("%s", plan.advice)
     if opts.dry_run:
@@ -179,7 +184,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     if not open_for_resume(store, fp, restart=opts.restart):
         _tile(store, plan, fp, opts)
     phase_done("tiling")
-    cfg = TaskConfig(str(store), opts.stages, {k: dict(v) for k, v in opts.stage_options.items()}, plan.spacing,
+    cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
                      plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
     # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
     with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
@@ -187,7 +192,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
         infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
     phase_done("processing")
-    counts = _stitch(store, plan, infos, dst, opts)
+    counts = _stitch(store, plan, infos, dst, opts, generated_total)
     side = _side_outputs(store, plan, cfg, opts)
     phase_done("stitching")
     peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
@@ -195,6 +200,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,
                           peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo, tasks=len(plan.tasks),
                           resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
+                          surplus=counts.surplus,
                           seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
                           client_peak_by_phase=client_peak,
                           config=opts.as_dict())
@@ -221,11 +227,37 @@ def _side_outputs(store: Path, plan: Plan, cfg: TaskConfig, opts: RunOptions) ->
     return out
 
 
-def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions) -> StitchCounts:
+def _exact_count(opts: RunOptions, plan: Plan) -> tuple[dict[str, dict[str, Any]], int | None]:
+    """The stages' options for the tasks, and how many generated points to write (None: all).
+
+    ``punet.target_count`` N becomes a ratio that generates TARGET_SURPLUS more than the
+    N − n missing points (n inputs; at least TARGET_SURPLUS_POINTS more a task) for the
+    stitcher to thin back to exactly N (seam duplicates come out of the surplus)."""
+    options = {k: dict(v) for k, v in opts.stage_options.items()}
+    punet = options.get("punet", {})
+    if "target_count" not in punet:
+        return options, None
+    target, inputs = punet.pop("target_count"), int(plan.counts.sum())
+    if len(opts.stages) > 1:
+        raise InputError(f"punet.target_count: only when punet runs alone (pcstream upsample); after "
+                         f"{', '.join(s for s in opts.stages if s != 'punet')} the kept count is known only at the end: give a ratio")
+    if "ratio" in punet:
+        raise InputError("punet: give ratio or target_count, not both")
+    if isinstance(target, bool) or not isinstance(target, int) or target < inputs:
+        raise InputError(f"punet.target_count: expected a whole number of at least the {inputs:,} input points, "
+                         f"got {target!r}")
+    missing = target - inputs
+    surplus = max(missing * TARGET_SURPLUS, TARGET_SURPLUS_POINTS * len(plan.tasks)) if missing else 0
+    punet["ratio"] = 1.0 + (missing + surplus) / max(inputs, 1)
+    return options, missing
+
+
+def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions,
+            generated_total: int | None) -> StitchCounts:
     """Stream the tasks' results into the output; seam tolerance from the output spacing."""
     out_count = sum(info["points"] for info in infos)
     tolerance = opts.dedup_tolerance * plan.spacing * (plan.survey.count / max(out_count, 1)) ** 0.5
     with progress_bar("stitching", len(plan.tasks), quiet=opts.quiet, unit="tiles") as bar:
         return stitch(TileStore.open(store), plan.tasks, dst, plan.survey.headers, sources=plan.survey.paths,
                       split_by_source=opts.split_by_source, options=WriteOptions(las_version=opts.las_version),
-                      tolerance=tolerance, on_task=lambda n: bar.advance(1))
+                      tolerance=tolerance, generated_total=generated_total, on_task=lambda n: bar.advance(1))

@@ -22,7 +22,7 @@ def stage_totals(infos: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]
 
 def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, infos: list[dict[str, Any]],
                  peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
-                 deduplicated: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
+                 deduplicated: int, surplus: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
                  config: dict[str, Any]) -> dict[str, Any]:
     """The report as a JSON-able dict (see :func:`write_report`)."""
     task_peaks = [info.get("vmhwm", 0) for info in infos]
@@ -33,6 +33,7 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
         "output_points": sum(outputs.values()),
         "stages": stage_totals(infos),
         "deduplicated_generated": deduplicated,
+        "surplus_generated": surplus,  # generated points thinned to meet an exact target count
         "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries},
         "spacing": spacing,
         "halo": halo,
@@ -57,8 +58,9 @@ def summary(report: dict[str, Any]) -> str:
     for name, t in report["stages"].items():
         lines.append(f"  {name}: {int(t['removed']):,} noise, {int(t['generated']):,} generated, {t['seconds']:.1f} s")
     tiles = report["tiles"]
+    surplus = f", {report['surplus_generated']:,} surplus generated points thinned" if report["surplus_generated"] else ""
     lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried; "
-                 f"{report['deduplicated_generated']:,} seam duplicates dropped")
+                 f"{report['deduplicated_generated']:,} seam duplicates dropped{surplus}")
     lines.append("seconds: " + ", ".join(f"{phase} {sec:.1f}" for phase, sec in report["seconds"].items()))
     lines.append(f"peak memory: {report['peak_rss_bytes']['total'] / 2**20:,.0f} MiB summed over "
                  f"{len(report['peak_rss_bytes']['processes'])} process(es)")
