@@ -166,6 +166,9 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
     (dict(noise_action="remove"), "noise_action: expected one of drop, classify, withhold"),
     (dict(classes=(300,)), "classes"), (dict(dedup_tolerance=2.0), "dedup_tolerance"), (dict(colour="red"), "colour"),
     (dict(stages=("none",), stage_options={"tpdn": {}}), "stage_options"),
+    (dict(stages=("sor",), stage_options={"sor": {"kk": 3}}), "sor has no option kk; its options: k, std_ratio"),
+    (dict(stages=("punet",), stage_options={"punet": {"ration": 3.0}}), "punet has no option ration"),
+    (dict(stages=("none",), stage_options={"none": {"k": 1}}), "its options: none"),
 ])
 def test_bad_options_are_refused_naming_the_option(bad: dict, match: str) -> None:
     with pytest.raises(InputError, match=match):

@@ -79,6 +79,7 @@ TPDN = Stage(
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain,
                            carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,
+    options=("degree", "thin"),
 )
 
 
@@ -125,6 +126,7 @@ SOR = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=900.0,
     global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
+    options=("k", "std_ratio"),
 )
 
 
@@ -141,4 +143,5 @@ RADIUS = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=100.0,
     uses_spacing=True,
+    options=("radius", "min_points"),
 )

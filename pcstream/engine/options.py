@@ -16,7 +16,7 @@ from typing import Any
 from dask.utils import parse_bytes
 
 from pcstream.errors import InputError
-from pcstream.stages import stage_names
+from pcstream.stages import get_stage, stage_names
 
 __all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields"]
 
@@ -106,6 +106,11 @@ class RunOptions:
         unknown = set(self.stage_options) - set(self.stages)
         if unknown:
             raise InputError(f"stage_options: options given for stages not run: {sorted(unknown)}")
+        for name, given in self.stage_options.items():
+            accepted = get_stage(name).options
+            if set(given) - set(accepted):
+                raise InputError(f"stage_options: {name} has no option {', '.join(sorted(set(given) - set(accepted)))}; "
+                                 f"its options: {', '.join(accepted) or 'none'}")
         try:
             budget = self.memory_bytes
         except ValueError as exc:

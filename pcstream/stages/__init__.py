@@ -106,6 +106,8 @@ class Stage:
     imports: heavy modules a worker must import to run it (for the fixed cost per process).
     uses_spacing: the stage reads ``ctx.spacing``, so the engine measures the dataset's exact
     median spacing before running it (an extra pass over the tiles).
+    options: the names of the options it reads from ``ctx.options``; any other is refused
+    before the run (a misspelt option would otherwise be ignored).
     """
 
     name: str
@@ -118,6 +120,7 @@ class Stage:
     global_stat: GlobalStat[Any] | None = None
     generates: bool = False
     uses_spacing: bool = False
+    options: tuple[str, ...] = ()
 
 
 def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:

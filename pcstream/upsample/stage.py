@@ -1,6 +1,7 @@
 """The engine's ``punet`` stage: PU-Net ×4 on a tile, returning only generated points.
 
-Options (``ctx.options``): ratio (float ≥ 1, default 4), weights (path or training
+Options (``ctx.options``): ratio (float ≥ 1, default 4), target_count (exact output count,
+met by the engine: see ``pcstream.engine``; never reaches a tile), weights (path or training
 checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
 "punet"), refine (true: new points moved onto the input's local MLS surface, see
@@ -69,4 +70,5 @@ PUNET = Stage(
     thread_bytes=THREAD_BYTES,
     imports=("torch",),
     generates=True,
+    options=("ratio", "target_count", "weights", "device", "memory_mb", "seed", "model", "refine"),
 )
