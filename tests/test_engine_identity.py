@@ -169,10 +169,34 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
     (dict(stages=("sor",), stage_options={"sor": {"kk": 3}}), "sor has no option kk; its options: k, std_ratio"),
     (dict(stages=("punet",), stage_options={"punet": {"ration": 3.0}}), "punet has no option ration"),
     (dict(stages=("none",), stage_options={"none": {"k": 1}}), "its options: none"),
+    # values, refused before any tiling (in a task they failed the run after it, leaving a tile store)
+    (dict(stages=("punet",), stage_options={"punet": {"ratio": 0.5}}), "punet.ratio: expected a real number ≥ 1"),
+    (dict(stages=("punet",), stage_options={"punet": {"ratio": float("nan")}}), "punet.ratio"),
+    (dict(stages=("punet",), stage_options={"punet": {"refine": "maybe"}}), "punet.refine: expected true or false"),
+    (dict(stages=("punet",), stage_options={"punet": {"seed": "abc"}}), "punet.seed"),
+    (dict(stages=("punet",), stage_options={"punet": {"device": "tpu"}}), "punet.device"),
+    (dict(stages=("punet",), stage_options={"punet": {"memory_mb": 0}}), "punet.memory_mb"),
+    (dict(stages=("punet",), stage_options={"punet": {"weights": "/no/such.pt"}}), "punet.weights"),
+    (dict(stages=("punet",), stage_options={"punet": {"target_count": 2.5}}), "punet.target_count"),
+    (dict(stages=("punet",), stage_options={"punet": {"model": "pugan"}}), "unknown upsampler 'pugan'"),
+    (dict(stages=("sor",), stage_options={"sor": {"k": 0}}), "sor.k"),
+    (dict(stages=("sor",), stage_options={"sor": {"std_ratio": -1}}), "sor.std_ratio"),
+    (dict(stages=("radius",), stage_options={"radius": {"min_points": 2.5}}), "radius.min_points"),
+    (dict(stages=("radius",), stage_options={"radius": {"radius": 0}}), "radius.radius"),
+    (dict(stages=("tpdn",), stage_options={"tpdn": {"degree": 7}}), "tpdn.degree: expected one of 4, 5, 6"),
+    (dict(stages=("tpdn",), stage_options={"tpdn": {"thin": 1}}), "tpdn.thin"),
 ])
 def test_bad_options_are_refused_naming_the_option(bad: dict, match: str) -> None:
     with pytest.raises(InputError, match=match):
         RunOptions().with_overrides(**bad)
+
+
+def test_good_stage_option_values_pass() -> None:
+    RunOptions().with_overrides(stages=("tpdn", "punet"), stage_options={
+        "tpdn": {"degree": 5, "thin": True},
+        "punet": {"ratio": 2, "refine": False, "seed": 3, "device": "cuda:1", "memory_mb": 64.5, "model": "punet"}})
+    RunOptions().with_overrides(stages=("sor",), stage_options={"sor": {"k": 30, "std_ratio": 1}})
+    RunOptions().with_overrides(stages=("radius",), stage_options={"radius": {"radius": 2.5, "min_points": 4}})
 
 
 def test_requests_the_input_cannot_meet_are_refused(shared, tmp_path: Path) -> None:

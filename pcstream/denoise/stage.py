@@ -41,9 +41,9 @@ import numpy as np
 from pcstream._typing import FloatArray
 from pcstream.denoise.outliers import radius_outlier, sor_means
 from pcstream.denoise.explain import write_explanation
-from pcstream.denoise.threshold import Histograms, fit_thresholds, merge_histograms
+from pcstream.denoise.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
 from pcstream.denoise.tpdn import Evidence, analyse, analysis_histograms, denoise
-from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult
+from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, is_number, is_whole, require
 
 __all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
 
@@ -69,6 +69,13 @@ def _tpdn_explain(stat: Histograms, options: Mapping[str, Any], prefix: Path) ->
     return list(write_explanation(fit_thresholds(stat, degree=None if degree is None else int(degree)), prefix))
 
 
+def _tpdn_check(options: Mapping[str, Any]) -> None:
+    degree = options.get("degree")
+    require(degree is None or (is_whole(degree) and degree in DEGREES), "tpdn", "degree",
+            f"one of {', '.join(map(str, DEGREES))} (unset: chosen by AIC)", degree)
+    require(isinstance(options.get("thin", False), bool), "tpdn", "thin", "true or false", options.get("thin"))
+
+
 TPDN = Stage(
     name="tpdn",
     summary="TPDn: parameter-free triangulation-based denoiser (automatic thresholds, soft mask)",
@@ -80,6 +87,7 @@ TPDN = Stage(
                            carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,
     options=("degree", "thin"),
+    check=_tpdn_check,
 )
 
 
@@ -119,6 +127,12 @@ def _sor_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -
     return StageResult(keep=(mean > 0) & (mean < limit), scores=mean)
 
 
+def _sor_check(options: Mapping[str, Any]) -> None:
+    k, ratio = options.get("k", 20), options.get("std_ratio", 2.0)
+    require(is_whole(k) and k >= 1, "sor", "k", "a whole number of neighbours ≥ 1", k)
+    require(is_number(ratio) and ratio > 0, "sor", "std_ratio", "a positive number", ratio)
+
+
 SOR = Stage(
     name="sor",
     summary="statistical outlier removal, Open3D's definition (options k=20, std_ratio=2.0)",
@@ -127,6 +141,7 @@ SOR = Stage(
     bytes_per_point=900.0,
     global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
     options=("k", "std_ratio"),
+    check=_sor_check,
 )
 
 
@@ -134,6 +149,12 @@ def _radius_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext
     radius = float(ctx.options.get("radius", 5.0)) * ctx.spacing
     min_points = int(ctx.options.get("min_points", 8))
     return StageResult(keep=radius_outlier(xyz, radius=radius, min_points=min_points, workers=ctx.threads))
+
+
+def _radius_check(options: Mapping[str, Any]) -> None:
+    radius, least = options.get("radius", 5.0), options.get("min_points", 8)
+    require(is_number(radius) and radius > 0, "radius", "radius", "a positive number of spacings", radius)
+    require(is_whole(least) and least >= 1, "radius", "min_points", "a whole number ≥ 1", least)
 
 
 RADIUS = Stage(
@@ -144,4 +165,5 @@ RADIUS = Stage(
     bytes_per_point=100.0,
     uses_spacing=True,
     options=("radius", "min_points"),
+    check=_radius_check,
 )

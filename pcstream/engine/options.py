@@ -107,10 +107,11 @@ class RunOptions:
         if unknown:
             raise InputError(f"stage_options: options given for stages not run: {sorted(unknown)}")
         for name, given in self.stage_options.items():
-            accepted = get_stage(name).options
-            if set(given) - set(accepted):
-                raise InputError(f"stage_options: {name} has no option {', '.join(sorted(set(given) - set(accepted)))}; "
-                                 f"its options: {', '.join(accepted) or 'none'}")
+            stage = get_stage(name)
+            if set(given) - set(stage.options):
+                raise InputError(f"stage_options: {name} has no option {', '.join(sorted(set(given) - set(stage.options)))}; "
+                                 f"its options: {', '.join(stage.options) or 'none'}")
+            stage.check(given)
         try:
             budget = self.memory_bytes
         except ValueError as exc:

@@ -12,6 +12,7 @@ actually runs it.
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,9 +24,29 @@ from pcstream._typing import BoolArray, FloatArray
 from pcstream.errors import InputError
 
 __all__ = ["Stage", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES", "get_stage",
-           "stage_names"]
+           "stage_names", "require", "is_number", "is_whole"]
 
 S = TypeVar("S")
+
+
+def is_number(value: Any) -> bool:
+    """A finite int or float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def is_whole(value: Any) -> bool:
+    """An int (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def require(ok: bool, stage: str, name: str, what: str, value: Any) -> None:
+    """:class:`InputError` ``"stage.name: expected what, got value"`` unless ``ok``."""
+    if not ok:
+        raise InputError(f"{stage}.{name}: expected {what}, got {value!r}")
+
+
+def _no_check(options: Mapping[str, Any]) -> None:
+    return None
 
 
 class StageResult(NamedTuple):
@@ -108,6 +129,8 @@ class Stage:
     median spacing before running it (an extra pass over the tiles).
     options: the names of the options it reads from ``ctx.options``; any other is refused
     before the run (a misspelt option would otherwise be ignored).
+    check(options): raises :class:`InputError` for a bad option value, before the run (not
+    in a tile task, after the tiling pass).
     """
 
     name: str
@@ -121,6 +144,7 @@ class Stage:
     generates: bool = False
     uses_spacing: bool = False
     options: tuple[str, ...] = ()
+    check: Callable[[Mapping[str, Any]], None] = _no_check
 
 
 def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:

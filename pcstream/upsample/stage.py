@@ -19,12 +19,14 @@ also runs) lies about one cell radius further out, its outputs in the core are f
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pcstream._typing import FloatArray
-from pcstream.errors import InputError
-from pcstream.stages import Stage, StageContext, StageResult
+from pcstream.stages import Stage, StageContext, StageResult, is_number, is_whole, require
 from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsample.registry import get_upsampler
 from pcstream.upsample.surface import BLOCK_BYTES
@@ -32,6 +34,7 @@ from pcstream.upsample.surface import BLOCK_BYTES
 __all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
 
 log = logging.getLogger(__name__)
+DEVICES = ("auto", "cpu", "cuda")
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
@@ -43,13 +46,28 @@ BYTES_PER_POINT = 1024.0
 THREAD_BYTES = float(max(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT, BLOCK_BYTES))
 
 
+def _check(options: Mapping[str, Any]) -> None:
+    get = options.get
+    ratio, target = get("ratio", 4.0), get("target_count")
+    require(is_number(ratio) and ratio >= 1, "punet", "ratio", "a real number ≥ 1", ratio)
+    require(target is None or is_whole(target), "punet", "target_count", "a whole number of points", target)
+    require(isinstance(get("refine", True), bool), "punet", "refine", "true or false", get("refine"))
+    require(is_whole(get("seed", 0)), "punet", "seed", "a whole number", get("seed"))
+    device = get("device", "cpu")
+    require(device in DEVICES or (isinstance(device, str) and device.startswith("cuda:")), "punet", "device",
+            "auto, cpu, cuda or cuda:N", device)
+    require(is_number(get("memory_mb", 512.0)) and get("memory_mb", 512.0) > 0, "punet", "memory_mb",
+            "a positive number of MiB", get("memory_mb"))
+    weights = get("weights")
+    require(weights is None or Path(str(weights)).is_file(), "punet", "weights", "a state dict file", weights)
+    get_upsampler(str(get("model", "punet")))  # InputError naming the registered ones
+
+
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
     from pcstream.upsample.infer import generate
 
     o = ctx.options
     refine = o.get("refine", True)
-    if not isinstance(refine, bool):
-        raise InputError(f"punet.refine: expected true or false, got {refine!r}")
     up = get_upsampler(str(o.get("model", "punet")))
     if len(xyz) < up.min_points:  # an isolated cluster, a tiny input: pass it through, not fail the run
         log.warning("punet: a tile of %d points with its halo, fewer than the %d %s needs: no points generated there",
@@ -71,4 +89,5 @@ PUNET = Stage(
     imports=("torch",),
     generates=True,
     options=("ratio", "target_count", "weights", "device", "memory_mb", "seed", "model", "refine"),
+    check=_check,
 )
