@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from pcstream.upsample.data import cut_patches, random_rotations, sample_batch
 from pcstream.upsample.losses import chamfer, emd, repulsion
 from pcstream.upsample.model import PUNet
+from pcstream.errors import InputError
 from pcstream.upsample.train import learning_rate, load_config, train, train_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,6 +138,34 @@ def tiny_config(tmp_path: Path, steps: int) -> Path:
         lines.append(line)
     cfg.write_text("\n".join(line for line in lines if not line.startswith(("  \"", "]"))) + "\n")
     return cfg
+
+
+@pytest.mark.parametrize("edit, match", [
+    (("steps = 3", "stepz = 3"), r"\[train\] has no key 'stepz'; its keys: model, ratio"),
+    (("steps = 3", "steps = -3"), r"\[train\] steps: expected a whole number \(at least 0\), got -3"),
+    (("lr = 1e-3", 'lr = "fast"'), r"\[train\] lr: expected a number"),
+    (("parts = 2", ""), r"\[data\] parts is missing"),
+    (("[data]", "[dataset]"), r"unknown section \[dataset\]"),
+    (("part_densities = [2048]", "part_densities = 2048"), r"part_densities: expected a list of whole numbers"),
+])
+def test_a_bad_training_config_is_refused_naming_the_file_and_the_key(tmp_path, edit, match):
+    cfg = tiny_config(tmp_path, 3)
+    text = cfg.read_text()
+    assert edit[0] in text
+    cfg.write_text(text.replace(edit[0], edit[1], 1))
+    with pytest.raises(InputError, match=match) as info:
+        load_config(cfg)
+    assert str(info.value).startswith(f"{cfg}: ")
+
+
+def test_pcstream_train_on_a_bad_config_exits_2_with_one_line(tmp_path, capsys):
+    from pcstream.cli import main
+
+    cfg = tiny_config(tmp_path, 3)
+    cfg.write_text(cfg.read_text().replace("steps = 3", "stepz = 3", 1))
+    assert main(["train", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no key 'stepz'" in err[0]
 
 
 def test_tiny_training_run_resumes_and_exports(tmp_path):

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pcstream.errors import InputError
 from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
 from pcstream.upsample.export import export, git_commit, plot_curve
 from pcstream.upsample.losses import chamfer, emd, repulsion
@@ -40,10 +41,68 @@ __all__ = ["train_main", "train", "load_config", "validation_cd", "learning_rate
 LOG_FIELDS = ["step", "wall_s", "loss", "fidelity", "kind", "repulsion", "lr", "val_cd", "step_s"]
 
 
+# Each key of a training config: (kind, least value); "files" may be left out (no such source).
+_WHOLE, _NUMBER, _TEXT, _FILES, _WHOLES, _NUMBERS = "a whole number", "a number", "a text", "a list of paths", \
+    "a list of whole numbers", "a list of numbers"
+SCHEMA: dict[str, dict[str, tuple[str, float | None]]] = {
+    "data": {"seed": (_WHOLE, None), "meshes": (_FILES, None), "mesh_densities": (_WHOLES, 1), "mesh_patches": (_WHOLE, 0),
+             "parts": (_WHOLE, 0), "val_parts": (_WHOLE, 0), "part_densities": (_WHOLES, 1), "part_patches": (_WHOLE, 0),
+             "las": (_FILES, None), "las_patches": (_WHOLE, 0), "las_holdout": (_NUMBER, 0)},
+    "train": {"model": (_TEXT, None), "ratio": (_WHOLE, 2), "seed": (_WHOLE, None), "threads": (_WHOLE, 1),
+              "batch": (_WHOLE, 1), "steps": (_WHOLE, 0), "warmup_steps": (_WHOLE, 0), "emd_batch": (_WHOLE, 1),
+              "fidelity_weight": (_NUMBER, 0), "repulsion_weight": (_NUMBER, 0), "lr": (_NUMBER, 0),
+              "decay": (_NUMBER, 0), "decay_every": (_WHOLE, 1), "scale": (_NUMBERS, 0), "jitter": (_NUMBER, 0),
+              "jitter_clip": (_NUMBER, 0), "val_every": (_WHOLE, 1), "val_patches": (_WHOLE, 1),
+              "checkpoint_minutes": (_NUMBER, 0), "out_dir": (_TEXT, None), "log_csv": (_TEXT, None),
+              "weights_dir": (_TEXT, None)},
+}
+_OPTIONAL = {("data", "meshes"), ("data", "las"), ("train", "model")}
+
+
+def _fits(value: Any, kind: str, least: float | None) -> bool:
+    def whole(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and (least is None or v >= least)
+
+    def number(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and (least is None or v >= least)
+
+    return {_WHOLE: whole, _NUMBER: number, _TEXT: lambda v: isinstance(v, str),
+            _FILES: lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+            _WHOLES: lambda v: isinstance(v, list) and all(map(whole, v)),
+            _NUMBERS: lambda v: isinstance(v, list) and all(map(number, v))}[kind](value)
+
+
+def check_config(cfg: Mapping[str, Any], path: str | Path) -> None:
+    """:class:`InputError` naming the config file and the first unknown, missing or
+    mistyped key (a KeyError deep in training otherwise, or a silently ignored typo)."""
+    unknown = sorted(set(cfg) - set(SCHEMA))
+    if unknown:
+        raise InputError(f"{path}: unknown section [{unknown[0]}]; sections: {', '.join(f'[{s}]' for s in SCHEMA)}")
+    for section, keys in SCHEMA.items():
+        given = cfg.get(section)
+        if not isinstance(given, dict):
+            raise InputError(f"{path}: missing section [{section}]")
+        unknown = sorted(set(given) - set(keys))
+        if unknown:
+            raise InputError(f"{path}: [{section}] has no key {unknown[0]!r}; its keys: {', '.join(keys)}")
+        for key, (kind, least) in keys.items():
+            if key not in given:
+                if (section, key) in _OPTIONAL:
+                    continue
+                raise InputError(f"{path}: [{section}] {key} is missing")
+            if not _fits(given[key], kind, least):
+                bound = "" if least is None else f" (at least {least:g})"
+                raise InputError(f"{path}: [{section}] {key}: expected {kind}{bound}, got {given[key]!r}")
+
+
 def load_config(path: str | Path) -> dict[str, Any]:
     """Read a TOML config; relative paths in [data] and [train] resolve against its folder."""
     path = Path(path)
-    cfg = tomllib.loads(path.read_text())
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise InputError(f"{path}: cannot read the training config ({err})") from err
+    check_config(cfg, path)
     base = path.resolve().parent
     data = cfg["data"]
     for key in ("meshes", "las"):
