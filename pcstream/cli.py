@@ -104,7 +104,7 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     amount.add_argument("--target-count", type=int, help="exactly this many output points")
     upsample.option_defaults |= {"ratio": None, "target_count": None}
     upsample.option("--weights", help="model weights (default: the shipped PU-Net x4 checkpoint)")
-    upsample.option("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="where the model runs")
+    upsample.option("--device", choices=["auto", "cpu", "cuda"], default=None, help="where the model runs (default cpu)")
     add_engine_options(upsample, fixed=frozenset({"stages"}))
     _common(upsample)
     parsers["upsample"] = upsample

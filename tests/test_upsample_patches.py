@@ -286,6 +286,8 @@ def test_target_count_through_the_engine_writes_exactly_that_many_points(tmp_pat
     rep = json.loads(report.read_text())
     assert rep["tiles"]["tasks"] >= 8 and rep["surplus_generated"] > 0
     assert main(["upsample", str(src), "-o", str(tmp_path / "x.las"), "--target-count", "1000", "-q"]) == 2  # < inputs
+    # --device left out does not override a stage option (its default used to be "cpu", always set)
+    assert main(["upsample", str(src), "-o", str(tmp_path / "x.las"), "--stage-option", "punet.device=tpu", "-q"]) == 2
     with pytest.raises(InputError, match="only when punet runs alone"):  # TPDn's removals are known only at the end
         run(src, tmp_path / "y.las", stages=("tpdn", "punet"), stage_options={"punet": {"target_count": 5000}},
             scheduler="sync", quiet=True)
