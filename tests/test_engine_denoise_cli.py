@@ -152,3 +152,17 @@ def test_a_run_that_removes_every_point_says_so(tmp_path: Path, capsys: pytest.C
     assert main(["denoise", str(src), "-o", str(out), "--method", "sor", *COMMON]) == 0
     assert "every one of the 300 input points was judged noise (sor 300)" in capsys.readouterr().err
     assert out.read_text().splitlines() == ["x y z"]  # a valid file with its header and no rows
+
+
+@pytest.mark.parametrize("method, flag, match", [
+    ("radius", "--scores", "scores: no stage of this run \\(radius\\) gives per-point scores"),
+    ("sor", "--explain", "explain: no stage of this run \\(sor\\) has fitted thresholds"),
+])
+def test_a_side_output_no_stage_can_give_is_refused_up_front(tmp_path: Path, strip: Path, method: str, flag: str,
+                                                            match: str) -> None:
+    # it used to write an empty scores file, or no explanation at all, without a word
+    target = tmp_path / ("s.npy" if flag == "--scores" else "why")
+    with pytest.raises(InputError, match=match):
+        run(strip, tmp_path / "o.las", stages=(method,), scheduler="sync", memory="2GiB", quiet=True,
+            **{flag.lstrip("-"): str(target)})
+    assert not target.exists() and not (tmp_path / "o.las").exists()

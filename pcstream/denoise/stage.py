@@ -88,6 +88,7 @@ TPDN = Stage(
     uses_spacing=True,
     options=("degree", "thin"),
     check=_tpdn_check,
+    scores=True,
 )
 
 
@@ -142,6 +143,7 @@ SOR = Stage(
     global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
     options=("k", "std_ratio"),
     check=_sor_check,
+    scores=True,
 )
 
 

@@ -68,6 +68,11 @@ def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
 def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
     """Refuse, before any work, a request the inputs or the output format cannot meet."""
     _refuse_geographic(sv, stages)
+    names = ", ".join(s.name for s in stages)
+    if opts.scores is not None and not any(s.scores for s in stages):
+        raise InputError(f"scores: no stage of this run ({names}) gives per-point scores (tpdn and sor do)")
+    if opts.explain is not None and not any(s.global_stat and s.global_stat.explain for s in stages):
+        raise InputError(f"explain: no stage of this run ({names}) has fitted thresholds to explain (tpdn has)")
     dims = sv.dims
     needs = {"classify": "classification", "withhold": "withheld"}.get(opts.noise_action)
     if needs and needs not in dims:

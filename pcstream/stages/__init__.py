@@ -131,6 +131,7 @@ class Stage:
     before the run (a misspelt option would otherwise be ignored).
     check(options): raises :class:`InputError` for a bad option value, before the run (not
     in a tile task, after the tiling pass).
+    scores: its results carry per-point scores (what ``--scores`` writes).
     """
 
     name: str
@@ -145,6 +146,7 @@ class Stage:
     uses_spacing: bool = False
     options: tuple[str, ...] = ()
     check: Callable[[Mapping[str, Any]], None] = _no_check
+    scores: bool = False
 
 
 def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
