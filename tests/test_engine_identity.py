@@ -178,6 +178,7 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
     (dict(stages=("punet",), stage_options={"punet": {"memory_mb": 0}}), "punet.memory_mb"),
     (dict(stages=("punet",), stage_options={"punet": {"weights": "/no/such.pt"}}), "punet.weights"),
     (dict(stages=("punet",), stage_options={"punet": {"target_count": 2.5}}), "punet.target_count"),
+    (dict(stages=("punet",), stage_options={"punet": {"target_count": 5000, "ratio": 2}}), "not both"),
     (dict(stages=("punet",), stage_options={"punet": {"model": "pugan"}}), "unknown upsampler 'pugan'"),
     (dict(stages=("sor",), stage_options={"sor": {"k": 0}}), "sor.k"),
     (dict(stages=("sor",), stage_options={"sor": {"std_ratio": -1}}), "sor.std_ratio"),

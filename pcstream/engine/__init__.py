@@ -246,11 +246,8 @@ def _exact_count(opts: RunOptions, plan: Plan) -> tuple[dict[str, dict[str, Any]
     if len(opts.stages) > 1:
         raise InputError(f"punet.target_count: only when punet runs alone (pcstream upsample); after "
                          f"{', '.join(s for s in opts.stages if s != 'punet')} the kept count is known only at the end: give a ratio")
-    if "ratio" in punet:
-        raise InputError("punet: give ratio or target_count, not both")
-    if isinstance(target, bool) or not isinstance(target, int) or target < inputs:
-        raise InputError(f"punet.target_count: expected a whole number of at least the {inputs:,} input points, "
-                         f"got {target!r}")
+    if target < inputs:  # its type, and ratio not given with it: checked with the options (punet's check)
+        raise InputError(f"punet.target_count: expected at least the {inputs:,} input points, got {target:,}")
     missing = target - inputs
     surplus = max(missing * TARGET_SURPLUS, TARGET_SURPLUS_POINTS * len(plan.tasks)) if missing else 0
     punet["ratio"] = 1.0 + (missing + surplus) / max(inputs, 1)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from pcstream._typing import FloatArray
+from pcstream.errors import InputError
 from pcstream.stages import Stage, StageContext, StageResult, is_number, is_whole, require
 from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsample.registry import get_upsampler
@@ -51,6 +52,8 @@ def _check(options: Mapping[str, Any]) -> None:
     ratio, target = get("ratio", 4.0), get("target_count")
     require(is_number(ratio) and ratio >= 1, "punet", "ratio", "a real number ≥ 1", ratio)
     require(target is None or is_whole(target), "punet", "target_count", "a whole number of points", target)
+    if target is not None and "ratio" in options:
+        raise InputError("punet: give ratio or target_count, not both")
     require(isinstance(get("refine", True), bool), "punet", "refine", "true or false", get("refine"))
     require(is_whole(get("seed", 0)), "punet", "seed", "a whole number", get("seed"))
     device = get("device", "cpu")
