@@ -1,8 +1,9 @@
 """Array aliases used in signatures. Letters: N points, M outputs, K neighbours, B batch."""
 from __future__ import annotations
 
+import math
 from os import PathLike
-from typing import Union
+from typing import Any, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -21,3 +22,13 @@ def as_points(name: str, value: object, *, allow_empty: bool = True) -> FloatArr
     if not allow_empty and arr.shape[0] == 0:
         raise ValueError(f"{name}: expected at least one point, got 0")
     return arr
+
+
+def is_number(value: Any) -> bool:
+    """A finite int or float (not a bool): a config or option value that means a number."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def is_whole(value: Any) -> bool:
+    """An int (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool)

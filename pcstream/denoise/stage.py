@@ -38,14 +38,17 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from pcstream._typing import FloatArray
+from pcstream._typing import FloatArray, is_number, is_whole
 from pcstream.denoise.outliers import radius_outlier, sor_means
 from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
 from pcstream.denoise.tpdn import Evidence, analyse, analysis_histograms, denoise
-from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, is_number, is_whole, require
+from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, require
 
 __all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
+
+
+TPDN_DEFAULTS: dict[str, Any] = {"degree": None, "thin": False}  # degree None: chosen by AIC
 
 
 def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Partial[Histograms] | Histograms:
@@ -56,8 +59,8 @@ def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageConte
 
 
 def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    degree = ctx.options.get("degree")
-    thin = bool(ctx.options.get("thin", False))
+    o = {**TPDN_DEFAULTS, **ctx.options}
+    degree, thin = o["degree"], bool(o["thin"])
     evidence = Evidence(**ctx.carry) if ctx.carry is not None and not thin else None
     result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing, thin=thin,
                      degree=None if degree is None else int(degree), threads=ctx.threads, evidence=evidence)
@@ -70,10 +73,11 @@ def _tpdn_explain(stat: Histograms, options: Mapping[str, Any], prefix: Path) ->
 
 
 def _tpdn_check(options: Mapping[str, Any]) -> None:
-    degree = options.get("degree")
+    o = {**TPDN_DEFAULTS, **options}
+    degree, thin = o["degree"], o["thin"]
     require(degree is None or (is_whole(degree) and degree in DEGREES), "tpdn", "degree",
             f"one of {', '.join(map(str, DEGREES))} (unset: chosen by AIC)", degree)
-    require(isinstance(options.get("thin", False), bool), "tpdn", "thin", "true or false", options.get("thin"))
+    require(isinstance(thin, bool), "tpdn", "thin", "true or false", thin)
 
 
 TPDN = Stage(
@@ -86,7 +90,7 @@ TPDN = Stage(
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain,
                            carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,
-    options=("degree", "thin"),
+    options=tuple(TPDN_DEFAULTS),
     check=_tpdn_check,
     scores=True,
 )
@@ -100,8 +104,12 @@ class SorStat(NamedTuple):
     squares: float
 
 
+SOR_DEFAULTS = {"k": 20, "std_ratio": 2.0}  # Open3D's tutorial settings
+RADIUS_DEFAULTS = {"radius": 5.0, "min_points": 8}  # radius in dataset spacings
+
+
 def _sor_k(ctx: StageContext) -> int:
-    return int(ctx.options.get("k", 20))
+    return int(ctx.options.get("k", SOR_DEFAULTS["k"]))
 
 
 def _sor_stat(mean: FloatArray) -> SorStat:
@@ -124,12 +132,13 @@ def _sor_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -
         return StageResult(keep=mean > 0, scores=mean)
     centre = stat.total / stat.n
     std = np.sqrt(max(stat.squares - stat.n * centre * centre, 0.0) / (stat.n - 1))
-    limit = centre + float(ctx.options.get("std_ratio", 2.0)) * std
+    limit = centre + float(ctx.options.get("std_ratio", SOR_DEFAULTS["std_ratio"])) * std
     return StageResult(keep=(mean > 0) & (mean < limit), scores=mean)
 
 
 def _sor_check(options: Mapping[str, Any]) -> None:
-    k, ratio = options.get("k", 20), options.get("std_ratio", 2.0)
+    o = {**SOR_DEFAULTS, **options}
+    k, ratio = o["k"], o["std_ratio"]
     require(is_whole(k) and k >= 1, "sor", "k", "a whole number of neighbours ≥ 1", k)
     require(is_number(ratio) and ratio > 0, "sor", "std_ratio", "a positive number", ratio)
 
@@ -141,20 +150,21 @@ SOR = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=900.0,
     global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
-    options=("k", "std_ratio"),
+    options=tuple(SOR_DEFAULTS),
     check=_sor_check,
     scores=True,
 )
 
 
 def _radius_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    radius = float(ctx.options.get("radius", 5.0)) * ctx.spacing
-    min_points = int(ctx.options.get("min_points", 8))
+    o = {**RADIUS_DEFAULTS, **ctx.options}
+    radius, min_points = float(o["radius"]) * ctx.spacing, int(o["min_points"])
     return StageResult(keep=radius_outlier(xyz, radius=radius, min_points=min_points, workers=ctx.threads))
 
 
 def _radius_check(options: Mapping[str, Any]) -> None:
-    radius, least = options.get("radius", 5.0), options.get("min_points", 8)
+    o = {**RADIUS_DEFAULTS, **options}
+    radius, least = o["radius"], o["min_points"]
     require(is_number(radius) and radius > 0, "radius", "radius", "a positive number of spacings", radius)
     require(is_whole(least) and least >= 1, "radius", "min_points", "a whole number ≥ 1", least)
 
@@ -166,6 +176,6 @@ RADIUS = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=100.0,
     uses_spacing=True,
-    options=("radius", "min_points"),
+    options=tuple(RADIUS_DEFAULTS),
     check=_radius_check,
 )

@@ -12,7 +12,6 @@ actually runs it.
 from __future__ import annotations
 
 import importlib
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,19 +23,9 @@ from pcstream._typing import BoolArray, FloatArray
 from pcstream.errors import InputError
 
 __all__ = ["Stage", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES", "get_stage",
-           "stage_names", "require", "is_number", "is_whole"]
+           "stage_names", "require"]
 
 S = TypeVar("S")
-
-
-def is_number(value: Any) -> bool:
-    """A finite int or float (not a bool)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def is_whole(value: Any) -> bool:
-    """An int (not a bool)."""
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def require(ok: bool, stage: str, name: str, what: str, value: Any) -> None:

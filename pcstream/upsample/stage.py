@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from pcstream._typing import FloatArray
+from pcstream._typing import FloatArray, is_number, is_whole
 from pcstream.errors import InputError
-from pcstream.stages import Stage, StageContext, StageResult, is_number, is_whole, require
+from pcstream.stages import Stage, StageContext, StageResult, require
 from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsample.registry import get_upsampler
 from pcstream.upsample.surface import BLOCK_BYTES
@@ -36,6 +36,9 @@ __all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
 
 log = logging.getLogger(__name__)
 DEVICES = ("auto", "cpu", "cuda")
+# The stage's options and their defaults (target_count: met by the engine, never read here).
+DEFAULTS: dict[str, Any] = {"ratio": 4.0, "target_count": None, "weights": None, "device": "cpu", "memory_mb": 512.0,
+                            "seed": 0, "model": "punet", "refine": True}
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
@@ -48,37 +51,36 @@ THREAD_BYTES = float(max(BATCH_PATCHES * get_upsampler("punet").patch_size * BYT
 
 
 def _check(options: Mapping[str, Any]) -> None:
-    get = options.get
-    ratio, target = get("ratio", 4.0), get("target_count")
-    require(is_number(ratio) and ratio >= 1, "punet", "ratio", "a real number ≥ 1", ratio)
+    o = {**DEFAULTS, **options}
+    require(is_number(o["ratio"]) and o["ratio"] >= 1, "punet", "ratio", "a real number ≥ 1", o["ratio"])
+    target = o["target_count"]
     require(target is None or is_whole(target), "punet", "target_count", "a whole number of points", target)
     if target is not None and "ratio" in options:
         raise InputError("punet: give ratio or target_count, not both")
-    require(isinstance(get("refine", True), bool), "punet", "refine", "true or false", get("refine"))
-    require(is_whole(get("seed", 0)), "punet", "seed", "a whole number", get("seed"))
-    device = get("device", "cpu")
+    require(isinstance(o["refine"], bool), "punet", "refine", "true or false", o["refine"])
+    require(is_whole(o["seed"]), "punet", "seed", "a whole number", o["seed"])
+    device = o["device"]
     require(device in DEVICES or (isinstance(device, str) and device.startswith("cuda:")), "punet", "device",
             "auto, cpu, cuda or cuda:N", device)
-    require(is_number(get("memory_mb", 512.0)) and get("memory_mb", 512.0) > 0, "punet", "memory_mb",
-            "a positive number of MiB", get("memory_mb"))
-    weights = get("weights")
+    require(is_number(o["memory_mb"]) and o["memory_mb"] > 0, "punet", "memory_mb", "a positive number of MiB",
+            o["memory_mb"])
+    weights = o["weights"]
     require(weights is None or Path(str(weights)).is_file(), "punet", "weights", "a state dict file", weights)
-    get_upsampler(str(get("model", "punet")))  # InputError naming the registered ones
+    get_upsampler(str(o["model"]))  # InputError naming the registered ones
 
 
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
     from pcstream.upsample.infer import generate
 
-    o = ctx.options
-    refine = o.get("refine", True)
-    up = get_upsampler(str(o.get("model", "punet")))
+    o = {**DEFAULTS, **ctx.options}
+    up = get_upsampler(str(o["model"]))
     if len(xyz) < up.min_points:  # an isolated cluster, a tiny input: pass it through, not fail the run
         log.warning("punet: a tile of %d points with its halo, fewer than the %d %s needs: no points generated there",
                     len(xyz), up.min_points, up.name)
         return StageResult(generated=np.empty((0, 3), dtype=np.float64))
-    new = generate(xyz, float(o.get("ratio", 4.0)), region=ctx.core, device=str(o.get("device", "cpu")),
-                   weights=o.get("weights"), threads=ctx.threads, seed=int(o.get("seed", 0)),
-                   memory_mb=float(o.get("memory_mb", 512.0)), model=str(o.get("model", "punet")), refine=refine)
+    new = generate(xyz, float(o["ratio"]), region=ctx.core, device=str(o["device"]), weights=o["weights"],
+                   threads=ctx.threads, seed=int(o["seed"]), memory_mb=float(o["memory_mb"]), model=up.name,
+                   refine=o["refine"])
     return StageResult(generated=new)
 
 
@@ -91,6 +93,6 @@ PUNET = Stage(
     thread_bytes=THREAD_BYTES,
     imports=("torch",),
     generates=True,
-    options=("ratio", "target_count", "weights", "device", "memory_mb", "seed", "model", "refine"),
+    options=tuple(DEFAULTS),
     check=_check,
 )

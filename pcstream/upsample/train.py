@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pcstream._typing import is_number, is_whole
 from pcstream.errors import InputError
 from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
 from pcstream.upsample.export import export, git_commit, plot_curve
@@ -61,10 +62,10 @@ _OPTIONAL = {("data", "meshes"), ("data", "las"), ("train", "model")}
 
 def _fits(value: Any, kind: str, least: float | None) -> bool:
     def whole(v: Any) -> bool:
-        return isinstance(v, int) and not isinstance(v, bool) and (least is None or v >= least)
+        return is_whole(v) and (least is None or v >= least)
 
     def number(v: Any) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and (least is None or v >= least)
+        return is_number(v) and (least is None or v >= least)
 
     return {_WHOLE: whole, _NUMBER: number, _TEXT: lambda v: isinstance(v, str),
             _FILES: lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
