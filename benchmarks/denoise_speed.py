@@ -5,7 +5,10 @@ quality protocol's target level). The two methods run interleaved (SOR, TPDn, SO
 ..., SOR) so that a changing background load hits both alike; the ratio reported is
 SOR's median time over TPDn's median (TPDn points/s as a fraction of SOR's). The k-d
 tree's share is the build plus the one 16-NN query TPDn makes (in TPDn's point order),
-timed alone, over TPDn's median. Both use ``--threads`` (Open3D: its OpenMP default).
+timed alone, over TPDn's median. The threshold fit (both features' polynomials of degree
+4-6, AIC, inflection) is timed on this cloud's own merged histograms, median of 21 runs, and
+reported in seconds and as a share of TPDn's median (the paper: < 0.05 s, < 5 %). Both use
+``--threads`` (Open3D: its OpenMP default).
 Refuses to record on a loaded machine (1-minute load > 0.5) unless ``--force``; the
 result records the load at start and end.
 
@@ -14,6 +17,7 @@ result records the load at start and end.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 from pathlib import Path
@@ -23,7 +27,8 @@ from _common import require_quiet_machine, save
 
 from pcstream import synth
 from pcstream.denoise.normals import knn, spatial_order
-from pcstream.denoise.tpdn import denoise
+from pcstream.denoise.threshold import fit_thresholds
+from pcstream.denoise.tpdn import analyse, analysis_histograms, denoise
 
 MESH = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test" / "camel.off"
 
@@ -59,6 +64,24 @@ def time_tree(xyz: np.ndarray, threads: int) -> float:
     return time.perf_counter() - start
 
 
+def time_fit(xyz: np.ndarray, threads: int, runs: int = 21) -> tuple[float, list[bool]]:
+    """Median seconds of ``fit_thresholds`` on the cloud's histograms, and which of the
+    (angle, size) fits fell back to mode + 2 MAD (no inflection point)."""
+    stat = analysis_histograms(analyse(xyz, threads=threads))
+    seconds = []
+    threshold_log = logging.getLogger("pcstream.denoise.threshold")
+    level = threshold_log.level
+    threshold_log.setLevel(logging.ERROR)  # a fallback warns on every run
+    try:
+        for _ in range(runs):
+            start = time.perf_counter()
+            fits = fit_thresholds(stat)
+            seconds.append(time.perf_counter() - start)
+    finally:
+        threshold_log.setLevel(level)
+    return float(np.median(seconds)), [fit is not None and fit.fallback for fit in fits]
+
+
 def measure(n: int, repeats: int, threads: int) -> dict[str, float | int | list[float]]:
     xyz = cloud(n)
     sor_s, tpdn_s = [time_sor(xyz)], []
@@ -68,10 +91,12 @@ def measure(n: int, repeats: int, threads: int) -> dict[str, float | int | list[
         tpdn_s.append(seconds)
         sor_s.append(time_sor(xyz))
     tree_s = time_tree(xyz, threads)
+    fit_s, fallbacks = time_fit(xyz, threads)
     sor_med, tpdn_med = float(np.median(sor_s)), float(np.median(tpdn_s))
     return {"points": n, "threads": threads, "sor_s": sor_s, "tpdn_s": tpdn_s, "open3d_sor_points_per_s": n / sor_med,
             "tpdn_points_per_s": n / tpdn_med, "tpdn_over_sor_rate": sor_med / tpdn_med, "kdtree_s": tree_s,
-            "kdtree_share": tree_s / tpdn_med, "tpdn_kept": kept}
+            "kdtree_share": tree_s / tpdn_med, "fit_s": fit_s, "fit_share": fit_s / tpdn_med,
+            "fit_fallback_angle_size": fallbacks, "tpdn_kept": kept}
 
 
 def main() -> None:
