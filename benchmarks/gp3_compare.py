@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pcstream.denoise.triangulate import count_edge_uses, triangulate
+from pcstream.denoise.normals import knn
+from pcstream.denoise.triangulate import corner_cosines, count_edge_uses, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -55,14 +56,24 @@ def read_vtk_polygons(path: Path) -> np.ndarray:
 
 
 def mesh_stats(xyz: np.ndarray, triangles: np.ndarray) -> dict[str, float]:
+    """Counts, the median distinct-edge length, and the triangles' shape: mean area, the
+    median of each triangle's smallest corner angle (degrees), the share with a corner
+    above 120° and the 90th percentile of edge length over the shorter endpoint's d1."""
     uses = count_edge_uses(triangles)
     t = np.sort(triangles, axis=1)
     edges = np.unique(np.concatenate([t[:, [0, 1]], t[:, [0, 2]], t[:, [1, 2]]]), axis=0)
     length = np.linalg.norm(xyz[edges[:, 0]] - xyz[edges[:, 1]], axis=1)
+    d1 = knn(xyz, k=1).dist[:, 0]
+    corners = np.degrees(np.arccos(np.clip(corner_cosines(xyz, triangles), -1.0, 1.0)))
+    area = 0.5 * np.linalg.norm(np.cross(xyz[triangles[:, 1]] - xyz[triangles[:, 0]],
+                                         xyz[triangles[:, 2]] - xyz[triangles[:, 0]]), axis=1)
     used = np.unique(triangles)
     return {"triangles": int(len(triangles)), "median_edge": float(np.median(length)),
             "non_manifold_edges": int((uses > 2).sum()), "boundary_edges": int((uses == 1).sum()),
-            "vertices_used": int(len(used))}
+            "vertices_used": int(len(used)), "mean_area": float(area.mean()),
+            "median_min_angle": float(np.median(corners.min(axis=1))),
+            "share_above_120": float((corners.max(axis=1) > 120.0).mean()),
+            "edge_over_d1_p90": float(np.percentile(length / np.minimum(d1[edges[:, 0]], d1[edges[:, 1]]), 90))}
 
 
 def load_cloud(name: str) -> np.ndarray:
@@ -110,14 +121,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         results = {name: compare(name, CLOUDS[name], Path(tmp)) for name in names}
     print(f"{'cloud':10} {'method':10} {'tris':>7} {'ratio':>6} {'med edge':>9} {'ratio':>6} "
-          f"{'non-manif':>9} {'boundary':>8} {'seconds':>8}")
+          f"{'non-manif':>9} {'boundary':>8} {'area e-6':>8} {'min ang':>7} {'>120°':>6} {'L/d1 p90':>8} "
+          f"{'seconds':>8}")
     for name, res in results.items():
         pcl = res["pcl"]
         for method in ("pcl", "votes>=1", "votes>=2"):
             s = res[method]
             print(f"{name:10} {method:10} {s['triangles']:7d} {s['triangles'] / pcl['triangles']:6.3f} "
                   f"{s['median_edge']:9.5f} {s['median_edge'] / pcl['median_edge']:6.3f} "
-                  f"{s['non_manifold_edges']:9d} {s['boundary_edges']:8d} "
+                  f"{s['non_manifold_edges']:9d} {s['boundary_edges']:8d} {s['mean_area'] * 1e6:8.3f} "
+                  f"{s['median_min_angle']:7.1f} {s['share_above_120']:6.3f} {s['edge_over_d1_p90']:8.2f} "
                   f"{s.get('seconds', s.get('seconds_incl_io', 0.0)):8.3f}")
     if args.only is None:
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
