@@ -22,6 +22,8 @@ points), inlier retention, CD, P2F mean and p95. JSON to
     python benchmarks/denoise_quality.py --all-meshes --seeds 1 --levels 'sigma1%+out5%' \
         --out benchmarks/results/denoise_quality_target.json
     python benchmarks/denoise_quality.py --table1 --quick   # degree 4/5/6 sensitivity (Table 1)
+    python benchmarks/denoise_quality.py --all-meshes --seeds 1 --jobs 2 --soft-centre-spreads 0 \
+        --out benchmarks/results/denoise_quality_centre0.json   # ablation: the paper's threshold at T
     python benchmarks/denoise_quality.py --real             # benchmarks/denoise_real.py
     python benchmarks/denoise_quality.py --speed 1000000    # benchmarks/denoise_speed.py
 
@@ -48,6 +50,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from pcstream import metrics, synth
+from pcstream.denoise import tpdn as tpdn_module
 from pcstream.denoise.outliers import radius_outlier, sor
 from pcstream.denoise.tpdn import denoise, reference_spacing
 
@@ -114,9 +117,11 @@ def _per_mesh(fn: Callable[..., R], work: list[tuple[Any, ...]], jobs: int) -> l
         return pool.starmap(fn, work, chunksize=1)
 
 
-def _mesh_rows(name: str, sizes: list[int], seeds: list[int],
-               levels: list[str]) -> tuple[dict[tuple[str, int, str], list[dict[str, float]]], dict[int, float]]:
-    """Scores of every method on one mesh's cases, and the seconds each seed took."""
+def _mesh_rows(name: str, sizes: list[int], seeds: list[int], levels: list[str],
+               soft_centre_spreads: float) -> tuple[dict[tuple[str, int, str], list[dict[str, float]]], dict[int, float]]:
+    """Scores of every method on one mesh's cases, and the seconds each seed took; TPDn's soft
+    threshold centred ``soft_centre_spreads`` spreads past the inflection (set in this process)."""
+    tpdn_module.SOFT_CENTRE_SPREADS = soft_centre_spreads
     rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
     seconds = dict.fromkeys(seeds, 0.0)
     mesh = synth.load_mesh(MESHES / f"{name}.off")
@@ -136,11 +141,12 @@ def _mesh_rows(name: str, sizes: list[int], seeds: list[int],
 
 
 def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: list[str],
-            jobs: int = 1) -> dict[str, Any]:
+            jobs: int = 1, soft_centre_spreads: float = tpdn_module.SOFT_CENTRE_SPREADS) -> dict[str, Any]:
     """Means per level, size and method; ``seconds_per_seed``: the CPU time each seed took
     over all meshes, sizes, levels and methods (so a full run's time can be planned);
-    ``jobs`` processes share the meshes."""
-    parts = _per_mesh(_mesh_rows, [(name, sizes, seeds, levels) for name in mesh_names], jobs)
+    ``jobs`` processes share the meshes; ``soft_centre_spreads``: TPDn's soft-threshold centre
+    (an ablation: the default is the package's)."""
+    parts = _per_mesh(_mesh_rows, [(name, sizes, seeds, levels, soft_centre_spreads) for name in mesh_names], jobs)
     rows: dict[tuple[str, int, str], list[dict[str, float]]] = defaultdict(list)
     seconds = dict.fromkeys(seeds, 0.0)
     for mesh_rows, mesh_seconds in parts:
@@ -153,7 +159,8 @@ def quality(mesh_names: list[str], sizes: list[int], seeds: list[int], levels: l
         summary.setdefault(f"{level} n={size}", {})[method] = {
             key: float(np.nanmean([v[key] for v in values])) if not all(np.isnan([v[key] for v in values]))
             else None for key in values[0]}
-    return {"meshes": mesh_names, "sizes": sizes, "seeds": seeds, "levels": levels, "results": summary,
+    return {"meshes": mesh_names, "sizes": sizes, "seeds": seeds, "levels": levels,
+            "soft_centre_spreads": soft_centre_spreads, "results": summary,
             "seconds_per_seed": [seconds[seed] for seed in seeds], "cases_per_mean": len(mesh_names) * len(seeds)}
 
 
@@ -223,11 +230,17 @@ def main() -> None:
     parser.add_argument("--all-meshes", action="store_true", help="all 21 meshes even with --quick")
     parser.add_argument("--out", type=Path, help="JSON result path (default per section)")
     parser.add_argument("--jobs", type=int, default=1, help="processes sharing the meshes")
+    parser.add_argument("--soft-centre-spreads", type=float, default=tpdn_module.SOFT_CENTRE_SPREADS,
+                        help="ablation: TPDn's soft threshold this many spreads past the inflection "
+                             f"(package: {tpdn_module.SOFT_CENTRE_SPREADS:g}; the paper's: 0); needs --out")
     section = parser.add_mutually_exclusive_group()
     section.add_argument("--table1", action="store_true", help="the degree sensitivity study (paper Table 1)")
     section.add_argument("--real", action="store_true", help="real scans and LiDAR (benchmarks/denoise_real.py)")
     section.add_argument("--speed", type=int, metavar="N", help="speed on N points (benchmarks/denoise_speed.py)")
     args, rest = parser.parse_known_args()
+    ablation = args.soft_centre_spreads != tpdn_module.SOFT_CENTRE_SPREADS
+    if ablation and (args.out is None or args.table1 or args.speed or args.real):
+        parser.error("--soft-centre-spreads: only for the quality protocol, with --out (the record stays the package's)")
     if args.speed or args.real:
         import subprocess
         import sys
@@ -245,7 +258,8 @@ def main() -> None:
         print_table1(result["results"])
         out = args.out or TABLE1
     else:
-        result = quality(names, args.sizes, seeds, args.levels, args.jobs) | {"quick": args.quick}
+        result = quality(names, args.sizes, seeds, args.levels, args.jobs, args.soft_centre_spreads) | {
+            "quick": args.quick}
         print_table(result["results"])
         print("seconds per seed: " + ", ".join(f"{s:.0f}" for s in result["seconds_per_seed"]))
         out = args.out or RESULTS

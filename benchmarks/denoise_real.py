@@ -17,6 +17,7 @@ Quality numbers do not depend on load, so this runs any time. JSON to
 ``benchmarks/results/denoise_real.json``.
 
     python benchmarks/denoise_real.py [--only scans|las]
+    python benchmarks/denoise_real.py --only las --soft-centre-spreads 0   # ablation: the paper's threshold
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from pcstream.denoise import tpdn as tpdn_module
 from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.tpdn import denoise
 from pcstream.io import PointChunk, open_reader
@@ -127,7 +129,15 @@ def lidar(name: str) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=["scans", "las"])
+    parser.add_argument("--soft-centre-spreads", type=float, default=tpdn_module.SOFT_CENTRE_SPREADS,
+                        help="ablation: TPDn's soft threshold this many spreads past the inflection "
+                             f"(package: {tpdn_module.SOFT_CENTRE_SPREADS:g}); with --only las, written to "
+                             "denoise_real_centre<K>.json")
     args = parser.parse_args()
+    ablation = args.soft_centre_spreads != tpdn_module.SOFT_CENTRE_SPREADS
+    if ablation and args.only != "las":
+        parser.error("--soft-centre-spreads: with --only las (the scans' pictures stay the package's)")
+    tpdn_module.SOFT_CENTRE_SPREADS = args.soft_centre_spreads
     RESULTS.mkdir(exist_ok=True)
     result: dict[str, Any] = {}
     if args.only != "las":
@@ -144,7 +154,10 @@ def main() -> None:
             print(f"{name}: {r['points']:,} points, removed {100 * r['removed']:.2f} %")
             for c, v in r["classes"].items():
                 print(f"   class {c:>3} {v['name']:18} {v['points']:8,} points  removed {100 * v['removed']:6.2f} %")
-    if args.only is None:
+    if ablation:
+        result["soft_centre_spreads"] = args.soft_centre_spreads
+        (RESULTS / f"denoise_real_centre{args.soft_centre_spreads:g}.json").write_text(json.dumps(result, indent=1))
+    elif args.only is None:
         (RESULTS / "denoise_real.json").write_text(json.dumps(result, indent=1))
 
 

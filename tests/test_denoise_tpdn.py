@@ -15,7 +15,9 @@ from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.normals import estimate_normals, knn
 from pcstream.denoise.stage import TPDN
 from pcstream.denoise.threshold import merge_histograms
-from pcstream.denoise.tpdn import MIN_POINTS, Evidence, analyse, denoise, reference_spacing, tpdn_partial
+from pcstream.denoise import tpdn as tpdn_module
+from pcstream.denoise.tpdn import (MIN_POINTS, Evidence, analyse, denoise, noise_probability, reference_spacing,
+                                  soft_centre, tpdn_partial)
 from pcstream.denoise.triangulate import triangulate
 from pcstream.stages import Partial, StageContext, get_stage
 
@@ -305,3 +307,16 @@ def test_threads_must_be_positive_and_do_not_change_decisions(noisy_sheet):
     with pytest.raises(ValueError, match="threads"):
         denoise(noisy_sheet, threads=0)
     assert np.array_equal(denoise(noisy_sheet, threads=2).scores, denoise(noisy_sheet).scores)
+
+
+def test_the_soft_threshold_is_centred_one_spread_past_the_inflection(noisy_sheet, monkeypatch):
+    result = denoise(noisy_sheet)
+    fit = result.thresholds.size
+    assert soft_centre(fit) == fit.threshold + fit.spread
+    p = noise_probability(np.array([fit.threshold, soft_centre(fit), soft_centre(fit) + fit.spread]), fit)
+    assert p[1] == 0.5 and p[0] < 0.12 and p[2] > 0.88
+    # the paper's centre, the inflection itself (the benchmarks' ablation), removes more
+    monkeypatch.setattr(tpdn_module, "SOFT_CENTRE_SPREADS", 0.0)
+    assert soft_centre(fit) == fit.threshold
+    paper = denoise(noisy_sheet)
+    assert paper.keep.sum() < result.keep.sum() and (paper.keep <= result.keep).all()

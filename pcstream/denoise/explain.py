@@ -10,6 +10,7 @@ import numpy as np
 
 from pcstream._typing import PathLikeStr
 from pcstream.denoise.threshold import DEGREES, ThresholdFit, Thresholds
+from pcstream.denoise.tpdn import soft_centre
 
 __all__ = ["fit_to_dict", "thresholds_to_dict", "write_explanation"]
 
@@ -23,7 +24,7 @@ def fit_to_dict(fit: ThresholdFit) -> dict[str, Any]:
             "degree": fit.degree, "coefficients": fit.coefficients.tolist(),
             "aic": {str(d): (None if not np.isfinite(a) else float(a)) for d, a in zip(DEGREES, fit.aics)},
             "mode": fit.mode, "inflection": None if fit.fallback else fit.threshold, "threshold": fit.threshold,
-            "spread": fit.spread, "soft_centre": fit.threshold + fit.spread, "fallback": fit.fallback,
+            "spread": fit.spread, "soft_centre": soft_centre(fit), "fallback": fit.fallback,
             "samples": int(fit.counts.sum())}
 
 
@@ -67,11 +68,11 @@ def write_explanation(thresholds: Thresholds, prefix: PathLikeStr, *, title: str
             ax.plot(x, poly(x), color="C0", label=f"degree-{fit.degree} fit (min AIC)" if fit.degree == _best(fit)
                     else f"degree-{fit.degree} fit (forced)")
         marks = [(fit.mode, ":", "mode"), (fit.threshold, "--", "mode + 2 MAD (no inflection)" if fit.fallback
-                                             else "inflection f'' = 0"), (fit.threshold + fit.spread, "-", "p = 0.5")]
+                                             else "inflection f'' = 0"), (soft_centre(fit), "-", "p = 0.5")]
         for value, style, label in marks:
             ax.axvline(value, color="C3", linestyle=style, label=f"{label}: {value:.3g}")
         ax.set_ylim(bottom=0, top=1.15 * fit.counts.max())
-        ax.set_title(f"{name}: {fit.counts.sum():,} points, noise probability 0.5 at {fit.threshold + fit.spread:.3g}")
+        ax.set_title(f"{name}: {fit.counts.sum():,} points, noise probability 0.5 at {soft_centre(fit):.3g}")
         ax.legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
     fig.tight_layout()

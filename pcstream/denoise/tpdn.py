@@ -45,12 +45,16 @@ from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresho
                                        histograms)
 from pcstream.denoise.triangulate import Triangulation, triangulate
 
-__all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "analyse", "reference_spacing", "tpdn_partial",
-           "analysis_histograms", "denoise", "noise_probability"]
+__all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "SOFT_CENTRE_SPREADS", "analyse", "reference_spacing",
+           "tpdn_partial", "analysis_histograms", "denoise", "noise_probability", "soft_centre"]
 
 log = logging.getLogger(__name__)
 
 MIN_POINTS = NORMAL_K + 1  # fewer distinct points than one neighbourhood: nothing to judge
+#: the soft threshold's centre in spreads w past the inflection point T (module docstring):
+#: 1 puts it at T + w; the paper thresholds at T itself (0), which removes 15 % of the building
+#: points of a real LiDAR scan (``benchmarks/denoise_quality.py --soft-centre-spreads``)
+SOFT_CENTRE_SPREADS = 1.0
 _FAN_NEIGHBOURS = NORMAL_K  # a point's 2-D Delaunay ring lies well inside its 16 nearest
 
 
@@ -176,11 +180,17 @@ def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: flo
     return analysis_histograms(analyse(xyz, spacing=spacing, threads=threads), core)
 
 
+def soft_centre(fit: ThresholdFit) -> float:
+    """The feature value where :func:`noise_probability` is 0.5: ``SOFT_CENTRE_SPREADS``
+    spreads past the inflection point, in the feature's units."""
+    return fit.threshold + SOFT_CENTRE_SPREADS * fit.spread
+
+
 def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
     """(N,) soft threshold of feature values ``x`` under ``fit`` (zeros when fit is None)."""
     if fit is None:
         return np.zeros(len(x))
-    return expit((x - (fit.threshold + fit.spread)) / (0.5 * fit.spread))
+    return expit((x - soft_centre(fit)) / (0.5 * fit.spread))
 
 
 def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray | None = None,
