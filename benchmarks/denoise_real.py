@@ -11,7 +11,8 @@
   and TPDn's fitted histograms: ``denoise_real_<scan>_explain.png`` / ``.json``.
 * LiDAR (``../shared/data/las``): ``file_with_both_wkt_and_geotiff_vlrs.las`` and
   ``las_with_several_extra_byte_bloc.laz``: the fraction removed per ASPRS class; the
-  target is at most 3 % of ground (2) and building (6) points.
+  target is at most 3 % of ground (2) and building (6) points. Also the removal when TPDn
+  is given only the ground and building points, as ``--classes 2,6`` runs it.
 
 Quality numbers do not depend on load, so this runs any time. JSON to
 ``benchmarks/results/denoise_real.json``.
@@ -38,6 +39,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SCANS = ("table_scene_mug_stereo_textured.pcd", "frame_20121214T142255.814212.pcd")
 LIDAR = ("file_with_both_wkt_and_geotiff_vlrs.las", "las_with_several_extra_byte_bloc.laz")
 BAND = 0.02  # metres: 5-9 sigma of the scans' documented 2.3 mm / 4 mm plane noise
+RESTRICTED = (2, 6)  # what --classes 2,6 gives TPDn: ground and building only
 ASPRS = {1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation", 5: "high vegetation",
          6: "building", 7: "low point (noise)", 9: "water", 17: "bridge deck"}
 
@@ -116,14 +118,20 @@ def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, k
 
 
 def lidar(name: str) -> dict[str, Any]:
+    """Removal per class with every class judged together (the target), and with TPDn given
+    only ground and building points, as ``--classes 2,6`` runs it (``restricted_2_6``)."""
     chunk = load(DATA / "las" / name)
     res = denoise(chunk.xyz, threads=2)
     classes = np.asarray(chunk.attrs["classification"])
     per_class = {str(int(c)): {"name": ASPRS.get(int(c), "other"), "points": int((classes == c).sum()),
                                "removed": float((~res.keep[classes == c]).mean())} for c in np.unique(classes)}
     within = all(per_class[c]["removed"] <= 0.03 for c in ("2", "6") if c in per_class)
+    chosen = np.isin(classes, RESTRICTED)
+    restricted = denoise(chunk.xyz[chosen], threads=2).keep
     return {"points": len(chunk), "removed": float((~res.keep).mean()), "classes": per_class,
-            "ground_and_building_within_3pct": within}
+            "ground_and_building_within_3pct": within,
+            "restricted_2_6": {str(c): float((~restricted[classes[chosen] == c]).mean())
+                               for c in RESTRICTED if (classes == c).any()}}
 
 
 def main() -> None:
@@ -154,6 +162,8 @@ def main() -> None:
             print(f"{name}: {r['points']:,} points, removed {100 * r['removed']:.2f} %")
             for c, v in r["classes"].items():
                 print(f"   class {c:>3} {v['name']:18} {v['points']:8,} points  removed {100 * v['removed']:6.2f} %")
+            print("   with --classes 2,6: " + ", ".join(f"class {c} removed {100 * v:.2f} %"
+                                                     for c, v in r["restricted_2_6"].items()))
     if ablation:
         result["soft_centre_spreads"] = args.soft_centre_spreads
         (RESULTS / f"denoise_real_centre{args.soft_centre_spreads:g}.json").write_text(json.dumps(result, indent=1))
