@@ -12,7 +12,8 @@
 * LiDAR (``../shared/data/las``): ``file_with_both_wkt_and_geotiff_vlrs.las`` and
   ``las_with_several_extra_byte_bloc.laz``: the fraction removed per ASPRS class; the
   target is at most 3 % of ground (2) and building (6) points. Also the removal when TPDn
-  is given only the ground and building points, as ``--classes 2,6`` runs it.
+  is given only the ground and building points, as ``--classes 2,6`` runs it, and SOR's
+  removal per class at the quality protocol's two settings.
 
 Quality numbers do not depend on load, so this runs any time. JSON to
 ``benchmarks/results/denoise_real.json``.
@@ -31,6 +32,7 @@ import numpy as np
 
 from pcstream.denoise import tpdn as tpdn_module
 from pcstream.denoise.explain import write_explanation
+from pcstream.denoise.outliers import sor
 from pcstream.denoise.tpdn import denoise
 from pcstream.io import PointChunk, open_reader
 
@@ -39,6 +41,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SCANS = ("table_scene_mug_stereo_textured.pcd", "frame_20121214T142255.814212.pcd")
 LIDAR = ("file_with_both_wkt_and_geotiff_vlrs.las", "las_with_several_extra_byte_bloc.laz")
 BAND = 0.02  # metres: 5-9 sigma of the scans' documented 2.3 mm / 4 mm plane noise
+SOR_SETTINGS = ((20, 2.0), (50, 1.0))  # the quality protocol's SOR settings, per class for comparison
 RESTRICTED = (2, 6)  # what --classes 2,6 gives TPDn: ground and building only
 ASPRS = {1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation", 5: "high vegetation",
          6: "building", 7: "low point (noise)", 9: "water", 17: "bridge deck"}
@@ -128,10 +131,13 @@ def lidar(name: str) -> dict[str, Any]:
     within = all(per_class[c]["removed"] <= 0.03 for c in ("2", "6") if c in per_class)
     chosen = np.isin(classes, RESTRICTED)
     restricted = denoise(chunk.xyz[chosen], threads=2).keep
+    baselines = {f"sor{k}/{ratio}": sor(chunk.xyz, k=k, std_ratio=ratio) for k, ratio in SOR_SETTINGS}
     return {"points": len(chunk), "removed": float((~res.keep).mean()), "classes": per_class,
             "ground_and_building_within_3pct": within,
             "restricted_2_6": {str(c): float((~restricted[classes[chosen] == c]).mean())
-                               for c in RESTRICTED if (classes == c).any()}}
+                               for c in RESTRICTED if (classes == c).any()},
+            "sor_removed_per_class": {name: {str(int(c)): float((~keep[classes == c]).mean()) for c in np.unique(classes)}
+                                      for name, keep in baselines.items()}}
 
 
 def main() -> None:
@@ -164,6 +170,8 @@ def main() -> None:
                 print(f"   class {c:>3} {v['name']:18} {v['points']:8,} points  removed {100 * v['removed']:6.2f} %")
             print("   with --classes 2,6: " + ", ".join(f"class {c} removed {100 * v:.2f} %"
                                                      for c, v in r["restricted_2_6"].items()))
+            for method, removed in r["sor_removed_per_class"].items():
+                print(f"   {method}: " + ", ".join(f"class {c} {100 * v:.1f} %" for c, v in removed.items()))
     if ablation:
         result["soft_centre_spreads"] = args.soft_centre_spreads
         (RESULTS / f"denoise_real_centre{args.soft_centre_spreads:g}.json").write_text(json.dumps(result, indent=1))
