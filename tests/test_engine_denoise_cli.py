@@ -114,6 +114,8 @@ def test_the_final_pass_reuses_the_partial_pass_analysis_and_changes_nothing(
 
     carried, las, scores = tpdn_run("carried")
     tasks = carried["tiles"]["tasks"]
+    timing = carried["stages"]["tpdn"]  # the partial pass, where the analysis runs, is counted
+    assert 0 < timing["partial_seconds"] < timing["seconds"]
     assert tasks >= 4 and len(calls) == tasks  # one analysis per task: the partial pass's
     calls.clear()
     monkeypatch.setattr(pcstream.engine.tasks, "load_carry", lambda *args: None)

@@ -231,6 +231,45 @@ def test_geometric_stages_refuse_geographic_coordinates(shared, tmp_path: Path) 
     assert (tmp_path / "same.las").exists()
 
 
+def test_clouds_without_a_crs_field_are_metric_but_las_without_a_crs_is_not(shared, tmp_path: Path) -> None:
+    # PCD (PCL's, no CRS) in a sensor frame's metres: coordinates within ±180 / ±90 are fine
+    bun = shared("scans", "bun0.pcd")
+    report = run(bun, tmp_path / "bun.ply", stages=("sor",), scheduler="sync", quiet=True)
+    assert report["input_points"] == 397 and 300 < report["output_points"] < 397
+    # a LAS file declares its CRS: without one, the same coordinates are taken for degrees
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.header.scales, las.header.offsets = [0.001] * 3, [0.0] * 3
+    las.x, las.y, las.z = (np.linspace(0, 1, 50) for _ in range(3))
+    las.write(tmp_path / "small.las")
+    with pytest.raises(InputError, match="small.las: coordinates look geographic"):
+        run(tmp_path / "small.las", tmp_path / "o.las", stages=("sor",), scheduler="sync", quiet=True)
+    # pcstream's own CRS comment in a PLY counts: EPSG 4326 carried over from the LAS is refused
+    from pcstream.convert import convert
+
+    convert(shared("las", "epsg_4326.las"), tmp_path / "deg.ply")
+    with pytest.raises(InputError, match="deg.ply: coordinates look geographic"):
+        run(tmp_path / "deg.ply", tmp_path / "o.ply", stages=("sor",), scheduler="sync", quiet=True)
+
+
+def test_nan_points_are_refused_naming_the_file_then_left_out_on_request(shared, tmp_path: Path) -> None:
+    from pcstream.io import read
+
+    src = shared("scans", "table_scene_mug_stereo_textured.pcd")
+    with pytest.raises(InputError, match=r"table_scene_mug_stereo_textured.pcd: at least [\d,]+ points have NaN or "
+                                         r"infinite coordinates.*--drop-invalid"):
+        run(src, tmp_path / "out.pcd", stages=("none",), scheduler="sync", quiet=True)
+    assert not list(tmp_path.iterdir())
+    report = run(src, tmp_path / "out.pcd", stages=("none",), drop_invalid=True, scheduler="sync", quiet=True)
+    chunk, _ = read(src)
+    finite = np.isfinite(chunk.xyz).all(axis=1)
+    assert report["dropped_invalid"] == int((~finite).sum()) > 0
+    assert report["input_points"] == report["output_points"] == int(finite.sum())
+    out, _ = read(tmp_path / "out.pcd")  # the identity: exactly the finite points, bit for bit (tile order)
+    for got, want in zip(np.unique(out.xyz, axis=0, return_counts=True),
+                         np.unique(chunk.xyz[finite], axis=0, return_counts=True)):
+        assert np.array_equal(got, want)
+
+
 def test_plan_does_not_shatter_a_small_dense_cloud() -> None:
     """When no grid fits the budget, the plan takes the least halo-bound one, not the finest.
 

@@ -52,6 +52,25 @@ def test_every_readers_coordinates_are_its_chunks_xyz(tmp_path: Path, suffix: st
     assert all(a.dtype == np.float64 and np.array_equal(a, b) for a, b in zip(coordinates, xyz))
 
 
+@pytest.mark.parametrize("suffix", [s for s in SUFFIXES if s not in (".las", ".laz")])  # LAS has no NaN
+def test_drop_nan_leaves_out_non_finite_points_in_every_format(tmp_path: Path, suffix: str) -> None:
+    chunk, like = sample(53)
+    bad = np.zeros(53, dtype=bool)
+    bad[[0, 7, 8, 30, 52]] = True
+    chunk.xyz[bad] = [[np.nan, 0, 0], [0, np.inf, 0], [0, 0, -np.inf], [np.nan] * 3, [1, np.nan, 1]]
+    write(tmp_path / f"a{suffix}", chunk, like)
+    with open_reader(tmp_path / f"a{suffix}") as reader:
+        assert reader.header.count == 53  # kept unless asked
+    with open_reader(tmp_path / f"a{suffix}", drop_nan=True) as reader:
+        assert reader.header.count == 48 and reader.dropped == 5
+        parts = list(reader.chunks(20))
+        coordinates = list(reader.coordinates(20))
+    assert [len(p) for p in parts] == [20, 20, 8] and [len(c) for c in coordinates] == [20, 20, 8]
+    kept = PointChunk.concat(parts)
+    assert np.array_equal(kept.xyz, chunk.xyz[~bad]) and np.array_equal(np.concatenate(coordinates), kept.xyz)
+    assert np.array_equal(kept.attrs["intensity"], chunk.attrs["intensity"][~bad])
+
+
 @pytest.mark.parametrize("suffix", SUFFIXES)
 @pytest.mark.parametrize(("change", "message"), [
     (lambda a: {k: v for k, v in a.items() if k != "score"}, r"missing \['score'\], extra \[\]"),

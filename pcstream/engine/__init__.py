@@ -29,7 +29,7 @@ from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, run_task, vm_hwm
 from pcstream.errors import InputError, ProcessingError
 from pcstream.io.base import WriteOptions
-from pcstream.io.formats import format_of, open_reader
+from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
@@ -50,16 +50,21 @@ TARGET_SURPLUS_POINTS = 64
 def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
     """Stages with spatial neighbourhoods need metric coordinates, not degrees.
 
-    Refused: coordinates within ±180 / ±90 whose CRS is geographic or absent. A geographic
-    CRS over coordinates far outside that range (lone-star.laz: EPSG 4326 on UTM metres) is
-    a mislabelled file and goes through; the LAS reader warns about it.
+    Refused: coordinates within ±180 / ±90 whose CRS is geographic, or absent from a LAS/LAZ
+    file (the format declares its CRS; georeferenced data without one is most likely in
+    degrees). PCD, PLY and the text formats have no standard CRS field (pcstream's own CRS
+    comment aside) and by convention hold a sensor's or a local frame's metres: without a
+    CRS they go through. A geographic CRS over coordinates far outside that range
+    (lone-star.laz: EPSG 4326 on UTM metres) is a mislabelled file and goes through; the LAS
+    reader warns about it.
     """
     spatial = [s.name for s in stages if s.halo(1.0) > 0]
     in_degrees = abs(sv.lo[0]) <= 180 and abs(sv.hi[0]) <= 180 and abs(sv.lo[1]) <= 90 and abs(sv.hi[1]) <= 90
     if not spatial or not in_degrees:
         return
-    wkt = sv.headers[0].crs_wkt
-    if wkt is None or pyproj.CRS.from_wkt(wkt).is_geographic:
+    header = sv.headers[0]
+    wkt = header.crs_wkt
+    if (wkt is None and header.format in ("las", "laz")) or (wkt is not None and pyproj.CRS.from_wkt(wkt).is_geographic):
         raise InputError(f"{sv.paths[0]}: coordinates look geographic (degrees), which stage(s) "
                          f"{', '.join(spatial)} cannot measure distances in; reproject to a projected CRS "
                          "(e.g. UTM) first")
@@ -114,7 +119,7 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
 
     def sources() -> Any:  # each reader stays open while its chunks are consumed
         for number, path in enumerate(sv.paths):
-            with open_reader(path) as reader:
+            with sv.open(path) as reader:
                 yield number, reader.chunks(plan.chunk_points, packed=packing is not None)
 
     with progress_bar("tiling", sv.count, quiet=opts.quiet) as bar:
@@ -125,30 +130,33 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
 
 
 def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
-             opts: RunOptions) -> tuple[list[dict], int, TaskConfig]:
+             opts: RunOptions) -> tuple[list[dict], dict[str, float], int, TaskConfig]:
     """Global-statistic passes (threshold_scope 'global'; skipped when every task is done and
     nothing is to be explained) then the final pass over the tasks not yet done; task infos,
-    the number resumed and the config with the merged statistics."""
+    each stage's task-seconds in its partial pass, the number resumed and the config with
+    the merged statistics."""
     stages = [get_stage(name) for name in cfg.stages]
     tasks = list(plan.tasks)
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
     if any(stage.uses_spacing for stage in stages):
         cfg = replace(cfg, spacing=dataset_spacing(ex, cfg, tasks, key))
+    partial_seconds: dict[str, float] = {}
     for index, stage in enumerate(stages):
         if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):
             continue
         partials = dict(ex.map(partial_task, tasks, cfg, index, keys=[f"{k}-stat{index}" for k in keys]))
-        merged = partials[tasks[0]]
+        merged = partials[tasks[0]][0]
         for task in tasks[1:]:
-            merged = stage.global_stat.merge(merged, partials[task])
+            merged = stage.global_stat.merge(merged, partials[task][0])
+        partial_seconds[stage.name] = partial_seconds.get(stage.name, 0.0) + sum(s for _, s in partials.values())
         cfg = cfg.with_stat(index, merged)
     infos = []
     with progress_bar("tiles", len(tasks), quiet=opts.quiet, unit="tiles") as bar:
         for _, info in ex.map(run_task, tasks, cfg, keys=keys):
             infos.append(info)
             bar.advance(1)
-    return infos, len(tasks) - len(pending), cfg
+    return infos, partial_seconds, len(tasks) - len(pending), cfg
 
 
 def _done(cfg: TaskConfig, task: Any) -> bool:
@@ -175,7 +183,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     stages = [get_stage(name) for name in opts.stages]
     store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
     cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
-    sv = survey(paths)
+    sv = survey(paths, drop_invalid=opts.drop_invalid)
     _check_request(sv, stages, opts, dst)
     plan = make_plan(sv, stages, opts, cluster=cluster)
     stage_options, generated_total = _exact_count(opts, plan)
@@ -194,7 +202,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
     with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
                   memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
-        infos, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
+        infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
         peaks = ex.peaks()
     phase_done("processing")
     counts = _stitch(store, plan, infos, dst, opts, generated_total)
@@ -202,7 +210,8 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     phase_done("stitching")
     peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
     attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
-    report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()), infos=infos,
+    report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()),
+                          dropped_invalid=sv.dropped_invalid, infos=infos, partial_seconds=partial_seconds,
                           peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo, tasks=len(plan.tasks),
                           resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
                           surplus=counts.surplus,

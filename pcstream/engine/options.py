@@ -64,6 +64,8 @@ class RunOptions:
                              "withhold (set the withheld flag)", "--noise-action", fingerprint=True)
     high_noise: bool = _opt(False, "classify noise as class 18 (high noise; LAS point formats 6-10)",
                             "--high-noise", fingerprint=True)
+    drop_invalid: bool = _opt(False, "leave out input points with NaN/inf coordinates (an organised scan's empty "
+                              "pixels) instead of refusing the input", "--drop-invalid", fingerprint=True)
     classes: tuple[int, ...] | None = _opt(None, "process only points of these classes (others pass through)",
                                            "--classes", fingerprint=True)
     split_by_source: bool = _opt(False, "write one output per input (OUT is a directory)",

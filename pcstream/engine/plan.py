@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream.errors import InputError
+from pcstream.io.base import FiniteReader, Reader
 from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
 from pcstream.stages import Stage
@@ -82,6 +83,12 @@ class Survey:
     lo: tuple[float, ...]
     hi: tuple[float, ...]
     spacing: float
+    drop_invalid: bool = False  # the inputs are read without their NaN/inf points
+    dropped_invalid: int = 0  # how many points that leaves out
+
+    def open(self, path: str) -> Reader:
+        """A reader of one input as the run sees it (without NaN/inf points under ``drop_invalid``)."""
+        return open_input(path, self.drop_invalid)
 
     @property
     def dims(self) -> dict[str, np.dtype]:
@@ -193,21 +200,38 @@ class Plan:
         return "\n".join(lines)
 
 
-def survey(paths: list[str]) -> Survey:
+def open_input(path: str, drop_invalid: bool) -> Reader:
+    """A reader of ``path``; with ``drop_invalid``, one that leaves out NaN/inf points."""
+    return open_reader(path, drop_nan=drop_invalid)
+
+
+def survey(paths: list[str], *, drop_invalid: bool = False) -> Survey:
     """Open ``paths`` (one dataset), check they can be tiled together, find bounds and spacing.
 
-    Bounds come from the headers, or from a counting pass when a format has none.
+    Bounds come from the headers, or from a counting pass when a format has none; a point
+    with a NaN or infinite coordinate is an :class:`InputError` naming the file and the count
+    unless ``drop_invalid`` leaves such points out (counted in ``dropped_invalid``).
     """
-    headers = []
+    headers, dropped = [], 0
     for path in paths:
-        with open_reader(path) as reader:
+        with open_input(path, drop_invalid) as reader:
             headers.append(reader.header)
+            dropped += reader.dropped if isinstance(reader, FiniteReader) else 0
     first = headers[0]
     for path, header in zip(paths[1:], headers[1:]):
         _check_compatible(paths[0], first, path, header)
-    lo, hi = _bounds(paths, headers)
-    return Survey(tuple(paths), tuple(headers), sum(h.count for h in headers), lo, hi,
-                  _spacing(paths[0], lo, hi, sum(h.count for h in headers)))
+    lo, hi = _bounds(paths, headers, drop_invalid)
+    count = sum(h.count for h in headers)
+    return Survey(tuple(paths), tuple(headers), count, lo, hi, _spacing(paths[0], lo, hi, count, drop_invalid),
+                  drop_invalid, dropped)
+
+
+def check_finite(path: str, xyz: np.ndarray) -> None:
+    """:class:`InputError` naming ``path`` if a row of ``xyz`` ((N, 3)) is not finite."""
+    bad = int((~np.isfinite(xyz).all(axis=1)).sum())
+    if bad:
+        raise InputError(f"{path}: at least {bad:,} points have NaN or infinite coordinates (an organised scan's "
+                         "empty pixels?), which no stage can place; rerun with --drop-invalid to leave them out")
 
 
 def _check_compatible(path0: str, h0: CloudHeader, path: str, h: CloudHeader) -> None:
@@ -220,15 +244,17 @@ def _check_compatible(path0: str, h0: CloudHeader, path: str, h: CloudHeader) ->
         raise InputError(f"{path}: cannot be tiled with {path0} as one dataset: different {', '.join(problems)}")
 
 
-def _bounds(paths: list[str], headers: list[CloudHeader]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+def _bounds(paths: list[str], headers: list[CloudHeader],
+            drop_invalid: bool) -> tuple[tuple[float, ...], tuple[float, ...]]:
     los, his = [], []
     for path, header in zip(paths, headers):
         if header.bounds is not None:
             los.append(np.asarray(header.bounds[0]))
             his.append(np.asarray(header.bounds[1]))
             continue
-        with open_reader(path) as reader:
+        with open_input(path, drop_invalid) as reader:
             for xyz in reader.coordinates(SPACING_BLOCK):
+                check_finite(path, xyz)
                 if len(xyz):
                     los.append(xyz.min(axis=0))
                     his.append(xyz.max(axis=0))
@@ -237,10 +263,12 @@ def _bounds(paths: list[str], headers: list[CloudHeader]) -> tuple[tuple[float, 
     return tuple(np.min(los, axis=0).tolist()), tuple(np.max(his, axis=0).tolist())
 
 
-def _spacing(path: str, lo: tuple[float, ...], hi: tuple[float, ...], count: int) -> float:
+def _spacing(path: str, lo: tuple[float, ...], hi: tuple[float, ...], count: int, drop_invalid: bool) -> float:
     """Mean distance to the nearest other point, for a seeded sample of the first block."""
-    with open_reader(path) as reader:
+    with open_input(path, drop_invalid) as reader:
         block = next(reader.coordinates(SPACING_BLOCK), None)
+    if block is not None:
+        check_finite(path, block)
     if block is None or len(block) < 2:
         extent = np.maximum(np.subtract(hi, lo)[:2], 1e-12)
         return float(math.sqrt(np.prod(extent) / max(count, 1)))
@@ -393,8 +421,9 @@ def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, f
     counts = np.zeros(fine.count, np.int64)
     sample = _CentreSample(sv)
     for path in sv.paths:
-        with open_reader(path) as reader:
+        with sv.open(path) as reader:
             for xyz in prefetched(reader.coordinates(chunk_points)):
+                check_finite(path, xyz)  # formats whose header gave the bounds are first read here
                 counts += tile_counts(fine, fine.owner(xyz))
                 sample.add(xyz)
     return counts, sample.spacing() or sv.spacing

@@ -2,25 +2,33 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 __all__ = ["build_report", "write_report", "stage_totals", "summary"]
 
 
-def stage_totals(infos: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per-stage sums over task infos: seconds, input points, removed, generated."""
+def stage_totals(infos: Iterable[dict[str, Any]],
+                 partial_seconds: Mapping[str, float] | None = None) -> dict[str, dict[str, float]]:
+    """Per-stage sums over task infos: seconds (the final pass's, plus ``partial_seconds``,
+    a stage's task-seconds in its global-statistic pass, also reported alone), input points,
+    removed, generated."""
     totals: dict[str, dict[str, float]] = {}
     for info in infos:
         for entry in info.get("stages", []):
             t = totals.setdefault(entry["stage"], {"seconds": 0.0, "input": 0, "removed": 0, "generated": 0})
             for key in t:
                 t[key] += entry[key]
+    for name, seconds in (partial_seconds or {}).items():
+        if name in totals:
+            totals[name]["seconds"] += seconds
+            totals[name]["partial_seconds"] = seconds
     return totals
 
 
-def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, infos: list[dict[str, Any]],
+def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, dropped_invalid: int,
+                 infos: list[dict[str, Any]], partial_seconds: Mapping[str, float],
                  peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
                  deduplicated: int, surplus: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
                  config: dict[str, Any]) -> dict[str, Any]:
@@ -28,10 +36,11 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
     task_peaks = [info.get("vmhwm", 0) for info in infos]
     return {
         "inputs": inputs,
-        "input_points": input_count,
+        "input_points": input_count,  # as the stages saw them: without the dropped_invalid ones
+        "dropped_invalid": dropped_invalid,  # input points with NaN/inf coordinates left out (--drop-invalid)
         "outputs": outputs,
         "output_points": sum(outputs.values()),
-        "stages": stage_totals(infos),
+        "stages": stage_totals(infos, partial_seconds),
         "deduplicated_generated": deduplicated,
         "surplus_generated": surplus,  # generated points thinned to meet an exact target count
         "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries},
@@ -53,7 +62,9 @@ def write_report(path: str | Path, report: dict[str, Any]) -> None:
 
 def summary(report: dict[str, Any]) -> str:
     """A few lines of text for people: points in and out, each stage's effect, tiles, time, memory."""
-    lines = [f"{report['input_points']:,} points in, {report['output_points']:,} out "
+    invalid = (f" ({report['dropped_invalid']:,} with NaN/inf coordinates left out)"
+               if report.get("dropped_invalid") else "")
+    lines = [f"{report['input_points']:,} points in{invalid}, {report['output_points']:,} out "
              f"({', '.join(f'{path}: {n:,}' for path, n in report['outputs'].items())})"]
     for name, t in report["stages"].items():
         lines.append(f"  {name}: {int(t['removed']):,} noise, {int(t['generated']):,} generated, {t['seconds']:.1f} s")

@@ -233,8 +233,9 @@ def load_task(cfg: TaskConfig, spec: TaskSpec) -> tuple[TileStore, _Points, np.n
     return store, points, origin, owns
 
 
-def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
-    """The partial global statistic of stage ``stage_index`` on this task's core points; a
+def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> tuple[Any, float]:
+    """The partial global statistic of stage ``stage_index`` on this task's core points, and
+    the seconds the stage spent on it (the stages before it, rerun here, not counted); a
     carry that comes with it is stored for the final pass."""
     _, points, origin, owns = load_task(cfg, spec)
     stages = [get_stage(name) for name in cfg.stages]
@@ -245,11 +246,12 @@ def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> Any:
     xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
     ctx = StageContext(core=core, spacing=cfg.spacing, options=cfg.stage_options.get(stage.name, {}),
                        threads=cfg.threads)
+    start = time.perf_counter()
     result = _guarded(stage.name, str(spec), stage.global_stat.partial, xyz, attrs, ctx)
     if not isinstance(result, Partial):
-        return result
+        return result, time.perf_counter() - start
     save_carry(cfg.store, spec, stage_index, input_digest(xyz, core, attrs), result.carry)
-    return result.stat
+    return result.stat, time.perf_counter() - start
 
 
 def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:

@@ -25,7 +25,7 @@ from pcstream._typing import FloatArray
 from pcstream.errors import FormatError, InputError
 from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
 
-__all__ = ["Reader", "Writer", "WriteOptions", "checked_attributes"]
+__all__ = ["Reader", "FiniteReader", "Writer", "WriteOptions", "checked_attributes"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,42 @@ class Reader(ABC):
     def fail(self, problem: str) -> FormatError:
         """A :class:`FormatError` naming this reader's file."""
         return FormatError(f"{self.path}: {problem}")
+
+
+class FiniteReader(Reader):
+    """``inner`` without its points whose x, y or z is NaN or infinite (an organised depth
+    frame's empty pixels), in file order. One pass over the coordinates in ``__init__`` counts
+    them: ``dropped``; the header's count is what is left. Closing it closes ``inner``."""
+
+    def __init__(self, inner: Reader) -> None:
+        self.path, self.inner, self.dropped = inner.path, inner, 0
+        kept = 0
+        for xyz in inner.coordinates():
+            finite = int(np.isfinite(xyz).all(axis=1).sum())
+            kept += finite
+            self.dropped += len(xyz) - finite
+        self.header = inner.header.with_count(kept)
+
+    def _chunks(self, n: int) -> Iterator[PointChunk]:
+        if not self.dropped:
+            return self.inner.chunks(n)
+        return PointChunk.rechunk((_finite(c) for c in self.inner.chunks(n)), n)
+
+    def _packed_chunks(self, n: int) -> Iterator[PointChunk]:
+        # only formats with records of their own (LAS, integer coordinates: never dropped) pack
+        return self.inner.chunks(n, packed=True) if not self.dropped else self._chunks(n)
+
+    def _coordinates(self, n: int) -> Iterator[FloatArray]:
+        # with points to leave out, the whole chunks' coordinates: regrouped to n like them
+        return self.inner.coordinates(n) if not self.dropped else super()._coordinates(n)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _finite(chunk: PointChunk) -> PointChunk:
+    finite = np.isfinite(chunk.xyz).all(axis=1)
+    return chunk if finite.all() else chunk.take(np.flatnonzero(finite))
 
 
 def _points(n: object) -> int:

@@ -10,7 +10,7 @@ import numpy as np
 
 from pcstream._typing import FloatArray
 from pcstream.errors import InputError
-from pcstream.io.base import Reader, WriteOptions, Writer
+from pcstream.io.base import FiniteReader, Reader, WriteOptions, Writer
 from pcstream.io.points import CloudHeader, PointChunk
 
 __all__ = ["FORMATS", "format_of", "open_reader", "open_writer", "read", "read_coordinates", "write"]
@@ -43,13 +43,15 @@ def _module(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
     return importlib.import_module(f"pcstream.io.{FORMATS[Path(path).suffix.lower()][1]}")
 
 
-def open_reader(path: str | os.PathLike[str], **options: object) -> Reader:
+def open_reader(path: str | os.PathLike[str], *, drop_nan: bool = False, **options: object) -> Reader:
     """A chunked reader for ``path``, chosen by extension; validates the file's header.
 
-    ``options`` go to the format's reader (e.g. ``drop_nan=True`` for PCD).
+    ``drop_nan``: leave out the points whose x, y or z is NaN or infinite (a
+    :class:`FiniteReader`: one pass at open time counts them). ``options`` go to the
+    format's reader.
     """
     reader: Reader = _module(path).Reader(path, **options)
-    return reader
+    return FiniteReader(reader) if drop_nan else reader
 
 
 def open_writer(path: str | os.PathLike[str], like: CloudHeader, options: WriteOptions = WriteOptions()) -> Writer:

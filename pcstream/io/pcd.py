@@ -4,8 +4,8 @@ Fields become attributes by name with their TYPE/SIZE dtype, ``COUNT k > 1`` as 
 ``normal_x/y/z`` are renamed ``nx/ny/nz``; a packed ``rgb`` / ``rgba`` field (F 4 or U 4)
 is unpacked into uint8 ``red``, ``green``, ``blue`` (, ``alpha``); ``_`` padding fields are
 dropped. An organised cloud keeps ``meta["width"]`` / ``meta["height"]``; ``VIEWPOINT`` goes
-to ``meta["viewpoint"]``. ``Reader(path, drop_nan=True)`` drops points with a non-finite
-coordinate and counts the rest at open time with one chunked pass. Binary data is read
+to ``meta["viewpoint"]``. NaN points (an organised cloud's empty pixels) are kept;
+``open_reader(path, drop_nan=True)`` leaves them out (any format). Binary data is read
 ``chunk × record`` bytes at a time; binary_compressed is one LZF block of column-major data
 and is decompressed whole (its sizes are checked against the file before allocating).
 
@@ -57,11 +57,10 @@ def unpack_rgb(packed: np.ndarray, *, alpha: bool) -> dict[str, np.ndarray]:
 
 
 class Reader(base.Reader):
-    """Chunked PCD reader; ``drop_nan`` drops points whose x, y or z is not finite."""
+    """Chunked PCD reader."""
 
-    def __init__(self, path: str | os.PathLike[str], *, drop_nan: bool = False) -> None:
+    def __init__(self, path: str | os.PathLike[str]) -> None:
         super().__init__(path)
-        self.drop_nan = drop_nan
         with open(self.path, "rb") as f:
             keys, comments, self._first_line = self._read_header(f)
             self._offset = f.tell()
@@ -69,8 +68,6 @@ class Reader(base.Reader):
         meta = self._meta(keys, comments)
         count = self._points
         self._check_size()
-        if drop_nan:
-            count = sum(int(np.isfinite(self._xyz(cols)).all(axis=1).sum()) for cols in self._columns(1 << 20))
         try:
             crs = decode_text(comments["pcstream_crs"]) if "pcstream_crs" in comments else None
         except ValueError as exc:
@@ -255,12 +252,10 @@ class Reader(base.Reader):
                 attrs.update(unpack_rgb(values, alpha=name == "rgba"))
             else:
                 attrs[_RENAME.get(name, name)] = values.astype(self.header.dims[_RENAME.get(name, name)].base)
-        chunk = PointChunk(xyz if origin is None else xyz + origin, attrs)
-        return chunk.take(np.isfinite(xyz).all(axis=1)) if self.drop_nan else chunk
+        return PointChunk(xyz if origin is None else xyz + origin, attrs)
 
     def _chunks(self, n: int) -> Iterator[PointChunk]:
-        parts = (self._chunk(columns) for columns in self._columns(n))
-        yield from (PointChunk.rechunk(parts, n) if self.drop_nan else parts)
+        return (self._chunk(columns) for columns in self._columns(n))
 
 
 def _pcd_type(dtype: np.dtype) -> tuple[str, int] | None:
