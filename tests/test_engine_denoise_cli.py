@@ -168,3 +168,18 @@ def test_a_side_output_no_stage_can_give_is_refused_up_front(tmp_path: Path, str
         run(strip, tmp_path / "o.las", stages=(method,), scheduler="sync", memory="2GiB", quiet=True,
             **{flag.lstrip("-"): str(target)})
     assert not target.exists() and not (tmp_path / "o.las").exists()
+
+
+def test_classes_that_select_no_point_pass_everything_through_with_a_warning(
+        shared, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from pcstream.engine.carry import input_digest
+
+    assert input_digest(np.zeros((0, 3)), np.zeros(0, bool), {"rgb": np.zeros((0, 3), np.uint16)})  # no rows: a digest
+    src = shared("las", "fullwave.laz")  # every point is class 0: a TPDn tile task gets no row at all
+    with caplog.at_level("WARNING", logger="pcstream"):
+        report = run(src, tmp_path / "out.laz", stages=("tpdn",), classes=(2,), scheduler="sync", quiet=True)
+    assert "none of the 10,750 input points is in classes 2" in caplog.text
+    assert report["output_points"] == report["input_points"] == 10_750
+    before, after = laspy.read(src), laspy.read(tmp_path / "out.laz")
+    key = lambda las: np.sort(np.stack([las.X, las.Y, las.Z], axis=1).view("i4,i4,i4").ravel())  # noqa: E731
+    assert np.array_equal(key(before), key(after))

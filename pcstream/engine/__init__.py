@@ -219,6 +219,11 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
                           client_peak_by_phase=client_peak,
                           config=opts.as_dict())
     report.update(side)
+    first = next(iter(report["stages"].values()), None)
+    if opts.classes is not None and report["input_points"] and first is not None and not first["input"]:
+        log.warning("none of the %s input points is in classes %s (or every one is noise or withheld already): "
+                    "no stage judged any point; all passed through", f"{report['input_points']:,}",
+                    ",".join(map(str, opts.classes)))
     if report["input_points"] and not report["output_points"]:  # a valid, empty file: say so loudly
         removed = ", ".join(f"{name} {int(t['removed']):,}" for name, t in report["stages"].items() if t["removed"])
         log.warning("every one of the %s input points was judged noise (%s): %s holds no points",
