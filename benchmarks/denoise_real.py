@@ -6,7 +6,8 @@
   in the frame) is found once on the input by Open3D's RANSAC ``segment_plane``
   (seeded, 1 000 iterations, inlier distance ``BAND``), and the RMS distance to it of the
   points within ``BAND`` is compared before and after TPDn (same plane, same band), as is
-  a least-squares refit on the kept band points. A side view (in-plane axis against the
+  a least-squares refit on the kept band points, and the removal per quartile of the distance
+  from the sensor (the PCD viewpoint). A side view (in-plane axis against the
   signed distance) shows what TPDn removed: ``benchmarks/results/denoise_real_<scan>.png``,
   and TPDn's fitted histograms: ``denoise_real_<scan>_explain.png`` / ``.json``.
 * LiDAR (``../shared/data/las``): ``file_with_both_wkt_and_geotiff_vlrs.las`` and
@@ -32,6 +33,7 @@ import numpy as np
 
 from pcstream.denoise import tpdn as tpdn_module
 from pcstream.denoise.explain import write_explanation
+from pcstream.denoise.normals import knn
 from pcstream.denoise.outliers import sor
 from pcstream.denoise.tpdn import denoise
 from pcstream.io import PointChunk, open_reader
@@ -73,8 +75,23 @@ def refit_rms(points: np.ndarray) -> float:
     return float(np.linalg.svd(centred, full_matrices=False)[1][-1] / np.sqrt(len(points)))
 
 
+def by_range(xyz: np.ndarray, viewpoint: np.ndarray, keep: np.ndarray) -> dict[str, Any]:
+    """Removal per quartile of the distance from the sensor (the PCD viewpoint), with each
+    quartile's median range (m) and median nearest-neighbour distance (mm): a depth frame
+    samples far surfaces more sparsely."""
+    distance = np.linalg.norm(xyz - viewpoint, axis=1)
+    edges = np.quantile(distance, [0.0, 0.25, 0.5, 0.75, 1.0])
+    quartile = np.clip(np.searchsorted(edges, distance, side="right") - 1, 0, 3)
+    d1 = knn(xyz, k=1).dist[:, 0]
+    return {"range_m": [float(np.median(distance[quartile == q])) for q in range(4)],
+            "spacing_mm": [float(1000 * np.median(d1[quartile == q])) for q in range(4)],
+            "removed": [float((~keep[quartile == q]).mean()) for q in range(4)]}
+
+
 def scan(name: str) -> dict[str, Any]:
-    xyz = load(DATA / "scans" / name, drop_nan=True).xyz
+    with open_reader(DATA / "scans" / name, drop_nan=True) as reader:
+        xyz = PointChunk.concat(reader.chunks(), reader.header.dims).xyz
+        viewpoint = np.asarray(reader.header.meta["viewpoint"][:3], dtype=np.float64)
     res = denoise(xyz, threads=2)
     plane = dominant_plane(xyz)
     signed = xyz @ plane[:3] + plane[3]
@@ -85,7 +102,7 @@ def scan(name: str) -> dict[str, Any]:
             "band_points": int(band.sum()), "band_removed": float((~res.keep[band]).mean()),
             "rms_before_m": rms(signed[band]), "rms_after_m": rms(signed[band & res.keep]),
             "refit_rms_before_m": refit_rms(xyz[band]), "refit_rms_after_m": refit_rms(xyz[band & res.keep]),
-            "removed_off_band": float((~res.keep[~band]).mean())}
+            "removed_off_band": float((~res.keep[~band]).mean()), "by_range_quartile": by_range(xyz, viewpoint, res.keep)}
 
 
 def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, keep: np.ndarray) -> Path:
@@ -162,6 +179,9 @@ def main() -> None:
                   f"{1000 * r['rms_before_m']:.3f} -> {1000 * r['rms_after_m']:.3f} mm (refit "
                   f"{1000 * r['refit_rms_before_m']:.3f} -> {1000 * r['refit_rms_after_m']:.3f} mm); "
                   f"off-band removed {100 * r['removed_off_band']:.2f} %")
+            q = r["by_range_quartile"]
+            print("   by range quartile: " + "; ".join(f"{m:.2f} m, spacing {d:.2f} mm: {100 * x:.1f} % removed"
+                                                      for m, d, x in zip(q["range_m"], q["spacing_mm"], q["removed"])))
     if args.only != "scans":
         result["las"] = {name: lidar(name) for name in LIDAR}
         for name, r in result["las"].items():
