@@ -29,7 +29,7 @@ def input_digest(xyz: np.ndarray, core: np.ndarray, attrs: Mapping[str, np.ndarr
     for name, values in [("xyz", xyz), ("core", core), *sorted(attrs.items())]:
         arr = np.ascontiguousarray(values)
         digest.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
-        digest.update(arr.reshape(-1).view(np.uint8))  # also for no rows (a tile without eligible points)
+        digest.update(arr.reshape(-1).view(np.uint8).data)  # also for no rows (a tile without eligible points)
     return digest.hexdigest()
 
 

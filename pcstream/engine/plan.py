@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -87,8 +87,9 @@ class Survey:
     dropped_invalid: int = 0  # how many points that leaves out
 
     def open(self, path: str) -> Reader:
-        """A reader of one input as the run sees it (without NaN/inf points under ``drop_invalid``)."""
-        return open_input(path, self.drop_invalid)
+        """A reader of one input as the run sees it (without NaN/inf points under ``drop_invalid``,
+        counted once by the survey)."""
+        return open_input(path, self.drop_invalid, self.headers[self.paths.index(path)].count)
 
     @property
     def dims(self) -> dict[str, np.dtype]:
@@ -200,9 +201,11 @@ class Plan:
         return "\n".join(lines)
 
 
-def open_input(path: str, drop_invalid: bool) -> Reader:
-    """A reader of ``path``; with ``drop_invalid``, one that leaves out NaN/inf points."""
-    return open_reader(path, drop_nan=drop_invalid)
+def open_input(path: str, drop_invalid: bool, kept: int | None = None) -> Reader:
+    """A reader of ``path``; with ``drop_invalid``, one that leaves out NaN/inf points (``kept``:
+    their count when already known, which saves the counting pass)."""
+    reader = open_reader(path)
+    return FiniteReader(reader, kept=kept) if drop_invalid else reader
 
 
 def survey(paths: list[str], *, drop_invalid: bool = False) -> Survey:
@@ -220,10 +223,9 @@ def survey(paths: list[str], *, drop_invalid: bool = False) -> Survey:
     first = headers[0]
     for path, header in zip(paths[1:], headers[1:]):
         _check_compatible(paths[0], first, path, header)
-    lo, hi = _bounds(paths, headers, drop_invalid)
-    count = sum(h.count for h in headers)
-    return Survey(tuple(paths), tuple(headers), count, lo, hi, _spacing(paths[0], lo, hi, count, drop_invalid),
-                  drop_invalid, dropped)
+    sv = Survey(tuple(paths), tuple(headers), sum(h.count for h in headers), (), (), 0.0, drop_invalid, dropped)
+    lo, hi = _bounds(sv)
+    return replace(sv, lo=lo, hi=hi, spacing=_spacing(sv, lo, hi))
 
 
 def check_finite(path: str, xyz: np.ndarray) -> None:
@@ -244,28 +246,28 @@ def _check_compatible(path0: str, h0: CloudHeader, path: str, h: CloudHeader) ->
         raise InputError(f"{path}: cannot be tiled with {path0} as one dataset: different {', '.join(problems)}")
 
 
-def _bounds(paths: list[str], headers: list[CloudHeader],
-            drop_invalid: bool) -> tuple[tuple[float, ...], tuple[float, ...]]:
+def _bounds(sv: Survey) -> tuple[tuple[float, ...], tuple[float, ...]]:
     los, his = [], []
-    for path, header in zip(paths, headers):
+    for path, header in zip(sv.paths, sv.headers):
         if header.bounds is not None:
             los.append(np.asarray(header.bounds[0]))
             his.append(np.asarray(header.bounds[1]))
             continue
-        with open_input(path, drop_invalid) as reader:
+        with sv.open(path) as reader:
             for xyz in reader.coordinates(SPACING_BLOCK):
                 check_finite(path, xyz)
                 if len(xyz):
                     los.append(xyz.min(axis=0))
                     his.append(xyz.max(axis=0))
     if not los:
-        raise InputError(f"{paths[0]}: the input holds no points")
+        raise InputError(f"{sv.paths[0]}: the input holds no points")
     return tuple(np.min(los, axis=0).tolist()), tuple(np.max(his, axis=0).tolist())
 
 
-def _spacing(path: str, lo: tuple[float, ...], hi: tuple[float, ...], count: int, drop_invalid: bool) -> float:
+def _spacing(sv: Survey, lo: tuple[float, ...], hi: tuple[float, ...]) -> float:
     """Mean distance to the nearest other point, for a seeded sample of the first block."""
-    with open_input(path, drop_invalid) as reader:
+    path, count = sv.paths[0], sv.count
+    with sv.open(path) as reader:
         block = next(reader.coordinates(SPACING_BLOCK), None)
     if block is not None:
         check_finite(path, block)

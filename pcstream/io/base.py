@@ -103,16 +103,15 @@ class Reader(ABC):
 
 class FiniteReader(Reader):
     """``inner`` without its points whose x, y or z is NaN or infinite (an organised depth
-    frame's empty pixels), in file order. One pass over the coordinates in ``__init__`` counts
-    them: ``dropped``; the header's count is what is left. Closing it closes ``inner``."""
+    frame's empty pixels), in file order. The header's count is what is left, ``dropped``
+    what goes: one pass over the coordinates in ``__init__`` counts them, unless ``kept``
+    (an earlier FiniteReader's count of the same file) is given. Closing it closes ``inner``."""
 
-    def __init__(self, inner: Reader) -> None:
-        self.path, self.inner, self.dropped = inner.path, inner, 0
-        kept = 0
-        for xyz in inner.coordinates():
-            finite = int(np.isfinite(xyz).all(axis=1).sum())
-            kept += finite
-            self.dropped += len(xyz) - finite
+    def __init__(self, inner: Reader, *, kept: int | None = None) -> None:
+        self.path, self.inner = inner.path, inner
+        if kept is None:
+            kept = sum(int(np.isfinite(xyz).all(axis=1).sum()) for xyz in inner.coordinates())
+        self.dropped = inner.header.count - kept
         self.header = inner.header.with_count(kept)
 
     def _chunks(self, n: int) -> Iterator[PointChunk]:
