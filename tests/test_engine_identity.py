@@ -241,8 +241,11 @@ def test_clouds_without_a_crs_field_are_metric_but_las_without_a_crs_is_not(shar
     las.header.scales, las.header.offsets = [0.001] * 3, [0.0] * 3
     las.x, las.y, las.z = (np.linspace(0, 1, 50) for _ in range(3))
     las.write(tmp_path / "small.las")
-    with pytest.raises(InputError, match="small.las: coordinates look geographic"):
+    with pytest.raises(InputError, match="small.las: coordinates look geographic.*--assume-metric"):
         run(tmp_path / "small.las", tmp_path / "o.las", stages=("sor",), scheduler="sync", quiet=True)
+    # unless the user says they are metres in a local frame
+    assert run(tmp_path / "small.las", tmp_path / "o.las", stages=("sor",), assume_metric=True, scheduler="sync",
+               quiet=True)["input_points"] == 50
     # pcstream's own CRS comment in a PLY counts: EPSG 4326 carried over from the LAS is refused
     from pcstream.convert import convert
 

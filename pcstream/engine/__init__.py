@@ -47,7 +47,7 @@ TARGET_SURPLUS = 0.02
 TARGET_SURPLUS_POINTS = 64
 
 
-def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
+def _refuse_geographic(sv: Survey, stages: list[Stage], assume_metric: bool) -> None:
     """Stages with spatial neighbourhoods need metric coordinates, not degrees.
 
     Refused: coordinates within ±180 / ±90 whose CRS is geographic, or absent from a LAS/LAZ
@@ -56,23 +56,23 @@ def _refuse_geographic(sv: Survey, stages: list[Stage]) -> None:
     comment aside) and by convention hold a sensor's or a local frame's metres: without a
     CRS they go through. A geographic CRS over coordinates far outside that range
     (lone-star.laz: EPSG 4326 on UTM metres) is a mislabelled file and goes through; the LAS
-    reader warns about it.
+    reader warns about it. ``assume_metric`` (the user's word that they are metres) skips the check.
     """
     spatial = [s.name for s in stages if s.halo(1.0) > 0]
     in_degrees = abs(sv.lo[0]) <= 180 and abs(sv.hi[0]) <= 180 and abs(sv.lo[1]) <= 90 and abs(sv.hi[1]) <= 90
-    if not spatial or not in_degrees:
+    if not spatial or not in_degrees or assume_metric:
         return
     header = sv.headers[0]
     wkt = header.crs_wkt
     if (wkt is None and header.format in ("las", "laz")) or (wkt is not None and pyproj.CRS.from_wkt(wkt).is_geographic):
         raise InputError(f"{sv.paths[0]}: coordinates look geographic (degrees), which stage(s) "
                          f"{', '.join(spatial)} cannot measure distances in; reproject to a projected CRS "
-                         "(e.g. UTM) first")
+                         "(e.g. UTM) first, or pass --assume-metric if they are metres in a local frame")
 
 
 def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
     """Refuse, before any work, a request the inputs or the output format cannot meet."""
-    _refuse_geographic(sv, stages)
+    _refuse_geographic(sv, stages, opts.assume_metric)
     names = ", ".join(s.name for s in stages)
     if opts.scores is not None and not any(s.scores for s in stages):
         raise InputError(f"scores: no stage of this run ({names}) gives per-point scores (tpdn and sor do)")

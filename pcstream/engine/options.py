@@ -64,6 +64,9 @@ class RunOptions:
                              "withhold (set the withheld flag)", "--noise-action", fingerprint=True)
     high_noise: bool = _opt(False, "classify noise as class 18 (high noise; LAS point formats 6-10)",
                             "--high-noise", fingerprint=True)
+    assume_metric: bool = _opt(False, "take coordinates as metres even where they look like degrees (within "
+                               "+-180/+-90 with no projected CRS: a local frame in a LAS file)", "--assume-metric",
+                               fingerprint=False)
     drop_invalid: bool = _opt(False, "leave out input points with NaN/inf coordinates (an organised scan's empty "
                               "pixels) instead of refusing the input", "--drop-invalid", fingerprint=True)
     classes: tuple[int, ...] | None = _opt(None, "process only points of these classes (others pass through)",
