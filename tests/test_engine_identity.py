@@ -273,6 +273,20 @@ def test_nan_points_are_refused_naming_the_file_then_left_out_on_request(shared,
         assert np.array_equal(got, want)
 
 
+@pytest.mark.parametrize("target", ["output", "dot", "split", "report"])
+def test_a_run_never_writes_over_one_of_its_inputs(shared, tmp_path: Path, target: str) -> None:
+    src = tmp_path / "in" / "scan.las"
+    src.parent.mkdir()
+    src.write_bytes(shared("las", "simple.las").read_bytes())
+    before = src.read_bytes()
+    dst, extra = {"output": (src, {}), "dot": (src.parent / "." / "scan.las", {}),
+                  "split": (src.parent, {"split_by_source": True}),
+                  "report": (tmp_path / "o.las", {"report": str(src)})}[target]
+    with pytest.raises(InputError, match="scan.las: is one of the inputs"):
+        run(src, dst, stages=("sor",), scheduler="sync", quiet=True, **extra)
+    assert src.read_bytes() == before and sorted(p.name for p in src.parent.iterdir()) == ["scan.las"]
+
+
 def test_plan_does_not_shatter_a_small_dense_cloud() -> None:
     """When no grid fits the budget, the plan takes the least halo-bound one, not the finest.
 

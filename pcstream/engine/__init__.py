@@ -70,8 +70,20 @@ def _refuse_geographic(sv: Survey, stages: list[Stage], assume_metric: bool) -> 
                          "(e.g. UTM) first, or pass --assume-metric if they are metres in a local frame")
 
 
+def _refuse_overwriting_inputs(sv: Survey, opts: RunOptions, dst: Path) -> None:
+    """No file the run writes may be one of its inputs: the output replaces its target when
+    the run ends, so ``-o`` naming an input would destroy it."""
+    written = [dst / Path(p).name for p in sv.paths] if opts.split_by_source else [dst]
+    written += [Path(p) for p in (opts.scores, opts.report) if p is not None]
+    inputs = {Path(p).resolve() for p in sv.paths}
+    for path in written:
+        if path.resolve() in inputs:
+            raise InputError(f"{path}: is one of the inputs, which the run would overwrite; write elsewhere")
+
+
 def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
     """Refuse, before any work, a request the inputs or the output format cannot meet."""
+    _refuse_overwriting_inputs(sv, opts, dst)
     _refuse_geographic(sv, stages, opts.assume_metric)
     names = ", ".join(s.name for s in stages)
     if opts.scores is not None and not any(s.scores for s in stages):
