@@ -116,6 +116,8 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     evaluate.option("--json", action="store_true", default=False, help="print one JSON object")
     evaluate.option("--resample", type=int, help="reduce the prediction to N points by FPS first")
     evaluate.option("--per-point", help="write the prediction with each point's distance to the ground truth")
+    evaluate.option("--drop-invalid", action="store_true", default=False,
+                    help="leave out points with NaN/inf coordinates (an organised scan's empty pixels) instead of refusing")
     _common(evaluate, output=False)
     parsers["eval"] = evaluate
 
@@ -249,9 +251,11 @@ def _cmd_eval(config: dict[str, Any]) -> int:
     if config["gt_mesh"] is None and config["gt_points"] is None:
         raise InputError("eval: give --gt-mesh and/or --gt-points")
     try:
-        result = evaluate(config["prediction"], config["gt_points"], config["gt_mesh"], resample=config["resample"])
+        result = evaluate(config["prediction"], config["gt_points"], config["gt_mesh"], resample=config["resample"],
+                          drop_invalid=config["drop_invalid"])
         if config["per_point"]:
-            _write_per_point(config, per_point_distances(config["prediction"], config["gt_points"], config["gt_mesh"]))
+            _write_per_point(config, per_point_distances(config["prediction"], config["gt_points"], config["gt_mesh"],
+                                                         drop_invalid=config["drop_invalid"]))
     except ValueError as error:
         if isinstance(error, PcstreamError):
             raise
@@ -268,7 +272,7 @@ def _write_per_point(config: dict[str, Any], distances: Any) -> None:
 
     from pcstream.io import read, write
 
-    points, header = read(config["prediction"])
+    points, header = read(config["prediction"], drop_nan=config["drop_invalid"])
     points.attrs["gt_distance"] = np.asarray(distances, dtype=np.float64)
     like = dataclasses.replace(header, dims={**header.dims, "gt_distance": np.dtype(np.float64)},
                                meta={k: v for k, v in header.meta.items() if k != "pcstream_las"})

@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import numpy as np
+
 from pcstream._typing import FloatArray, PathLikeStr, as_points
 from pcstream.io import read_coordinates
 from pcstream.meshio import Mesh, as_mesh, load_mesh
@@ -33,10 +35,18 @@ _DESCRIPTIONS = {
 }
 
 
-def _points(name: str, value: FloatArray | PathLikeStr) -> FloatArray:
+def _points(name: str, value: FloatArray | PathLikeStr, drop_invalid: bool = False) -> FloatArray:
+    """(N, 3) finite points of an array or a file (``drop_invalid``: a file's NaN/inf points
+    left out; otherwise they are a ValueError naming the file and their count)."""
+    label = str(value) if isinstance(value, (str, os.PathLike)) else name
     if isinstance(value, (str, os.PathLike)):
-        value = read_coordinates(value)
-    return as_points(name, value, allow_empty=False)
+        value = read_coordinates(value, drop_nan=drop_invalid)
+    points = as_points(name, value, allow_empty=False)
+    bad = int((~np.isfinite(points).all(axis=1)).sum())
+    if bad:
+        raise ValueError(f"{label}: {bad:,} of {len(points):,} points have NaN or infinite coordinates, which no "
+                         "distance is defined for" + ("; pass --drop-invalid to leave them out" if label != name else ""))
+    return points
 
 
 def _mesh(value: Mesh | PathLikeStr) -> Mesh:
@@ -46,15 +56,17 @@ def _mesh(value: Mesh | PathLikeStr) -> Mesh:
 
 
 def evaluate(pred: FloatArray | PathLikeStr, gt_points: FloatArray | PathLikeStr | None = None,
-             gt_mesh: Mesh | PathLikeStr | None = None, *, resample: int | None = None) -> dict[str, Any]:
+             gt_mesh: Mesh | PathLikeStr | None = None, *, resample: int | None = None,
+             drop_invalid: bool = False) -> dict[str, Any]:
     """Every metric of ``pred: (N, 3)`` that the given ground truth allows.
 
     Returns exactly :data:`METRIC_KEYS`: ``cd, cd_l1, hd, emd`` need ``gt_points``,
     ``p2f_mean, p2f_p95`` need ``gt_mesh``; a metric whose input is absent is ``None``.
     ``resample=M`` first reduces the prediction to ``M`` points by farthest point sampling
-    (seed 0), as the PU-GAN protocol does before scoring.
+    (seed 0), as the PU-GAN protocol does before scoring. Points with NaN/inf coordinates
+    are a ValueError, unless ``drop_invalid`` leaves them out of files read here.
     """
-    points = _points("pred", pred)
+    points = _points("pred", pred, drop_invalid)
     if resample is not None:
         if not 1 <= resample <= len(points):
             raise ValueError(f"resample: expected 1 <= resample <= {len(points)} (the prediction's size), got {resample}")
@@ -64,7 +76,7 @@ def evaluate(pred: FloatArray | PathLikeStr, gt_points: FloatArray | PathLikeStr
     if len(points) >= 2:
         result["vnnd"], result["nnd_cv"] = vnnd(points), nnd_cv(points)
     if gt_points is not None:
-        gt = _points("gt_points", gt_points)
+        gt = _points("gt_points", gt_points, drop_invalid)
         result.update(cd=cd(points, gt), cd_l1=cd_l1(points, gt), hd=hd(points, gt), emd=emd(points, gt).value,
                       n_gt=len(gt))
     if gt_mesh is not None:
@@ -74,13 +86,14 @@ def evaluate(pred: FloatArray | PathLikeStr, gt_points: FloatArray | PathLikeStr
 
 
 def per_point_distances(pred: FloatArray | PathLikeStr, gt_points: FloatArray | PathLikeStr | None = None,
-                        gt_mesh: Mesh | PathLikeStr | None = None) -> FloatArray:
-    """``(N,) float64``: each predicted point's distance to ``gt_mesh`` if given, else to ``gt_points``."""
-    points = _points("pred", pred)
+                        gt_mesh: Mesh | PathLikeStr | None = None, *, drop_invalid: bool = False) -> FloatArray:
+    """``(N,) float64``: each predicted point's distance to ``gt_mesh`` if given, else to
+    ``gt_points`` (``drop_invalid`` as in :func:`evaluate`)."""
+    points = _points("pred", pred, drop_invalid)
     if gt_mesh is not None:
         return p2f_distances(points, _mesh(gt_mesh))
     if gt_points is not None:
-        return nn_distances(points, _points("gt_points", gt_points))
+        return nn_distances(points, _points("gt_points", gt_points, drop_invalid))
     raise ValueError("gt_points: give gt_points or gt_mesh to measure distances against")
 
 

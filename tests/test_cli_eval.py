@@ -53,3 +53,25 @@ def test_eval_per_point(capsys: pytest.CaptureFixture[str], camel_case: tuple[Pa
 def test_eval_needs_ground_truth(capsys: pytest.CaptureFixture[str], camel_case: tuple[Path, Path, Path]) -> None:
     assert main(["eval", str(camel_case[0])]) == 2
     assert "gt-mesh" in capsys.readouterr().err
+
+
+def test_eval_refuses_nan_points_naming_the_file_then_drops_them_on_request(
+        capsys: pytest.CaptureFixture[str], camel_case: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    pred, gt, mesh = camel_case
+    points = np.load(pred)
+    holed = points.copy()
+    holed[::7] = np.nan  # an organised scan's empty pixels
+    nan_pred = tmp_path / "holed.npy"
+    np.save(nan_pred, holed)
+    assert main(["eval", str(nan_pred), "--gt-points", str(gt), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert f"{nan_pred}: 74 of 512 points have NaN or infinite coordinates" in err and "--drop-invalid" in err
+    per_point = tmp_path / "per_point.ply"
+    assert main(["eval", str(nan_pred), "--gt-points", str(gt), "--gt-mesh", str(mesh), "--json", "--drop-invalid",
+                 "--per-point", str(per_point)]) == 0
+    kept = np.isfinite(holed).all(axis=1)
+    assert json.loads(capsys.readouterr().out) == evaluate(points[kept], gt, mesh)
+    written, _ = read(per_point)
+    assert len(written) == int(kept.sum()) == 438
+    with pytest.raises(ValueError, match="pred: 74 of 512 points have NaN"):  # an array: named by its role
+        evaluate(holed, gt)

@@ -71,14 +71,15 @@ def write(path: str | os.PathLike[str], chunks: Iterable[PointChunk] | PointChun
     return writer.count
 
 
-def read(path: str | os.PathLike[str]) -> tuple[PointChunk, CloudHeader]:
-    """Read a whole (small) file: all its points in one chunk, and its header."""
-    with open_reader(path) as reader:
+def read(path: str | os.PathLike[str], *, drop_nan: bool = False) -> tuple[PointChunk, CloudHeader]:
+    """Read a whole (small) file: all its points in one chunk, and its header (``drop_nan``
+    as in :func:`open_reader`)."""
+    with open_reader(path, drop_nan=drop_nan) as reader:
         return PointChunk.concat(reader.chunks(), reader.header.dims), reader.header
 
 
-def read_coordinates(path: str | os.PathLike[str]) -> FloatArray:
+def read_coordinates(path: str | os.PathLike[str], *, drop_nan: bool = False) -> FloatArray:
     """A whole (small) file's coordinates, ``(N, 3) float64``, its attributes not read (see
-    :meth:`Reader.coordinates`)."""
-    with open_reader(path) as reader:
+    :meth:`Reader.coordinates`; ``drop_nan`` as in :func:`open_reader`)."""
+    with open_reader(path, drop_nan=drop_nan) as reader:
         return np.concatenate([np.empty((0, 3)), *reader.coordinates()])
