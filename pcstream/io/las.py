@@ -345,7 +345,8 @@ class Writer(base.Writer):
             invalid = len(chunk) - int(rows.sum())
             if not self.options.drop_invalid:
                 raise InputError(f"{self.path}: {invalid} of {len(chunk)} points in this chunk have NaN or infinite "
-                                 "coordinates, which LAS cannot store (WriteOptions(drop_invalid=True) drops them)")
+                                 "coordinates, which LAS cannot store (convert --drop-invalid, or "
+                                 "WriteOptions(drop_invalid=True), drops them)")
             self.dropped_invalid += invalid
             chunk = chunk.take(rows)
         if len(chunk) == 0:
