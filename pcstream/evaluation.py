@@ -38,14 +38,15 @@ _DESCRIPTIONS = {
 def _points(name: str, value: FloatArray | PathLikeStr, drop_invalid: bool = False) -> FloatArray:
     """(N, 3) finite points of an array or a file (``drop_invalid``: a file's NaN/inf points
     left out; otherwise they are a ValueError naming the file and their count)."""
-    label = str(value) if isinstance(value, (str, os.PathLike)) else name
+    label, hint = name, ""
     if isinstance(value, (str, os.PathLike)):
+        label, hint = str(value), "; pass --drop-invalid to leave them out"
         value = read_coordinates(value, drop_nan=drop_invalid)
     points = as_points(name, value, allow_empty=False)
     bad = int((~np.isfinite(points).all(axis=1)).sum())
     if bad:
         raise ValueError(f"{label}: {bad:,} of {len(points):,} points have NaN or infinite coordinates, which no "
-                         "distance is defined for" + ("; pass --drop-invalid to leave them out" if label != name else ""))
+                         f"distance is defined for{hint}")
     return points
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import laspy
@@ -273,13 +274,15 @@ def test_nan_points_are_refused_naming_the_file_then_left_out_on_request(shared,
         assert np.array_equal(got, want)
 
 
-@pytest.mark.parametrize("target", ["output", "dot", "split", "report"])
+@pytest.mark.parametrize("target", ["output", "dot", "link", "split", "report"])
 def test_a_run_never_writes_over_one_of_its_inputs(shared, tmp_path: Path, target: str) -> None:
     src = tmp_path / "in" / "scan.las"
     src.parent.mkdir()
     src.write_bytes(shared("las", "simple.las").read_bytes())
     before = src.read_bytes()
-    dst, extra = {"output": (src, {}), "dot": (src.parent / "." / "scan.las", {}),
+    if target == "link":  # another name of the same file
+        os.link(src, tmp_path / "scan.las")
+    dst, extra = {"output": (src, {}), "dot": (src.parent / "." / "scan.las", {}), "link": (tmp_path / "scan.las", {}),
                   "split": (src.parent, {"split_by_source": True}),
                   "report": (tmp_path / "o.las", {"report": str(src)})}[target]
     with pytest.raises(InputError, match="scan.las: is one of the inputs"):

@@ -27,6 +27,7 @@ from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, run_task, vm_hwm
+from pcstream.convert import same_file
 from pcstream.errors import InputError, ProcessingError
 from pcstream.io.base import WriteOptions
 from pcstream.io.formats import format_of
@@ -75,9 +76,8 @@ def _refuse_overwriting_inputs(sv: Survey, opts: RunOptions, dst: Path) -> None:
     the run ends, so ``-o`` naming an input would destroy it."""
     written = [dst / Path(p).name for p in sv.paths] if opts.split_by_source else [dst]
     written += [Path(p) for p in (opts.scores, opts.report) if p is not None]
-    inputs = {Path(p).resolve() for p in sv.paths}
     for path in written:
-        if path.resolve() in inputs:
+        if any(same_file(path, Path(p)) for p in sv.paths):
             raise InputError(f"{path}: is one of the inputs, which the run would overwrite; write elsewhere")
 
 
