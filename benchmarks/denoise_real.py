@@ -1,6 +1,6 @@
 """TPDn on real data without ground truth: the residual on a known plane, and LiDAR classes.
 
-* Scans (``../shared/data/scans``, read with ``pcstream.io.open_reader(path, drop_nan=True)``):
+* Scans (``../shared/data/scans``, read with ``pcstream.io.read(path, drop_nan=True)``):
   the stereo scan ``table_scene_mug_stereo_textured.pcd`` and the RGB-D frame
   ``frame_20121214T142255.814212.pcd``. The dominant plane (the table; the floor or wall
   in the frame) is found once on the input by Open3D's RANSAC ``segment_plane``
@@ -36,7 +36,7 @@ from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.normals import knn
 from pcstream.denoise.outliers import sor
 from pcstream.denoise.tpdn import denoise
-from pcstream.io import PointChunk, open_reader
+from pcstream.io import read
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -47,11 +47,6 @@ SOR_SETTINGS = ((20, 2.0), (50, 1.0))  # the quality protocol's SOR settings, pe
 RESTRICTED = (2, 6)  # what --classes 2,6 gives TPDn: ground and building only
 ASPRS = {1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation", 5: "high vegetation",
          6: "building", 7: "low point (noise)", 9: "water", 17: "bridge deck"}
-
-
-def load(path: Path, **options: object) -> PointChunk:
-    with open_reader(path, **options) as reader:
-        return PointChunk.concat(reader.chunks(), reader.header.dims)
 
 
 def dominant_plane(xyz: np.ndarray) -> np.ndarray:
@@ -89,9 +84,8 @@ def by_range(xyz: np.ndarray, viewpoint: np.ndarray, keep: np.ndarray) -> dict[s
 
 
 def scan(name: str) -> dict[str, Any]:
-    with open_reader(DATA / "scans" / name, drop_nan=True) as reader:
-        xyz = PointChunk.concat(reader.chunks(), reader.header.dims).xyz
-        viewpoint = np.asarray(reader.header.meta["viewpoint"][:3], dtype=np.float64)
+    chunk, header = read(DATA / "scans" / name, drop_nan=True)
+    xyz, viewpoint = chunk.xyz, np.asarray(header.meta["viewpoint"][:3], dtype=np.float64)
     res = denoise(xyz, threads=2)
     plane = dominant_plane(xyz)
     signed = xyz @ plane[:3] + plane[3]
@@ -140,7 +134,7 @@ def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, k
 def lidar(name: str) -> dict[str, Any]:
     """Removal per class with every class judged together (the target), and with TPDn given
     only ground and building points, as ``--classes 2,6`` runs it (``restricted_2_6``)."""
-    chunk = load(DATA / "las" / name)
+    chunk, _ = read(DATA / "las" / name)
     res = denoise(chunk.xyz, threads=2)
     classes = np.asarray(chunk.attrs["classification"])
     per_class = {str(int(c)): {"name": ASPRS.get(int(c), "other"), "points": int((classes == c).sum()),
