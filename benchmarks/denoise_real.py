@@ -7,7 +7,9 @@
   (seeded, 1 000 iterations, inlier distance ``BAND``), and the RMS distance to it of the
   points within ``BAND`` is compared before and after TPDn (same plane, same band), as is
   a least-squares refit on the kept band points, and the removal per quartile of the distance
-  from the sensor (the PCD viewpoint). A side view (in-plane axis against the
+  from the sensor (the PCD viewpoint). TPDn judges each point's spacing against its range
+  from the viewpoint, as the engine does for these organised frames; ``global_spacing``
+  holds the same figures with one spacing for the whole frame (``--sensor-origin none``). A side view (in-plane axis against the
   signed distance) shows what TPDn removed: ``benchmarks/results/denoise_real_<scan>.png``,
   and TPDn's fitted histograms: ``denoise_real_<scan>_explain.png`` / ``.json``.
 * LiDAR (``../shared/data/las``): ``file_with_both_wkt_and_geotiff_vlrs.las`` and
@@ -84,19 +86,26 @@ def by_range(xyz: np.ndarray, viewpoint: np.ndarray, keep: np.ndarray) -> dict[s
 
 
 def scan(name: str) -> dict[str, Any]:
+    """The plane figures with TPDn judging spacing per range from the viewpoint (what the
+    engine does for an organised frame), and, under ``global_spacing``, with one spacing
+    for the whole frame (``--sensor-origin none``)."""
     chunk, header = read(DATA / "scans" / name, drop_nan=True)
     xyz, viewpoint = chunk.xyz, np.asarray(header.meta["viewpoint"][:3], dtype=np.float64)
-    res = denoise(xyz, threads=2)
     plane = dominant_plane(xyz)
     signed = xyz @ plane[:3] + plane[3]
     band = np.abs(signed) < BAND
+
+    def figures(keep: np.ndarray) -> dict[str, Any]:
+        return {"removed": float((~keep).mean()), "band_removed": float((~keep[band]).mean()),
+                "rms_after_m": rms(signed[band & keep]), "refit_rms_after_m": refit_rms(xyz[band & keep]),
+                "removed_off_band": float((~keep[~band]).mean()), "by_range_quartile": by_range(xyz, viewpoint, keep)}
+
+    res = denoise(xyz, sensor=viewpoint, threads=2)
     write_explanation(res.thresholds, RESULTS / f"denoise_real_{Path(name).stem}_explain", title=f"TPDn on {name}")
     picture(name, xyz, plane, signed, res.keep)
-    return {"points": len(xyz), "removed": float((~res.keep).mean()), "plane": plane.tolist(), "band_m": BAND,
-            "band_points": int(band.sum()), "band_removed": float((~res.keep[band]).mean()),
-            "rms_before_m": rms(signed[band]), "rms_after_m": rms(signed[band & res.keep]),
-            "refit_rms_before_m": refit_rms(xyz[band]), "refit_rms_after_m": refit_rms(xyz[band & res.keep]),
-            "removed_off_band": float((~res.keep[~band]).mean()), "by_range_quartile": by_range(xyz, viewpoint, res.keep)}
+    return {"points": len(xyz), "sensor": viewpoint.tolist(), "plane": plane.tolist(), "band_m": BAND,
+            "band_points": int(band.sum()), "rms_before_m": rms(signed[band]), "refit_rms_before_m": refit_rms(xyz[band]),
+            **figures(res.keep), "global_spacing": figures(denoise(xyz, threads=2).keep)}
 
 
 def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, keep: np.ndarray) -> Path:
@@ -176,6 +185,10 @@ def main() -> None:
             q = r["by_range_quartile"]
             print("   by range quartile: " + "; ".join(f"{m:.2f} m, spacing {d:.2f} mm: {100 * x:.1f} % removed"
                                                       for m, d, x in zip(q["range_m"], q["spacing_mm"], q["removed"])))
+            g = r["global_spacing"]
+            print(f"   one spacing for the frame: removed {100 * g['removed']:.2f} %, band {100 * g['band_removed']:.2f} %, "
+                  f"RMS -> {1000 * g['rms_after_m']:.3f} mm; by range quartile: "
+                  + ", ".join(f"{100 * x:.1f} %" for x in g["by_range_quartile"]["removed"]))
     if args.only != "scans":
         result["las"] = {name: lidar(name) for name in LIDAR}
         for name, r in result["las"].items():

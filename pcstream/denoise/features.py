@@ -119,11 +119,12 @@ def in_surface(elevation: FloatArray) -> FloatArray:
 
 
 def point_features(xyz: FloatArray, normals: FloatArray, neighbours: Neighbours, triangles: IntArray,
-                   features: TriangleFeatures, *, spacing: float, terms: NormalTerms | None = None,
+                   features: TriangleFeatures, *, spacing: float | FloatArray, terms: NormalTerms | None = None,
                    cosines: FloatArray | None = None, threads: int = 1) -> PointFeatures:
     """Per-point features of ``xyz``: (N, 3) float64 with unit ``normals`` (N, 3), its kNN
     (at least ``UMBRELLA`` columns), the triangulation's (T, 3) ``triangles`` and the
-    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²)). ``terms``
+    dataset's reference ``spacing`` s (coordinate units; size = log2((r / s)²); a scalar, or
+    (N,) each point's expected spacing, e.g. for a sensor frame). ``terms``
     may pass ``normal_terms(offsets(xyz, neighbours), normals, neighbours)`` and ``cosines``
     the triangles' ``corner_cosines`` when already at hand; ``threads`` for the row passes."""
     n = len(xyz)

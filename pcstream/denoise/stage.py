@@ -51,9 +51,17 @@ __all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
 TPDN_DEFAULTS: dict[str, Any] = {"degree": None, "thin": False}  # degree None: chosen by AIC
 
 
+def _spacing(ctx: StageContext) -> dict[str, Any]:
+    """TPDn's spacing arguments: the angular spacing and the sensor in a sensor frame, else the
+    dataset's spacing."""
+    if ctx.sensor is not None and ctx.angular_spacing is not None:
+        return {"spacing": ctx.angular_spacing, "sensor": ctx.sensor}
+    return {"spacing": ctx.spacing}
+
+
 def _tpdn_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Partial[Histograms] | Histograms:
     """The tile's histograms, carrying its evidence: the final pass then skips the analysis."""
-    analysis = analyse(xyz, spacing=ctx.spacing, threads=ctx.threads)
+    analysis = analyse(xyz, **_spacing(ctx), threads=ctx.threads)
     stat, evidence = analysis_histograms(analysis, ctx.core), Evidence.of(analysis)
     return stat if evidence is None else Partial(stat, evidence._asdict())
 
@@ -62,7 +70,7 @@ def _tpdn_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) 
     o = {**TPDN_DEFAULTS, **ctx.options}
     degree, thin = o["degree"], bool(o["thin"])
     evidence = Evidence(**ctx.carry) if ctx.carry is not None and not thin else None
-    result = denoise(xyz, stat=ctx.stat, core=ctx.core, spacing=ctx.spacing, thin=thin,
+    result = denoise(xyz, stat=ctx.stat, core=ctx.core, **_spacing(ctx), thin=thin,
                      degree=None if degree is None else int(degree), threads=ctx.threads, evidence=evidence)
     return StageResult(keep=result.keep, scores=result.scores)
 

@@ -100,13 +100,40 @@ def _validated(xyz: object) -> FloatArray:
     return pts
 
 
-def reference_spacing(xyz: FloatArray) -> float:
+def reference_spacing(xyz: FloatArray, *, sensor: FloatArray | None = None) -> float:
     """The median distance from each distinct point of ``xyz`` ((N, 3) float64) to its
-    nearest neighbour: the scale that makes TPDn's patch size scale-free (0 if undefined)."""
+    nearest neighbour: the scale that makes TPDn's patch size scale-free (0 if undefined).
+
+    With ``sensor`` ((3,) the scanner's position, same frame) each distance is divided by
+    the point's range first: the angular spacing (radians) of a sensor whose samples spread
+    with range, so the expected spacing at a point is this times its range."""
     pts, _, _ = _distinct(_validated(xyz))
     if len(pts) < 2:
         return 0.0
-    return float(np.median(knn(pts, k=1).dist[:, 0]))
+    return _median_spacing(knn(pts, k=1).dist[:, 0], _ranges(pts, _centred_sensor(xyz, sensor)))
+
+
+def _centred_sensor(xyz: FloatArray, sensor: FloatArray | None) -> FloatArray | None:
+    """``sensor`` ((3,) or None) in the centred frame of :func:`_distinct`."""
+    if sensor is None:
+        return None
+    origin = np.asarray(sensor, dtype=np.float64)
+    if origin.shape != (3,) or not np.isfinite(origin).all():
+        raise ValueError(f"sensor: expected 3 finite coordinates, got {sensor!r}")
+    pts = np.asarray(xyz, dtype=np.float64)
+    return origin - pts.mean(axis=0) if len(pts) else origin
+
+
+def _ranges(unique: FloatArray, sensor: FloatArray | None) -> FloatArray:
+    """(U,) float64 distance of each point to the centred ``sensor`` (ones when None)."""
+    return np.ones(len(unique)) if sensor is None else np.linalg.norm(unique - sensor, axis=1)
+
+
+def _median_spacing(d1: FloatArray, ranges: FloatArray) -> float:
+    """The median of (U,) nearest-neighbour distances ``d1`` over (U,) ``ranges``, among the
+    points not at the sensor (range 0 gives no direction); 0 when there is none."""
+    off = ranges > 0
+    return float(np.median(d1[off] / ranges[off])) if off.any() else 0.0
 
 
 def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
@@ -122,18 +149,25 @@ def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
     return ordered[first], inverse, order[first]
 
 
-def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) -> Analysis:
+def analyse(xyz: FloatArray, *, spacing: float | None = None, sensor: FloatArray | None = None,
+            threads: int = 1) -> Analysis:
     """TPDn's features of ``xyz``: (N, 3) float64; ``spacing``: the dataset's reference
-    spacing (coordinate units, default :func:`reference_spacing` of ``xyz``); ``threads``
-    for the k-d tree queries, the normals and the fans."""
+    spacing (coordinate units, default :func:`reference_spacing` of ``xyz``); ``sensor``:
+    (3,) the scanner's position for a single sensor frame (a depth camera, one scanner
+    station), whose spacing grows with range: the patch size is then judged against
+    ``spacing`` (radians, :func:`reference_spacing` with ``sensor``) times each point's
+    range, so the far part of a frame is not taken for noise; ``threads`` for the k-d tree
+    queries, the normals and the fans."""
     pts = _validated(xyz)
     if threads < 1:
         raise ValueError(f"threads: expected at least 1, got {threads}")
+    origin = _centred_sensor(pts, sensor)
     unique, inverse, representative = _distinct(pts)
     if len(unique) < MIN_POINTS:
         return Analysis(None, np.zeros(len(pts)), unique, inverse, representative, None)
     nb = knn(unique, k=_FAN_NEIGHBOURS, workers=threads)  # the one query: normals, fans, features
-    spacing = float(np.median(nb.dist[:, 0])) if spacing is None else float(spacing)
+    ranges = _ranges(unique, origin)
+    spacing = _median_spacing(nb.dist[:, 0], ranges) if spacing is None else float(spacing)
     if not spacing > 0:  # every distinct point coincides within rounding: no scale to judge by
         return Analysis(None, np.zeros(len(pts)), unique, inverse, representative, None)
     rel = offsets(unique, nb, threads=threads)
@@ -143,7 +177,7 @@ def analyse(xyz: FloatArray, *, spacing: float | None = None, threads: int = 1) 
     tri = triangulate(unique, normals, neighbours=nb, spacing=radius, min_votes=1, max_neighbours=_FAN_NEIGHBOURS,
                       rel=rel, terms=terms, threads=threads)
     feats = point_features(unique, normals, nb, tri.triangles, triangle_features(unique, tri.triangles, tri.adjacency),
-                           spacing=spacing, terms=terms, cosines=tri.cosines, threads=threads)
+                           spacing=spacing * ranges, terms=terms, cosines=tri.cosines, threads=threads)
     protection = in_surface(feats.elevation)
     expanded = PointFeatures._make(field[inverse] for field in feats)
     return Analysis(expanded, protection[inverse], unique, inverse, representative, tri)
@@ -174,10 +208,10 @@ def analysis_histograms(analysis: Analysis, core: BoolArray | None = None) -> Hi
 
 
 def tpdn_partial(xyz: FloatArray, core: BoolArray | None = None, *, spacing: float | None = None,
-                 threads: int = 1) -> Histograms:
+                 sensor: FloatArray | None = None, threads: int = 1) -> Histograms:
     """:func:`analysis_histograms` of the :func:`analyse` of ``xyz``: (N, 3) float64, the
     halo included, over its ``core`` points."""
-    return analysis_histograms(analyse(xyz, spacing=spacing, threads=threads), core)
+    return analysis_histograms(analyse(xyz, spacing=spacing, sensor=sensor, threads=threads), core)
 
 
 def soft_centre(fit: ThresholdFit) -> float:
@@ -194,16 +228,18 @@ def noise_probability(x: FloatArray, fit: ThresholdFit | None) -> FloatArray:
 
 
 def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray | None = None,
-            spacing: float | None = None, thin: bool = False, degree: int | None = None,
-            threads: int = 1, evidence: Evidence | None = None) -> DenoiseResult:
+            spacing: float | None = None, sensor: FloatArray | None = None, thin: bool = False,
+            degree: int | None = None, threads: int = 1, evidence: Evidence | None = None) -> DenoiseResult:
     """TPDn on ``xyz``: (N, 3) float64 → which points to keep (an exact subset: index your
     own arrays with ``keep``).
 
     stat: globally merged histograms (the engine's two-pass statistic); default: this
     cloud's own, over ``core`` ((N,) bool, default all). spacing: the dataset's reference
-    spacing (default: this cloud's). thin: also thin flat, redundant regions (see
-    ``_redundant``; off by default). degree: force the threshold polynomials' degree (4, 5
-    or 6; default None: chosen by AIC). threads: for the k-d tree queries, the normals and the fans.
+    spacing (default: this cloud's; radians with ``sensor``). sensor: (3,) the scanner's
+    position for a single sensor frame (see :func:`analyse`; None: one spacing for the
+    whole cloud). thin: also thin flat, redundant regions (see ``_redundant``; off by
+    default). degree: force the threshold polynomials' degree (4, 5 or 6; default None:
+    chosen by AIC). threads: for the k-d tree queries, the normals and the fans.
     evidence: ``Evidence.of(analyse(xyz, ...))`` kept from an earlier pass over the same
     points (with ``stat``, not with ``thin``): the analysis, most of the cost, is skipped.
     Degenerate input (fewer than ``MIN_POINTS`` distinct points, no spread) keeps every
@@ -216,7 +252,7 @@ def denoise(xyz: FloatArray, *, stat: Histograms | None = None, core: BoolArray 
         if len(evidence.angle) != len(xyz):
             raise ValueError(f"evidence: {len(evidence.angle)} rows for {len(xyz)} points")
         return _decide(evidence, fit_thresholds(stat, degree=degree))
-    analysis = analyse(xyz, spacing=spacing, threads=threads)
+    analysis = analyse(xyz, spacing=spacing, sensor=sensor, threads=threads)
     found = Evidence.of(analysis)
     if found is None:
         n = len(analysis.inverse)

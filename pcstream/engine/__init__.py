@@ -152,7 +152,7 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
     if any(stage.uses_spacing for stage in stages):
-        cfg = replace(cfg, spacing=dataset_spacing(ex, cfg, tasks, key))
+        cfg = dataset_spacing(ex, cfg, tasks, key)
     partial_seconds: dict[str, float] = {}
     for index, stage in enumerate(stages):
         if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):
@@ -210,7 +210,8 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
         _tile(store, plan, fp, opts)
     phase_done("tiling")
     cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
-                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None)
+                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None,
+                     sensor=plan.sensor)
     # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
     with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
                   memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
@@ -229,7 +230,7 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
                           surplus=counts.surplus,
                           seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
                           client_peak_by_phase=client_peak,
-                          config=opts.as_dict())
+                          config=opts.as_dict(), sensor=plan.sensor, angular_spacing=cfg.angular_spacing)
     report.update(side)
     first = next(iter(report["stages"].values()), None)
     if opts.classes is not None and report["input_points"] and first is not None and not first["input"]:

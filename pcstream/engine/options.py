@@ -15,6 +15,7 @@ from typing import Any
 
 from dask.utils import parse_bytes
 
+from pcstream.engine.sensor import parse_sensor_origin
 from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
 
@@ -69,6 +70,10 @@ class RunOptions:
                                fingerprint=False)
     drop_invalid: bool = _opt(False, "leave out input points with NaN/inf coordinates (an organised scan's empty "
                               "pixels) instead of refusing the input", "--drop-invalid", fingerprint=True)
+    sensor_origin: str = _opt("auto", "where a single sensor frame was taken from, for stages that judge spacing "
+                              "by range (TPDn): auto (an organised PCD's VIEWPOINT), none (one spacing for the "
+                              "whole dataset) or X,Y,Z in the inputs' coordinates", "--sensor-origin",
+                              fingerprint=True)
     classes: tuple[int, ...] | None = _opt(None, "process only points of these classes (others pass through)",
                                            "--classes", fingerprint=True)
     split_by_source: bool = _opt(False, "write one output per input (OUT is a directory)",
@@ -95,6 +100,8 @@ class RunOptions:
         object.__setattr__(self, "stages", tuple(self.stages))
         if self.classes is not None:
             object.__setattr__(self, "classes", tuple(int(c) for c in self.classes))
+        sensor = parse_sensor_origin(self.sensor_origin)  # a TOML list becomes "X,Y,Z"
+        object.__setattr__(self, "sensor_origin", sensor if isinstance(sensor, str) else ",".join(map(repr, sensor)))
         self.validate()
 
     @property

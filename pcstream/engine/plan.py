@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcstream.engine.sensor import Sensor, range_reach, resolve_sensor
 from pcstream.errors import InputError
 from pcstream.io.base import FiniteReader, Reader
 from pcstream.io.formats import open_reader
@@ -134,6 +135,8 @@ class Plan:
     memory_limit: int  # per worker process, bytes
     budget: int
     carry_bytes: float = 0.0  # per row: what global-statistic passes leave on disk for the final pass
+    sensor: Sensor | None = None  # a single sensor frame's origin (see engine.sensor)
+    reach: float = 1.0  # the halo's spacing over ``spacing``: the farthest point's, with a sensor
 
     @property
     def est_rows(self) -> int:
@@ -179,6 +182,10 @@ class Plan:
         lines = [
             f"inputs: {len(self.survey.paths)} file(s), {self.survey.count:,} points",
             f"spacing (mean 1-NN of a sample): {self.spacing:.6g}; halo: {self.halo:.6g}",
+        ] + ([
+            f"sensor at ({', '.join(f'{c:.6g}' for c in self.sensor)}): spacing judged per range; the halo "
+            f"allows for {self.reach:.3g}x the sample's spacing at the farthest point",
+        ] if self.sensor is not None else []) + [
             f"tiles: {self.grid.describe()}, {len(nonempty)} non-empty, "
             f"{len(self.tasks)} tasks",
             f"points per tile: min {int(nonempty.min()) if len(nonempty) else 0:,}, "
@@ -379,8 +386,11 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
                         halo=0.0, scale=h0.scale, offset=h0.offset, refine=4)
     else:
         fine = cubic_grid(np.asarray(sv.lo), np.asarray(sv.hi), cells=HIST_CELLS, scale=h0.scale, offset=h0.offset)
-    fine_counts, spacing = _count(sv, fine, chunk_points)
-    halo = float(sum(stage.halo(spacing) for stage in stages))
+    fine_counts, sample = _count(sv, fine, chunk_points)
+    spacing = sample.spacing() or sv.spacing
+    sensor = resolve_sensor(options.sensor_origin, sv.paths, sv.headers)
+    reach = range_reach(sensor, sample.points, sv.lo, sv.hi)
+    halo = float(sum(stage.halo(spacing * reach) for stage in stages))
     widths = halo_widths(halo, h0.scale)
     if options.tile_points is not None:
         chosen = _coarsest_fitting(fine, fine_counts, widths, rows_max)
@@ -402,7 +412,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
                 client_bytes, memory_limit, budget,
-                sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None))
+                sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None), sensor, reach)
 
 
 def _task_bytes(costs: tuple[tuple[float, float], ...], rows: float, task_threads: int) -> float:
@@ -418,8 +428,9 @@ def _memory_limit(budget: int, client_bytes: int, workers: int) -> int:
     return int((budget - client_bytes) / workers / TERMINATE_FRACTION)
 
 
-def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, float]:
-    """Owned points per cell of ``fine`` and the dataset's spacing, from one pass over the inputs."""
+def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, "_CentreSample"]:
+    """Owned points per cell of ``fine`` and the centre sample that measures the dataset's
+    spacing, from one pass over the inputs."""
     counts = np.zeros(fine.count, np.int64)
     sample = _CentreSample(sv)
     for path in sv.paths:
@@ -428,7 +439,7 @@ def _count(sv: Survey, fine: TileGrid, chunk_points: int) -> tuple[np.ndarray, f
                 check_finite(path, xyz)  # formats whose header gave the bounds are first read here
                 counts += tile_counts(fine, fine.owner(xyz))
                 sample.add(xyz)
-    return counts, sample.spacing() or sv.spacing
+    return counts, sample
 
 
 def _coarsest_fitting(fine: TileGrid, counts: np.ndarray, widths: tuple[float, float, float],

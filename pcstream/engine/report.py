@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,8 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
                  infos: list[dict[str, Any]], partial_seconds: Mapping[str, float],
                  peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
                  deduplicated: int, surplus: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
-                 config: dict[str, Any]) -> dict[str, Any]:
+                 config: dict[str, Any], sensor: Sequence[float] | None = None,
+                 angular_spacing: float | None = None) -> dict[str, Any]:
     """The report as a JSON-able dict (see :func:`write_report`)."""
     task_peaks = [info.get("vmhwm", 0) for info in infos]
     return {
@@ -46,6 +47,8 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
         "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries},
         "spacing": spacing,
         "halo": halo,
+        "sensor": None if sensor is None else [float(c) for c in sensor],  # spacing judged per range from it
+        "angular_spacing": angular_spacing,  # with a sensor: median 1-NN distance over range (radians)
         "seconds": seconds,
         "peak_rss_bytes": {"processes": peaks, "total": sum(peaks.values()),
                            "max_task_process": max(task_peaks, default=0),
@@ -66,6 +69,9 @@ def summary(report: dict[str, Any]) -> str:
                if report.get("dropped_invalid") else "")
     lines = [f"{report['input_points']:,} points in{invalid}, {report['output_points']:,} out "
              f"({', '.join(f'{path}: {n:,}' for path, n in report['outputs'].items())})"]
+    if report.get("sensor") is not None and report.get("angular_spacing") is not None:
+        lines.append(f"  spacing judged per range from the sensor at ({', '.join(f'{c:.6g}' for c in report['sensor'])}): "
+                     f"{report['angular_spacing'] * 1000:.3g} mm per metre")
     for name, t in report["stages"].items():
         lines.append(f"  {name}: {int(t['removed']):,} noise, {int(t['generated']):,} generated, {t['seconds']:.1f} s")
     tiles = report["tiles"]

@@ -10,10 +10,15 @@ finds its core's distinct points' nearest-neighbour distances (the halo holds th
 neighbours), saves them beside its results and returns a histogram over fine log2 bins;
 the merged histogram names the bins holding the middle ranks, and the client reads only
 those bins' values back, one task's file at a time, to pick the exact median.
+
+With a sensor origin (:mod:`pcstream.engine.sensor`) a second pass measures the angular
+spacing the same way: the median of each distance over the point's range, among the
+points not at the sensor (``reference_spacing(xyz, sensor=...)`` of an untiled run).
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 import numpy as np
 import zarr
@@ -28,44 +33,54 @@ __all__ = ["nearest_distances", "spacing_task", "reference_spacing", "dataset_sp
 BINS_PER_OCTAVE = 4096  # a bin spans a ratio of 1.00017: the middle bins hold few values
 
 
-def _file(cfg: TaskConfig, spec: TaskSpec) -> Path:
-    return Path(cfg.store) / "spacing" / f"tile-{spec.tile:06d}-part-{spec.part:03d}.npy"
+def _file(cfg: TaskConfig, spec: TaskSpec, angular: bool) -> Path:
+    kind = "angular" if angular else "metric"
+    return Path(cfg.store) / "spacing" / f"{kind}-tile-{spec.tile:06d}-part-{spec.part:03d}.npy"
 
 
 def _bins(dist: np.ndarray) -> np.ndarray:
     return np.floor(np.log2(dist) * BINS_PER_OCTAVE).astype(np.int64)
 
 
-def nearest_distances(xyz: np.ndarray, core: np.ndarray) -> np.ndarray:
+def nearest_distances(xyz: np.ndarray, core: np.ndarray, sensor: np.ndarray | None = None) -> np.ndarray:
     """(C,) float64 distance from each distinct core point of ``xyz: (N, 3)`` (``core: (N,)``
-    bool) to the nearest other distinct point of ``xyz``, in no particular order."""
+    bool) to the nearest other distinct point of ``xyz``, in no particular order; with
+    ``sensor`` ((3,), same frame) over the point's range, for the points not at the sensor."""
     unique, inverse = np.unique(xyz, axis=0, return_inverse=True)
     if len(unique) < 2:
         return np.empty(0)
     is_core = np.zeros(len(unique), bool)
     is_core[inverse.reshape(-1)[core]] = True
     dist, _ = cKDTree(unique).query(unique[is_core], k=2)
-    return np.asarray(dist[:, 1], np.float64)
+    d1 = np.asarray(dist[:, 1], np.float64)
+    if sensor is None:
+        return d1
+    ranges = np.linalg.norm(unique[is_core] - sensor, axis=1)
+    return d1[ranges > 0] / ranges[ranges > 0]
 
 
-def spacing_task(cfg: TaskConfig, spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
-    """Save this task's core nearest-neighbour distances; their histogram (bins, counts)."""
-    points = load_task(cfg, spec)[1]
+def spacing_task(cfg: TaskConfig, angular: bool, spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Save this task's core nearest-neighbour distances (``angular``: over range, from
+    ``cfg.sensor``); their histogram (bins, counts)."""
+    _, points, origin, _ = load_task(cfg, spec)
     rows = eligible(points, cfg.classes)
-    dist = nearest_distances(points.local[rows], points.core[rows])
-    path = _file(cfg, spec)
+    sensor = np.asarray(cfg.sensor, np.float64) - origin if angular and cfg.sensor is not None else None
+    dist = nearest_distances(points.local[rows], points.core[rows], sensor)
+    path = _file(cfg, spec, angular)
     path.parent.mkdir(exist_ok=True)
     np.save(path, dist)
     bins, counts = np.unique(_bins(dist), return_counts=True)
     return bins, counts
 
 
-def reference_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str) -> float | None:
+def reference_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str, *,
+                      angular: bool = False) -> float | None:
     """The exact median nearest-neighbour distance of the dataset's distinct judged points
-    (None when there are fewer than two)."""
+    (``angular``: over range, with ``cfg.sensor``; None when there is none to measure)."""
     merged: dict[int, int] = {}
-    for _, (bins, counts) in ex.map(spacing_task, tasks, cfg, keys=[f"{key}-{t.tile:06d}-{t.part:03d}-spacing"
-                                                                    for t in tasks]):
+    kind = "angular" if angular else "spacing"
+    for _, (bins, counts) in ex.map(spacing_task, tasks, cfg, angular,
+                                    keys=[f"{key}-{t.tile:06d}-{t.part:03d}-{kind}" for t in tasks]):
         for b, c in zip(bins.tolist(), counts.tolist()):
             merged[b] = merged.get(b, 0) + c
     total = sum(merged.values())
@@ -76,7 +91,7 @@ def reference_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], 
     cumulative = np.cumsum([merged[b] for b in order])
     wanted = {order[int(np.searchsorted(cumulative, r, side="right"))] for r in ranks}
     below = int(sum(merged[b] for b in order if b < min(wanted)))
-    values = np.sort(np.concatenate([_in_bins(np.load(_file(cfg, t)), wanted) for t in tasks]))
+    values = np.sort(np.concatenate([_in_bins(np.load(_file(cfg, t, angular)), wanted) for t in tasks]))
     return float(np.mean([values[r - below] for r in ranks]))
 
 
@@ -85,10 +100,16 @@ def _in_bins(dist: np.ndarray, wanted: set[int]) -> np.ndarray:
 
 
 
-def dataset_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str) -> float:
-    """:func:`reference_spacing`, measured once per tile store (kept in its attrs for resumes);
-    ``cfg.spacing`` (the plan's sample) when there is nothing to measure."""
+def dataset_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str) -> TaskConfig:
+    """``cfg`` with :func:`reference_spacing` as its spacing (``cfg.spacing``, the plan's
+    sample, when there is nothing to measure) and, with a sensor, the angular spacing (None
+    when there is nothing to measure), each measured once per tile store (kept in its attrs
+    for resumes)."""
     group = zarr.open_group(cfg.store, mode="r+")
     if "reference_spacing" not in group.attrs:
         group.attrs["reference_spacing"] = reference_spacing(ex, cfg, tasks, key) or cfg.spacing
-    return float(group.attrs["reference_spacing"])  # type: ignore[arg-type]
+    if cfg.sensor is not None and "angular_spacing" not in group.attrs:
+        group.attrs["angular_spacing"] = reference_spacing(ex, cfg, tasks, key, angular=True)
+    angular = group.attrs.get("angular_spacing") if cfg.sensor is not None else None
+    return replace(cfg, spacing=float(group.attrs["reference_spacing"]),  # type: ignore[arg-type]
+                   angular_spacing=None if angular is None else float(angular))  # type: ignore[arg-type]

@@ -48,6 +48,14 @@ class TaskConfig:
     classes: tuple[int, ...] | None = None
     stats: tuple[Any, ...] = field(default=())  # merged global statistic per stage (None if none)
     scores: bool = False  # keep the first scoring stage's scores of the core input points
+    sensor: tuple[float, float, float] | None = None  # a single sensor frame's origin (see engine.sensor)
+    angular_spacing: float | None = None  # with ``sensor``: median nearest-neighbour distance over range
+
+    def context(self, core: np.ndarray, origin: np.ndarray, stage: str, **more: Any) -> StageContext:
+        """What a stage is told on a tile whose local frame starts at ``origin`` ((3,) global)."""
+        sensor = None if self.sensor is None else np.asarray(self.sensor, np.float64) - origin
+        return StageContext(core=core, spacing=self.spacing, options=self.stage_options.get(stage, {}),
+                            threads=self.threads, sensor=sensor, angular_spacing=self.angular_spacing, **more)
 
     def with_stat(self, index: int, stat: Any) -> "TaskConfig":
         stats = list(self.stats) + [None] * (len(self.stages) - len(self.stats))
@@ -191,8 +199,7 @@ def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: 
         start = time.perf_counter()
         xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
         carry = None if stat is None else _carried(cfg, spec, i, stage, xyz, core, attrs)
-        ctx = StageContext(core=core, spacing=cfg.spacing, stat=stat, options=cfg.stage_options.get(stage.name, {}),
-                           threads=cfg.threads, carry=carry)
+        ctx = cfg.context(core, origin, stage.name, stat=stat, carry=carry)
         result = _call(stage, xyz, attrs, ctx, where)
         entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0}
         if scored is not None and not scored and result.scores is not None:
@@ -244,8 +251,7 @@ def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> tuple[Any
     stage = stages[stage_index]
     assert stage.global_stat is not None
     xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
-    ctx = StageContext(core=core, spacing=cfg.spacing, options=cfg.stage_options.get(stage.name, {}),
-                       threads=cfg.threads)
+    ctx = cfg.context(core, origin, stage.name)
     start = time.perf_counter()
     result = _guarded(stage.name, str(spec), stage.global_stat.partial, xyz, attrs, ctx)
     if not isinstance(result, Partial):

@@ -57,6 +57,10 @@ class StageContext:
 
     core: (N,) bool, True for points owned by this tile (False: halo copies).
     spacing: typical nearest-neighbour spacing of the whole dataset, in coordinate units.
+    sensor: (3,) float64 the sensor's position in the tile's frame for a single sensor
+    frame (see :mod:`pcstream.engine.sensor`), or None; with it ``angular_spacing`` is the
+    dataset's median nearest-neighbour distance over range (radians), the spacing a stage
+    may expect at a point being that times its range.
     stat: the merged global statistic (see :class:`GlobalStat`), or None.
     options: the stage's options (already validated), by name.
     threads: CPU threads the stage may use (torch.set_num_threads, etc.).
@@ -70,6 +74,8 @@ class StageContext:
     options: Mapping[str, Any] = field(default_factory=dict)
     threads: int = 1
     carry: Mapping[str, np.ndarray] | None = None
+    sensor: FloatArray | None = None
+    angular_spacing: float | None = None
 
 
 class Partial(NamedTuple, Generic[S]):
