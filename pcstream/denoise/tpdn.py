@@ -10,6 +10,14 @@ least one of its vertices, so every point with a fan has features; mu·r with r 
 umbrella radius instead of PCL's d1, which is unstable on randomly sampled points) →
 per-point features (``features``) → histograms → thresholds (``threshold``) → soft mask.
 
+The patch size compares each point's umbrella radius with the dataset's reference spacing.
+A single sensor frame (``sensor``: a depth camera, one scanner station) samples at a fixed
+angular step, so its spacing grows with range: there the reference is an angle (the
+median nearest-neighbour distance over range) and a point's expected spacing that angle
+times its range. With one spacing for the whole frame the far part reads as noise: on
+``table_scene_mug_stereo_textured.pcd`` TPDn removed 98.7 % of the farthest range quartile
+that way, 2.0 % per range.
+
 Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ one standard
 deviation of the valid peak): p_f = sigmoid((x − (T + w)) / (w / 2)), a soft threshold
 centred two spreads past the mode (where a Gaussian keeps 97.7 % of its mass). Fusion:

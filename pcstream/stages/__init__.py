@@ -121,7 +121,8 @@ class Stage:
     PU-Net's inference batch in flight on each thread).
     imports: heavy modules a worker must import to run it (for the fixed cost per process).
     uses_spacing: the stage reads ``ctx.spacing``, so the engine measures the dataset's exact
-    median spacing before running it (an extra pass over the tiles).
+    median spacing before running it (an extra pass over the tiles; a second one for
+    ``ctx.angular_spacing`` when the run has a sensor origin).
     options: the names of the options it reads from ``ctx.options``; any other is refused
     before the run (a misspelt option would otherwise be ignored).
     check(options): raises :class:`InputError` for a bad option value, before the run (not
