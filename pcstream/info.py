@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from pcstream.io import open_reader
+from pcstream.io.pcd import frame_origin
 
 __all__ = ["describe", "format_description"]
 
@@ -45,6 +46,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
         "dims": {name: str(dtype) for name, dtype in header.dims.items()},
     }
     info.update({key: header.meta[key] for key in _META_KEYS if key in header.meta})
+    info["sensor"] = frame_origin(header)
     return _plain(info)
 
 
@@ -70,6 +72,9 @@ def format_description(info: dict[str, Any]) -> str:
     crs = info.get("crs_name") or ("(WKT)" if info["crs_wkt"] else "none")
     epsg = f"  EPSG:{info['epsg']}" if info.get("epsg") else ""
     lines.append(f"  crs         {crs}{epsg}")
+    if info.get("sensor") is not None:
+        lines.append(f"  frame       organised {info['width']} x {info['height']}, sensor at "
+                     f"({', '.join(f'{c:.6g}' for c in info['sensor'])}): spacing judged per range")
     for key in ("vlrs", "evlrs"):
         for vlr in info.get(key, []):
             lines.append(f"  {key[:-1]:<11} {_vlr_line(vlr)}")

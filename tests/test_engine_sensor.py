@@ -19,6 +19,7 @@ from pcstream.engine.plan import make_plan, survey
 from pcstream.engine.sensor import parse_sensor_origin, range_reach, resolve_sensor
 from pcstream.engine.spacing import nearest_distances
 from pcstream.errors import InputError
+from pcstream.info import describe, format_description
 from pcstream.io import read
 from pcstream.stages import get_stage
 
@@ -114,6 +115,9 @@ def test_auto_takes_the_viewpoint_of_organised_frames_only(tmp_path: Path, caplo
     with caplog.at_level(logging.WARNING, logger="pcstream"):
         assert resolve_sensor("auto", [str(one), str(two)], [headers[one], headers[two]]) is None
     assert "one viewpoint" in caplog.text
+    assert describe(one)["sensor"] == [1.0, 2.0, 3.0] and describe(flat)["sensor"] is None
+    assert "organised 160 x 120, sensor at (1, 2, 3)" in format_description(describe(one))
+    assert "sensor" not in format_description(describe(flat))
 
 
 def test_the_halo_allows_for_the_spacing_of_the_farthest_point(tmp_path: Path) -> None:

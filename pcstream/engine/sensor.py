@@ -23,14 +23,15 @@ from collections.abc import Sequence
 import numpy as np
 
 from pcstream.errors import InputError
+from pcstream.io.pcd import frame_origin
 from pcstream.io.points import CloudHeader
 
-__all__ = ["SENSOR_MODES", "Sensor", "parse_sensor_origin", "frame_origin", "resolve_sensor", "range_reach"]
+__all__ = ["SENSOR_MODES", "Sensor", "parse_sensor_origin", "resolve_sensor", "range_reach"]
 
 log = logging.getLogger("pcstream")
 
 SENSOR_MODES = ("auto", "none")
-Sensor = tuple[float, float, float]
+Sensor = tuple[float, float, float]  # (x, y, z) in the inputs' coordinates
 
 
 def parse_sensor_origin(value: object) -> str | Sensor:
@@ -46,15 +47,6 @@ def parse_sensor_origin(value: object) -> str | Sensor:
     if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
         raise InputError(f"sensor_origin: expected 'auto', 'none' or X,Y,Z (three finite numbers), got {value!r}")
     return (xyz[0], xyz[1], xyz[2])
-
-
-def frame_origin(header: CloudHeader) -> Sensor | None:
-    """The sensor position of an organised PCD cloud (its VIEWPOINT translation), else None."""
-    height, viewpoint = header.meta.get("height"), header.meta.get("viewpoint")
-    if header.format != "pcd" or not isinstance(height, int) or height <= 1 or viewpoint is None:
-        return None
-    x, y, z = (float(v) for v in list(viewpoint)[:3])
-    return (x, y, z)
 
 
 def resolve_sensor(option: object, paths: Sequence[str], headers: Sequence[CloudHeader]) -> Sensor | None:

@@ -30,7 +30,7 @@ from pcstream.io.points import CloudHeader, PointChunk
 from pcstream.io.precision import PatchingWriter, XyzEncoder, decode_text, encode_text, format_origin, parse_origin, xyz_records
 from pcstream.io.text import count_data_lines, iter_rows
 
-__all__ = ["Reader", "Writer"]
+__all__ = ["Reader", "Writer", "frame_origin"]
 
 _SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
 _KIND = {"F": "f", "I": "i", "U": "u"}
@@ -267,6 +267,16 @@ def _pcd_type(dtype: np.dtype) -> tuple[str, int] | None:
     if dtype.kind in "iu":
         return dtype.kind.upper(), dtype.itemsize
     return None
+
+
+def frame_origin(header: CloudHeader) -> tuple[float, float, float] | None:
+    """The sensor position of an organised PCD cloud (HEIGHT > 1: one sensor image; its
+    VIEWPOINT translation), else None (any other header)."""
+    height, viewpoint = header.meta.get("height"), header.meta.get("viewpoint")
+    if header.format != "pcd" or not isinstance(height, int) or height <= 1 or viewpoint is None:
+        return None
+    x, y, z = (float(v) for v in list(viewpoint)[:3])
+    return (x, y, z)
 
 
 class Writer(PatchingWriter):
