@@ -1,8 +1,8 @@
 """The ``pcstream`` command: argument parsing, configuration and exit codes only.
 
 Every command takes ``-o/--output``, ``-q``, ``-v``, ``--log-file``, ``--config FILE``
-(TOML: top-level keys for every command, a ``[command]`` table for one; command-line
-options override it) and ``--print-config``. Exit codes: 0 success, 2 bad input or usage,
+(TOML: top-level keys for every command, a ``[command]`` table for one, ``[run]`` also for
+``denoise`` and ``upsample``; command-line options override it) and ``--print-config``. Exit codes: 0 success, 2 bad input or usage,
 1 a failure while processing, 130 interrupted.
 """
 from __future__ import annotations
@@ -132,7 +132,13 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     return top, parsers
 
 
-def _load_config(path: str | None, command: str, known: dict[str, Any]) -> dict[str, Any]:
+_RUN_LIKE = ("denoise", "upsample")  # 'run' with fixed stages: they read a [run] table too
+
+
+def _load_config(path: str | None, command: str, parsers: dict[str, Any]) -> dict[str, Any]:
+    """The options a TOML file gives ``command``: its top-level keys, then (``denoise``,
+    ``upsample``) the ``[run]`` table's keys the command takes, then its own table's. A table
+    that names no command, or a key the command does not know, is an :class:`InputError`."""
     if path is None:
         return {}
     try:
@@ -141,9 +147,18 @@ def _load_config(path: str | None, command: str, known: dict[str, Any]) -> dict[
         raise InputError(f"{path}: no such config file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: not valid TOML: {error}") from None
-    section = data.get(command, {})
-    merged = {k: v for k, v in data.items() if not isinstance(v, dict)} | section
-    merged = {k.replace("-", "_"): v for k, v in merged.items()}
+    tables = sorted(k for k, v in data.items() if isinstance(v, dict) and k not in parsers)
+    if tables:
+        raise InputError(f"{path}: unknown table(s) {', '.join(f'[{t}]' for t in tables)}; a table names a command: "
+                         f"{', '.join(parsers)}")
+    known = parsers[command].option_defaults
+
+    def keys(table: dict[str, Any]) -> dict[str, Any]:
+        return {k.replace("-", "_"): v for k, v in table.items()}
+
+    run_table = keys(data.get("run", {})) if command in _RUN_LIKE else {}
+    run_table = {k: v for k, v in run_table.items() if k in known or k not in parsers["run"].option_defaults}
+    merged = keys({k: v for k, v in data.items() if not isinstance(v, dict)}) | run_table | keys(data.get(command, {}))
     unknown = sorted(set(merged) - set(known))
     if unknown:
         raise InputError(f"{path}: unknown option(s) for '{command}': {', '.join(unknown)}")
@@ -299,7 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     defaults = parsers[command].option_defaults
     try:
         config_file = args.get("config") if command == "train" else args.pop("config", None)
-        config = defaults | _load_config(config_file if command != "train" else None, command, defaults) | args
+        config = defaults | _load_config(config_file if command != "train" else None, command, parsers) | args
         if config.pop("print_config", False):
             print(json.dumps(config, indent=1, default=str))
             return 0

@@ -108,7 +108,21 @@ def test_config_file_and_override(capsys: pytest.CaptureFixture[str], tmp_path: 
     assert (merged["chunk_size"], merged["memory"], merged["float32"]) == (7, "1GiB", True)
 
 
-@pytest.mark.parametrize("text, needle", [("bogus = 1\n", "unknown option"), ("chunk_size = \n", "not valid TOML")])
+def test_denoise_and_upsample_read_the_run_table_under_their_own(capsys: pytest.CaptureFixture[str],
+                                                                 tmp_path: Path) -> None:
+    config = tmp_path / "pcstream.toml"
+    config.write_text("[run]\nsensor_origin = [1, 2, 3]\nstages = ['tpdn', 'punet']\nmemory = '3GiB'\n"
+                      "[denoise]\nmemory = '2GiB'\n[convert]\nfloat32 = true\n")
+    code, stdout, _ = run_cli(capsys, "denoise", "a.pcd", "-o", "b.pcd", "--config", str(config), "--print-config")
+    merged = json.loads(stdout)
+    assert code == 0 and merged["sensor_origin"] == [1, 2, 3] and merged["memory"] == "2GiB"
+    assert "stages" not in merged and "float32" not in merged  # denoise fixes its stages
+    code, stdout, _ = run_cli(capsys, "run", "a.pcd", "-o", "b.pcd", "--config", str(config), "--print-config")
+    assert code == 0 and json.loads(stdout)["memory"] == "3GiB"
+
+
+@pytest.mark.parametrize("text, needle", [("bogus = 1\n", "unknown option"), ("chunk_size = \n", "not valid TOML"),
+                                          ("[runn]\nmemory = '1GiB'\n", "unknown table(s) [runn]")])
 def test_bad_config(capsys: pytest.CaptureFixture[str], tmp_path: Path, text: str, needle: str) -> None:
     config = tmp_path / "bad.toml"
     config.write_text(text)
