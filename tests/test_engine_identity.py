@@ -163,7 +163,9 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
 
 @pytest.mark.parametrize("bad, match", [
     (dict(stages=()), "stages"), (dict(stages=("nope",)), "stages"), (dict(memory="lots"), "memory"),
-    (dict(workers=0), "workers"), (dict(scheduler="udp://x"), "scheduler"), (dict(noise_action="burn"), "noise_action"),
+    (dict(workers=0), "workers"), (dict(workers=True), "workers"), (dict(tile_points=2.5e4), "tile_points"),
+    (dict(chunk_points=True), "chunk_points"), (dict(retries=False), "retries"),
+    (dict(sensor_origin="1,2"), "sensor_origin"), (dict(scheduler="udp://x"), "scheduler"), (dict(noise_action="burn"), "noise_action"),
     (dict(noise_action="remove"), "noise_action: expected one of drop, classify, withhold"),
     (dict(classes=(300,)), "classes"), (dict(dedup_tolerance=2.0), "dedup_tolerance"), (dict(colour="red"), "colour"),
     (dict(stages=("none",), stage_options={"tpdn": {}}), "stage_options"),

@@ -15,6 +15,7 @@ from typing import Any
 
 from dask.utils import parse_bytes
 
+from pcstream._typing import is_whole
 from pcstream.engine.sensor import parse_sensor_origin
 from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
@@ -132,9 +133,9 @@ class RunOptions:
             raise InputError(f"memory: expected a positive budget, got {self.memory!r}")
         for name in ("workers", "threads", "tile_points"):
             value = getattr(self, name)
-            if value is not None and (not isinstance(value, int) or value < 1):
+            if value is not None and (not is_whole(value) or value < 1):
                 raise InputError(f"{name}: expected a positive integer, got {value!r}")
-        if not isinstance(self.chunk_points, int) or self.chunk_points < 1:
+        if not is_whole(self.chunk_points) or self.chunk_points < 1:
             raise InputError(f"chunk_points: expected a positive integer, got {self.chunk_points!r}")
         if self.scheduler not in ("local", "sync") and not re.fullmatch(r"tcp://[^:/]+:\d+", self.scheduler):
             raise InputError(f"scheduler: expected 'local', 'sync' or tcp://HOST:PORT, got {self.scheduler!r}")
@@ -152,7 +153,7 @@ class RunOptions:
         if self.explain is not None and self.threshold_scope != "global":
             raise InputError("explain: the thresholds are fitted per tile with threshold_scope='tile'; "
                              "explain needs threshold_scope='global'")
-        if not isinstance(self.retries, int) or self.retries < 0:
+        if not is_whole(self.retries) or self.retries < 0:
             raise InputError(f"retries: expected a non-negative integer, got {self.retries!r}")
 
     def with_overrides(self, **overrides: Any) -> "RunOptions":
