@@ -2,8 +2,8 @@
 
 Every command takes ``-o/--output``, ``-q``, ``-v``, ``--log-file``, ``--config FILE``
 (TOML: top-level keys for every command, a ``[command]`` table for one, ``[run]`` also for
-``denoise`` and ``upsample``; command-line options override it) and ``--print-config``. Exit codes: 0 success, 2 bad input or usage,
-1 a failure while processing, 130 interrupted.
+``denoise`` and ``upsample``; command-line options override it) and ``--print-config``.
+Exit codes: 0 success, 2 bad input or usage, 1 a failure while processing, 130 interrupted.
 """
 from __future__ import annotations
 
