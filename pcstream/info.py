@@ -73,8 +73,9 @@ def format_description(info: dict[str, Any]) -> str:
     epsg = f"  EPSG:{info['epsg']}" if info.get("epsg") else ""
     lines.append(f"  crs         {crs}{epsg}")
     if info.get("sensor") is not None:
-        lines.append(f"  frame       organised {info['width']} x {info['height']}, sensor at "
-                     f"({', '.join(f'{c:.6g}' for c in info['sensor'])}): spacing judged per range")
+        grid = f"organised {info['width']} x {info['height']}" if info.get("height", 1) > 1 else "one sensor image"
+        lines.append(f"  frame       {grid}, sensor at ({', '.join(f'{c:.6g}' for c in info['sensor'])}): "
+                     "spacing judged per range")
     for key in ("vlrs", "evlrs"):
         for vlr in info.get(key, []):
             lines.append(f"  {key[:-1]:<11} {_vlr_line(vlr)}")

@@ -21,6 +21,7 @@ from pcstream.engine.spacing import nearest_distances
 from pcstream.errors import InputError
 from pcstream.info import describe, format_description
 from pcstream.io import read
+from pcstream.io.pcd import frame_origin
 from pcstream.stages import get_stage
 
 TABLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "scans" / "table_scene_mug_stereo_textured.pcd"
@@ -189,3 +190,18 @@ def test_the_table_scene_keeps_its_far_table(tmp_path: Path) -> None:
     noise[rec["index"]] = rec["score"] >= 0.5
     # one spacing for the frame removed 98.7 % of this quartile (benchmarks/denoise_real.py)
     assert noise[far].mean() < 0.05 and noise.mean() < 0.03, (noise[far].mean(), noise.mean())
+
+
+def test_a_denoised_frame_stays_a_sensor_frame(tmp_path: Path) -> None:
+    xyz, _ = wall_frame()
+    frame = write_frame(tmp_path / "f.pcd", xyz + (5.0, 0.0, 0.0), (5.0, 0.0, 0.0))
+    once = run(frame, tmp_path / "once.pcd", stages=("tpdn",), quiet=True, memory="2GiB")
+    header = read(tmp_path / "once.pcd")[1]
+    assert once["output_points"] < len(xyz) and header.meta["height"] == 1  # no longer a grid
+    assert frame_origin(header) == (5.0, 0.0, 0.0)
+    assert run(tmp_path / "once.pcd", tmp_path / "twice.pcd", stages=("tpdn",), quiet=True,
+               memory="2GiB")["sensor"] == [5.0, 0.0, 0.0]
+    unorganised = write_frame(tmp_path / "u.pcd", xyz, (5.0, 0.0, 0.0), height=1)
+    run(unorganised, tmp_path / "u_out.pcd", stages=("tpdn",), quiet=True, memory="2GiB")
+    assert frame_origin(read(tmp_path / "u_out.pcd")[1]) is None
+    assert b"pcstream_sensor_frame" not in (tmp_path / "u_out.pcd").read_bytes()[:400]

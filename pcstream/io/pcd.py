@@ -4,7 +4,9 @@ Fields become attributes by name with their TYPE/SIZE dtype, ``COUNT k > 1`` as 
 ``normal_x/y/z`` are renamed ``nx/ny/nz``; a packed ``rgb`` / ``rgba`` field (F 4 or U 4)
 is unpacked into uint8 ``red``, ``green``, ``blue`` (, ``alpha``); ``_`` padding fields are
 dropped. An organised cloud keeps ``meta["width"]`` / ``meta["height"]``; ``VIEWPOINT`` goes
-to ``meta["viewpoint"]``. NaN points (an organised cloud's empty pixels) are kept;
+to ``meta["viewpoint"]``. ``meta["sensor_frame"]``: the cloud is one sensor image, so its
+VIEWPOINT is the sensor (organised, or written by pcstream from such a cloud: a denoised
+frame loses its grid, so the writer keeps the fact in a ``# pcstream_sensor_frame`` comment). NaN points (an organised cloud's empty pixels) are kept;
 ``open_reader(path, drop_nan=True)`` leaves them out (any format). Binary data is read
 ``chunk × record`` bytes at a time; binary_compressed is one LZF block of column-major data
 and is decompressed whole (its sizes are checked against the file before allocating).
@@ -151,7 +153,8 @@ class Reader(base.Reader):
         self.data = data
         self._points = width * height
         return {**meta, "width": width, "height": height, "viewpoint": viewpoint, "pcd_data": data,
-                "pcd_version": (keys.get("VERSION") or ["0.7"])[0]}
+                "pcd_version": (keys.get("VERSION") or ["0.7"])[0],
+                "sensor_frame": height > 1 or "pcstream_sensor_frame" in comments}
 
     def _check_size(self) -> None:
         available = self.path.stat().st_size - self._offset
@@ -270,10 +273,10 @@ def _pcd_type(dtype: np.dtype) -> tuple[str, int] | None:
 
 
 def frame_origin(header: CloudHeader) -> tuple[float, float, float] | None:
-    """The sensor position of an organised PCD cloud (HEIGHT > 1: one sensor image; its
-    VIEWPOINT translation), else None (any other header)."""
-    height, viewpoint = header.meta.get("height"), header.meta.get("viewpoint")
-    if header.format != "pcd" or not isinstance(height, int) or height <= 1 or viewpoint is None:
+    """The sensor position of a PCD cloud that is one sensor image (``meta["sensor_frame"]``:
+    organised, or pcstream's output from one; its VIEWPOINT translation), else None."""
+    viewpoint = header.meta.get("viewpoint")
+    if header.format != "pcd" or header.meta.get("sensor_frame") is not True or viewpoint is None:
         return None
     x, y, z = (float(v) for v in list(viewpoint)[:3])
     return (x, y, z)
@@ -318,6 +321,8 @@ class Writer(PatchingWriter):
         lines = ["# .PCD v0.7 - Point Cloud Data file format"]
         lines += [f"# pcstream_las {like.meta['pcstream_las']}"] if "pcstream_las" in like.meta else []
         lines += [f"# pcstream_crs {encode_text(like.crs_wkt)}"] if like.crs_wkt else []
+        lines += ["# pcstream_sensor_frame (one sensor image: VIEWPOINT is the sensor)"] \
+            if like.meta.get("sensor_frame") is True else []
         head = bytearray("".join(line + "\n" for line in lines).encode("ascii"))
         self._origin_at = None
         if self.options.offset_auto:
