@@ -72,7 +72,7 @@ class RunOptions:
     drop_invalid: bool = _opt(False, "leave out input points with NaN/inf coordinates (an organised scan's empty "
                               "pixels) instead of refusing the input", "--drop-invalid", fingerprint=True)
     sensor_origin: str = _opt("auto", "where a single sensor frame was taken from, for stages that judge spacing "
-                              "by range (TPDn): auto (an organised PCD's VIEWPOINT), none (one spacing for the "
+                              "by range (TPDn): auto (the VIEWPOINT of a PCD that is one sensor image), none (one spacing for the "
                               "whole dataset) or X,Y,Z in the inputs' coordinates", "--sensor-origin",
                               fingerprint=True)
     classes: tuple[int, ...] | None = _opt(None, "process only points of these classes (others pass through)",

@@ -9,9 +9,10 @@ dataset's angular spacing (the median nearest-neighbour distance over range, rad
 TPDn expects that times each point's range, and the halo is sized for the farthest
 point's spacing.
 
-``sensor_origin`` (``--sensor-origin``): ``auto`` (default) takes the ``VIEWPOINT`` of an
-organised PCD cloud (HEIGHT > 1: one sensor image, by the format's definition) when every
-input is one and they share it; ``none``: one spacing for the whole dataset; ``X,Y,Z``: a
+``sensor_origin`` (``--sensor-origin``): ``auto`` (default) takes the ``VIEWPOINT`` of a
+PCD cloud that is one sensor image (organised, HEIGHT > 1, by the format's definition, or
+pcstream's output from one: ``pcstream.io.pcd.frame_origin``) when every input is one and
+they share it; ``none``: one spacing for the whole dataset; ``X,Y,Z``: a
 position in the inputs' coordinates.
 """
 from __future__ import annotations
