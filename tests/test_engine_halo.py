@@ -127,6 +127,7 @@ def test_noise_actions_drop_withhold_and_pass_through(tmp_path: Path, shared) ->
     assert set(r) == set(c) - noise and removed["output_points"] == classify["output_points"] - len(noise)
     assert {k for k, v in h.items() if v[1]} == noise
     assert all(h[k][0] == src_class[k][0] for k in h)  # withholding keeps the class
+    assert withheld["output_points"] == classify["output_points"]  # withheld points stay in the file
 
 
 def test_classes_restrict_processing(tmp_path: Path, shared) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pcstream.io import CloudHeader, PointChunk, WriteOptions, open_reader, read, write
+from pcstream.io import CloudHeader, PointChunk, WriteOptions, read, write
 
 FLOAT_FORMATS = [".ply", ".pcd", ".txt", ".parquet", ".npy"]
 ALL_FORMATS = [".las", ".laz", *FLOAT_FORMATS]

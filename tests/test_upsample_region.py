@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from pcstream.stages import StageContext, get_stage
 from pcstream.upsample import generate
-from pcstream.upsample.patches import region_cells, voxel_seeds
+from pcstream.upsample.patches import region_cells
 from pcstream.upsample.registry import Upsampler, register
 
 
