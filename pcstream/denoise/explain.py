@@ -15,7 +15,7 @@ from pcstream.denoise.tpdn import soft_centre
 __all__ = ["fit_to_dict", "thresholds_to_dict", "write_explanation"]
 
 _UNITS = {"angle": "median dihedral angle of incident triangles (degrees)",
-          "size": "normalised patch size log2((r / spacing)^2)"}
+          "size": "normalised patch size log2((r / s)^2), s the expected spacing"}
 
 
 def fit_to_dict(fit: ThresholdFit) -> dict[str, Any]:
