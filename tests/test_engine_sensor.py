@@ -205,3 +205,21 @@ def test_a_denoised_frame_stays_a_sensor_frame(tmp_path: Path) -> None:
     run(unorganised, tmp_path / "u_out.pcd", stages=("tpdn",), quiet=True, memory="2GiB")
     assert frame_origin(read(tmp_path / "u_out.pcd")[1]) is None
     assert b"pcstream_sensor_frame" not in (tmp_path / "u_out.pcd").read_bytes()[:400]
+
+
+def test_a_resumed_frame_reuses_its_angular_spacing(tmp_path: Path) -> None:
+    import zarr
+
+    xyz, _ = wall_frame()
+    frame = write_frame(tmp_path / "f.pcd", xyz, (0.0, 0.0, 0.0))
+    store = tmp_path / "tiles"
+    first = run(frame, tmp_path / "a.pcd", stages=("tpdn",), quiet=True, memory="2GiB", tile_points=5_000,
+                tile_store=str(store), keep_tiles=True)
+    assert zarr.open_group(str(store), mode="r").attrs["angular_spacing"] == first["angular_spacing"]
+    again = run(frame, tmp_path / "b.pcd", stages=("tpdn",), quiet=True, memory="2GiB", tile_points=5_000,
+                tile_store=str(store))
+    assert again["tiles"]["resumed"] == again["tiles"]["tasks"] and again["angular_spacing"] == first["angular_spacing"]
+    assert (tmp_path / "a.pcd").read_bytes() == (tmp_path / "b.pcd").read_bytes()
+    tile_scope = run(frame, tmp_path / "c.pcd", stages=("tpdn",), quiet=True, memory="2GiB", tile_points=5_000,
+                     threshold_scope="tile")
+    assert tile_scope["angular_spacing"] == first["angular_spacing"]
