@@ -16,7 +16,8 @@ angular step, so its spacing grows with range: there the reference is an angle (
 median nearest-neighbour distance over range) and a point's expected spacing that angle
 times its range. With one spacing for the whole frame the far part reads as noise: on
 ``table_scene_mug_stereo_textured.pcd`` TPDn removed 98.7 % of the farthest range quartile
-that way, 2.0 % per range.
+that way, 2.0 % per range. (The paper normalises by one scale and tests no depth frame: a
+departure for sensor frames only; without ``sensor`` the arithmetic is unchanged.)
 
 Soft mask, per feature f with fit (mode m, inflection T, spread w = T − m ≈ one standard
 deviation of the valid peak): p_f = sigmoid((x − (T + w)) / (w / 2)), a soft threshold
