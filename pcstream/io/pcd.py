@@ -6,7 +6,8 @@ is unpacked into uint8 ``red``, ``green``, ``blue`` (, ``alpha``); ``_`` padding
 dropped. An organised cloud keeps ``meta["width"]`` / ``meta["height"]``; ``VIEWPOINT`` goes
 to ``meta["viewpoint"]``. ``meta["sensor_frame"]``: the cloud is one sensor image, so its
 VIEWPOINT is the sensor (organised, or written by pcstream from such a cloud: a denoised
-frame loses its grid, so the writer keeps the fact in a ``# pcstream_sensor_frame`` comment). NaN points (an organised cloud's empty pixels) are kept;
+frame loses its grid, so the writer keeps the fact in a ``# pcstream_sensor_frame``
+comment). NaN points (an organised cloud's empty pixels) are kept;
 ``open_reader(path, drop_nan=True)`` leaves them out (any format). Binary data is read
 ``chunk × record`` bytes at a time; binary_compressed is one LZF block of column-major data
 and is decompressed whole (its sizes are checked against the file before allocating).
