@@ -50,3 +50,13 @@ def test_evaluate_denoiser_example_runs(shared) -> None:
     out = subprocess.run([sys.executable, str(EXAMPLES / "evaluate_denoiser.py"), str(mesh)],
                          capture_output=True, text=True, check=True).stdout
     assert out.count("==") == 3 and "TPDn" in out and "p2f_mean" in out
+
+
+def test_denoise_depth_frame_example_keeps_the_far_table(shared, tmp_path: Path) -> None:
+    frame = shared("scans", "table_scene_mug_stereo_textured.pcd")
+    out = subprocess.run([sys.executable, str(EXAMPLES / "denoise_depth_frame.py"), str(frame), str(tmp_path / "c.pcd")],
+                         capture_output=True, text=True, check=True).stdout
+    far = next(line.split() for line in out.splitlines() if line.split()[:1] == ["4"])
+    assert float(far[2].rstrip("%")) < 5.0 < float(far[3].rstrip("%"))  # per range / one spacing
+    points, header = pcstream.read(tmp_path / "c.pcd")
+    assert 0.95 * 209_280 < len(points.xyz) < 209_280 and header.meta["sensor_frame"] is True
