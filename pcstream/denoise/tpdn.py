@@ -55,7 +55,7 @@ from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresho
 from pcstream.denoise.triangulate import Triangulation, triangulate
 
 __all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "SOFT_CENTRE_SPREADS", "analyse", "reference_spacing",
-           "tpdn_partial", "analysis_histograms", "denoise", "noise_probability", "soft_centre"]
+           "spacing_over_range", "tpdn_partial", "analysis_histograms", "denoise", "noise_probability", "soft_centre"]
 
 log = logging.getLogger(__name__)
 
@@ -138,11 +138,18 @@ def _ranges(unique: FloatArray, sensor: FloatArray | None) -> FloatArray:
     return np.ones(len(unique)) if sensor is None else np.linalg.norm(unique - sensor, axis=1)
 
 
-def _median_spacing(d1: FloatArray, ranges: FloatArray) -> float:
-    """The median of (U,) nearest-neighbour distances ``d1`` over (U,) ``ranges``, among the
-    points not at the sensor (range 0 gives no direction); 0 when there is none."""
+def spacing_over_range(d1: FloatArray, ranges: FloatArray) -> FloatArray:
+    """(M,) float64 nearest-neighbour distances ``d1`` ((U,)) over the points' (U,) ``ranges``,
+    for the M points not at the sensor (range 0 gives no direction): what the angular
+    spacing is the median of, here and in the engine's out-of-core pass."""
     off = ranges > 0
-    return float(np.median(d1[off] / ranges[off])) if off.any() else 0.0
+    return np.asarray(d1[off] / ranges[off], dtype=np.float64)
+
+
+def _median_spacing(d1: FloatArray, ranges: FloatArray) -> float:
+    """The median of :func:`spacing_over_range`; 0 when no point is off the sensor."""
+    values = spacing_over_range(d1, ranges)
+    return float(np.median(values)) if len(values) else 0.0
 
 
 def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:

@@ -24,6 +24,7 @@ import numpy as np
 import zarr
 from scipy.spatial import cKDTree
 
+from pcstream.denoise.tpdn import spacing_over_range
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.schedule import Executor
 from pcstream.engine.tasks import TaskConfig, eligible, load_task
@@ -53,10 +54,7 @@ def nearest_distances(xyz: np.ndarray, core: np.ndarray, sensor: np.ndarray | No
     is_core[inverse.reshape(-1)[core]] = True
     dist, _ = cKDTree(unique).query(unique[is_core], k=2)
     d1 = np.asarray(dist[:, 1], np.float64)
-    if sensor is None:
-        return d1
-    ranges = np.linalg.norm(unique[is_core] - sensor, axis=1)
-    return d1[ranges > 0] / ranges[ranges > 0]
+    return d1 if sensor is None else spacing_over_range(d1, np.linalg.norm(unique[is_core] - sensor, axis=1))
 
 
 def spacing_task(cfg: TaskConfig, angular: bool, spec: TaskSpec) -> tuple[np.ndarray, np.ndarray]:
