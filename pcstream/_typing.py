@@ -24,6 +24,11 @@ def as_points(name: str, value: object, *, allow_empty: bool = True) -> FloatArr
     return arr
 
 
+def count_nonfinite(xyz: FloatArray) -> int:
+    """How many rows of (N, 3) ``xyz`` hold a NaN or infinite coordinate."""
+    return int((~np.isfinite(xyz).all(axis=1)).sum())
+
+
 def is_number(value: Any) -> bool:
     """A finite int or float (not a bool): a config or option value that means a number."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

@@ -10,9 +10,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-import numpy as np
-
-from pcstream._typing import FloatArray, PathLikeStr, as_points
+from pcstream._typing import FloatArray, PathLikeStr, as_points, count_nonfinite
 from pcstream.io import read_coordinates
 from pcstream.meshio import Mesh, as_mesh, load_mesh
 from pcstream.metrics import cd, cd_l1, emd, fps, hd, nn_distances, nnd_cv, p2f, p2f_distances, vnnd
@@ -43,7 +41,7 @@ def _points(name: str, value: FloatArray | PathLikeStr, drop_invalid: bool = Fal
         label, hint = str(value), "; pass --drop-invalid to leave them out"
         value = read_coordinates(value, drop_nan=drop_invalid)
     points = as_points(name, value, allow_empty=False)
-    bad = int((~np.isfinite(points).all(axis=1)).sum())
+    bad = count_nonfinite(points)
     if bad:
         raise ValueError(f"{label}: {bad:,} of {len(points):,} points have NaN or infinite coordinates, which no "
                          f"distance is defined for{hint}")

@@ -47,7 +47,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.special import expit
 
-from pcstream._typing import BoolArray, FloatArray, IntArray, as_points
+from pcstream._typing import BoolArray, FloatArray, IntArray, as_points, count_nonfinite
 from pcstream.denoise.features import UMBRELLA, PointFeatures, in_surface, point_features, triangle_features
 from pcstream.denoise.normals import NORMAL_K, knn, normal_terms, normals_from_offsets, offsets, spatial_order
 from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresholds, check_degree, fit_thresholds,
@@ -103,7 +103,7 @@ class Analysis(NamedTuple):
 
 def _validated(xyz: object) -> FloatArray:
     pts = as_points("xyz", xyz)
-    bad = int((~np.isfinite(pts).all(axis=1)).sum())
+    bad = count_nonfinite(pts)
     if bad:
         raise ValueError(f"xyz: {bad} of {len(pts)} rows contain NaN or inf; drop them before denoising")
     return pts

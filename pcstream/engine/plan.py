@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pcstream._typing import count_nonfinite
 from pcstream.engine.sensor import Sensor, range_reach, resolve_sensor
 from pcstream.errors import InputError
 from pcstream.io.base import FiniteReader, Reader
@@ -237,7 +238,7 @@ def survey(paths: list[str], *, drop_invalid: bool = False) -> Survey:
 
 def check_finite(path: str, xyz: np.ndarray) -> None:
     """:class:`InputError` naming ``path`` if a row of ``xyz`` ((N, 3)) is not finite."""
-    bad = int((~np.isfinite(xyz).all(axis=1)).sum())
+    bad = count_nonfinite(xyz)
     if bad:
         raise InputError(f"{path}: at least {bad:,} points have NaN or infinite coordinates (an organised scan's "
                          "empty pixels?), which no stage can place; rerun with --drop-invalid to leave them out")
