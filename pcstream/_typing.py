@@ -29,6 +29,14 @@ def count_nonfinite(xyz: FloatArray) -> int:
     return int((~np.isfinite(xyz).all(axis=1)).sum())
 
 
+def squares_overflow(lo: Any, hi: Any) -> bool:
+    """Whether distances within the box ``lo``..``hi`` ((3,) corners) overflow float64 when
+    squared (extents past ~1e154): no neighbourhood or metric can be computed there."""
+    extent = np.subtract(np.asarray(hi, np.float64), np.asarray(lo, np.float64))
+    with np.errstate(over="ignore", invalid="ignore"):
+        return not bool(np.isfinite(np.square(extent).sum()))
+
+
 def is_number(value: Any) -> bool:
     """A finite int or float (not a bool): a config or option value that means a number."""
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

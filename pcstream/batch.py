@@ -10,16 +10,20 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from glob import glob
 from pathlib import Path
+from typing import Any
 
 from dask.utils import parse_bytes
 
 from pcstream.convert import convert
-from pcstream.errors import InputError, PcstreamError
+from pcstream._children import stop_resource_tracker
+from pcstream.errors import InputError, Interrupted, PcstreamError, describe_os_error
+from pcstream.files import Lock, replacing
 from pcstream.io import FORMATS, DEFAULT_CHUNK_POINTS, WriteOptions
 from pcstream.progress import progress_bar
 
@@ -37,7 +41,7 @@ class BatchEntry:
     input: str
     output: str
     count: int | None
-    status: str  # "ok", "skipped" or "failed"
+    status: str  # "ok", "skipped", "failed" or "interrupted"
     error: str | None
     input_size: int
     input_mtime_ns: int
@@ -50,7 +54,11 @@ def expand_inputs(items: Iterable[str]) -> list[Path]:
     for item in items:
         path = Path(item)
         if path.is_dir():
-            found += [p for p in sorted(path.rglob("*")) if p.is_file() and p.suffix.lower() in FORMATS]
+            inside = [p for p in sorted(path.rglob("*")) if p.is_file() and p.suffix.lower() in FORMATS]
+            if not inside:
+                raise InputError(f"{item}: the directory holds no point-cloud files (known extensions: "
+                                 f"{', '.join(sorted(FORMATS))})")
+            found += inside
         elif path.exists():
             found.append(path)
         else:
@@ -58,7 +66,12 @@ def expand_inputs(items: Iterable[str]) -> list[Path]:
             if not matches:
                 raise InputError(f"{item}: no such file, directory or matching glob")
             found += [Path(m) for m in matches if Path(m).is_file()]
-    return sorted(dict.fromkeys(p.resolve() for p in found))
+    if not found:
+        raise InputError(f"{', '.join(items)}: no point-cloud files there")
+    unique: dict[str, Path] = {}
+    for path in found:  # one entry per file, in the user's spelling (a link keeps its own name)
+        unique.setdefault(os.path.realpath(path), path.absolute())
+    return [unique[key] for key in sorted(unique)]
 
 
 def _output_for(src: Path, out_dir: Path, fmt: str) -> Path:
@@ -66,12 +79,13 @@ def _output_for(src: Path, out_dir: Path, fmt: str) -> Path:
 
 
 def _convert_one(src: Path, dst: Path, chunk_size: int, options: WriteOptions) -> BatchEntry:
-    stat = src.stat()
     try:
         result = convert(src, dst, chunk_size=chunk_size, options=options, quiet=True)
-    except (PcstreamError, OSError) as error:
-        return BatchEntry(str(src), str(dst), None, "failed", str(error), stat.st_size, stat.st_mtime_ns, None)
-    return BatchEntry(str(src), str(dst), result.points, "ok", None, stat.st_size, stat.st_mtime_ns, dst.stat().st_size)
+    except PcstreamError as error:
+        return _entry(src, dst, "failed", str(error))
+    except OSError as error:
+        return _entry(src, dst, "failed", f"{src}: {describe_os_error(error, dst.parent)}")
+    return _entry(src, dst, "ok", None, result.points)
 
 
 def _load_manifest(out_dir: Path) -> dict[str, BatchEntry]:
@@ -95,9 +109,8 @@ def _is_done(src: Path, dst: Path, previous: BatchEntry | None) -> bool:
 
 def _write_manifest(out_dir: Path, entries: list[BatchEntry]) -> Path:
     path = out_dir / MANIFEST_NAME
-    tmp = path.with_name(f".{MANIFEST_NAME}.{os.getpid()}.partial")
-    tmp.write_text(json.dumps({"files": [asdict(e) for e in entries]}, indent=1))
-    os.replace(tmp, path)
+    with replacing(path, "w") as fh:
+        fh.write(json.dumps({"files": [asdict(e) for e in entries]}, indent=1))
     return path
 
 
@@ -132,14 +145,62 @@ def batch_convert(inputs: list[Path], out_dir: Path, *, fmt: str, memory: str | 
         else:
             todo.append((src, dst))
     workers = plan_workers(memory, chunk_size, max(1, len(todo)))
-    with progress_bar("convert files", len(inputs), quiet=quiet, unit="files") as bar:
-        bar.advance(len(inputs) - len(todo))
-        # spawn, not fork: a forked child inherits lazrs's thread pool without its threads and hangs
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_convert_one, src, dst, chunk_size, options): src for src, dst in todo}
-            for future, src in futures.items():
-                entries[src] = future.result()
-                bar.advance(1)
-    rows = [entries[src] for src in inputs]
-    _write_manifest(out_dir, rows)
+    with Lock(out_dir / MANIFEST_NAME, "batch output directory"):
+        try:
+            _convert_all(todo, entries, workers, chunk_size, options, quiet, skipped=len(inputs) - len(todo))
+        except KeyboardInterrupt as interrupt:
+            for src, dst in todo:
+                entries.setdefault(src, _entry(src, dst, "interrupted", "interrupted before it finished"))
+            manifest = _write_manifest(out_dir, [entries[src] for src in inputs])
+            done = sum(e.status == "ok" for e in entries.values())
+            raise Interrupted(getattr(interrupt, "signum", signal.SIGINT),
+                              f"{done} of {len(todo)} conversions had finished and are kept (manifest: {manifest}); "
+                              "rerun the same command to convert the rest") from None
+        rows = [entries[src] for src in inputs]
+        _write_manifest(out_dir, rows)
     return rows
+
+
+def _entry(src: Path, dst: Path, status: str, error: str | None, count: int | None = None) -> BatchEntry:
+    stat = src.stat()
+    size = dst.stat().st_size if status == "ok" else None
+    return BatchEntry(str(src), str(dst), count, status, error, stat.st_size, stat.st_mtime_ns, size)
+
+
+def _convert_all(todo: list[tuple[Path, Path]], entries: dict[Path, BatchEntry], workers: int, chunk_size: int,
+                 options: WriteOptions, quiet: bool, *, skipped: int) -> None:
+    """Convert ``todo`` ((input, output) pairs) in ``workers`` processes, recording each in ``entries``
+    as it finishes. On an interrupt the conversions under way are stopped (their temporaries
+    removed) before it propagates."""
+    with progress_bar("convert files", skipped + len(todo), quiet=quiet, unit="files") as bar:
+        bar.advance(skipped)
+        # spawn, not fork: a forked child inherits lazrs's thread pool without its threads and hangs
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_signals)
+        try:
+            futures = {pool.submit(_convert_one, src, dst, chunk_size, options): src for src, dst in todo}
+            for future in as_completed(futures):
+                entries[futures[future]] = future.result()
+                bar.advance(1)
+        except BaseException:
+            processes = list(getattr(pool, "_processes", {}).values())  # the stdlib offers no public handle
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.join()
+            raise
+        finally:
+            pool.shutdown(wait=True)
+            stop_resource_tracker()
+
+
+def _worker_signals() -> None:
+    """In a conversion process: Ctrl-C is the parent's to handle; SIGTERM (the parent stopping
+    it) unwinds the conversion, whose writer then removes its temporary file."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _terminated)
+
+
+def _terminated(signum: int, frame: Any) -> None:
+    raise Interrupted(signum)

@@ -3,13 +3,16 @@
 Every command takes ``-o/--output``, ``-q``, ``-v``, ``--log-file``, ``--config FILE``
 (TOML: top-level keys for every command, a ``[command]`` table for one, ``[run]`` also for
 ``denoise`` and ``upsample``; command-line options override it) and ``--print-config``.
-Exit codes: 0 success, 2 bad input or usage, 1 a failure while processing, 130 interrupted.
+Exit codes: 0 success, 2 bad input or usage, 1 a failure while processing, 128 + the signal
+when stopped by one (130 SIGINT / Ctrl-C, 143 SIGTERM, 129 SIGHUP), 141 when the reader of
+its standard output went away (``pcstream info x.las | head -3``).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -20,7 +23,7 @@ from typing import Any
 
 from pcstream import __version__
 from pcstream.cli_engine import add_engine_options, run_options_from
-from pcstream.errors import InputError, PcstreamError
+from pcstream.errors import InputError, Interrupted, PcstreamError, describe_os_error
 
 __all__ = ["main"]
 
@@ -145,6 +148,10 @@ def _load_config(path: str | None, command: str, parsers: dict[str, Any]) -> dic
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise InputError(f"{path}: no such config file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a config file") from None
+    except PermissionError:
+        raise InputError(f"{path}: cannot read the config file (permission denied)") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: not valid TOML: {error}") from None
     tables = sorted(k for k, v in data.items() if isinstance(v, dict) and k not in parsers)
@@ -162,7 +169,60 @@ def _load_config(path: str | None, command: str, parsers: dict[str, Any]) -> dic
     unknown = sorted(set(merged) - set(known))
     if unknown:
         raise InputError(f"{path}: unknown option(s) for '{command}': {', '.join(unknown)}")
+    for key, value in merged.items():
+        _check_config_value(path, key, value, parsers[command])
     return merged
+
+
+def _check_config_value(path: str, key: str, value: Any, parser: "_Parser") -> None:
+    """:class:`InputError` naming ``path`` and ``key`` when the TOML ``value`` is not of the
+    type the option takes (the engine's options by their declaration, the others by their flag)."""
+    from pcstream.engine.options import conform, option_fields, option_types
+
+    if key in {f.name for f in option_fields()}:
+        try:  # sensor_origin has its own parser, which RunOptions applies
+            conform(key, value, option_types()[key]) if key in option_types() else None
+        except InputError as error:
+            raise InputError(f"{path}: {error}") from None
+        return
+    action = next(a for a in parser._actions if a.dest == key)
+    if isinstance(action, argparse._StoreTrueAction):
+        ok, words = isinstance(value, bool), "true or false"
+    elif isinstance(action, argparse._CountAction) or action.type is int:
+        ok, words = isinstance(value, int) and not isinstance(value, bool), "a whole number"
+    elif action.type is float:
+        ok, words = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    else:
+        ok, words = isinstance(value, str), "text"
+    if ok and action.choices is not None and value not in action.choices:
+        ok, words = False, f"one of {', '.join(map(str, action.choices))}"
+    if not ok:
+        raise InputError(f"{path}: {key}: expected {words}, got {value!r}")
+
+
+def _inputs_of(config: dict[str, Any]) -> list[Path]:
+    """Every file the command reads (its inputs, ground truth, config)."""
+    named: list[Any] = [*config.get("files", []), *config.get("inputs", []), config.get("prediction"),
+                        config.get("gt_points"), config.get("gt_mesh"), config.get("config"), config.get("weights")]
+    return [Path(p) for p in named if isinstance(p, str)]
+
+
+def _refuse_input_as_output(config: dict[str, Any], key: str, what: str) -> None:
+    """:class:`InputError` when the file the command writes under ``key`` is one it reads, or
+    cannot be a file at all."""
+    from pcstream.convert import same_file
+
+    target = config.get(key)
+    if not target:
+        return
+    path = Path(target)
+    if any(same_file(path, source) for source in _inputs_of(config)):
+        raise InputError(f"{path}: the {what} is one of this command's inputs, which writing it would change; "
+                         "write elsewhere")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; the {what} is a file: name one")
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: the {what}'s directory {path.parent} does not exist")
 
 
 def _configure_logging(config: dict[str, Any]) -> None:
@@ -175,7 +235,10 @@ def _configure_logging(config: dict[str, Any]) -> None:
     console.setFormatter(logging.Formatter("pcstream: %(message)s"))
     log.addHandler(console)
     if config.get("log_file"):
-        to_file = logging.FileHandler(config["log_file"])
+        try:
+            to_file = logging.FileHandler(config["log_file"])
+        except PermissionError:
+            raise InputError(f"{config['log_file']}: cannot write the log file (permission denied)") from None
         to_file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         log.addHandler(to_file)
 
@@ -214,6 +277,9 @@ def _cmd_convert(config: dict[str, Any]) -> int:
     from pcstream.batch import MANIFEST_NAME, batch_convert, expand_inputs
 
     if config["format"] is None:
+        if len(config["inputs"]) == 1:
+            raise InputError(f"{config['inputs'][0]}: is a directory: converting the files in it needs --format "
+                             "(e.g. --format laz) and -o DIR")
         raise InputError("convert: several inputs need --format (e.g. --format laz) and -o DIR")
     entries = batch_convert(expand_inputs(config["inputs"]), Path(output), fmt=config["format"].lstrip("."),
                             memory=config["memory"], chunk_size=config["chunk_size"],
@@ -275,8 +341,19 @@ def _cmd_eval(config: dict[str, Any]) -> int:
         if isinstance(error, PcstreamError):
             raise
         raise InputError(f"eval: {error}") from None
-    print(json.dumps(result) if config["json"] else format_table(result))
+    print(json.dumps(_json_numbers(result), allow_nan=False) if config["json"] else format_table(result))
     return 0
+
+
+def _json_numbers(value: Any) -> Any:
+    """``value`` with NaN and infinities as null: JSON has no such numbers."""
+    if isinstance(value, dict):
+        return {k: _json_numbers(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_numbers(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _write_per_point(config: dict[str, Any], distances: Any) -> None:
@@ -305,9 +382,40 @@ HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "train": _cmd_train, "info": 
                                 "denoise": _cmd_denoise, "upsample": _cmd_upsample}
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_received: list[int] = []  # the signal that stopped this run, once one has
+
+
+def _stop(signum: int, frame: Any) -> None:
+    """Stop the run where it is (its cleanup then runs: temporaries removed, workers stopped);
+    a second signal during that cleanup is ignored, so the cleanup finishes."""
+    if _received:
+        return
+    _received.append(signum)
+    raise Interrupted(signum)
+
+
+def _interrupted(error: BaseException) -> int:
+    signum = _received[0] if _received else getattr(error, "signum", signal.SIGINT)
+    note = getattr(error, "note", None) or "no output was written"
+    print(f"pcstream: interrupted ({signal.Signals(signum).name}); {note}", file=sys.stderr)
+    return 128 + signum
+
+
+def _broken_pipe() -> int:
+    """The reader of stdout has gone: say nothing more there (the interpreter's final flush too)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 128 + signal.SIGPIPE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``pcstream`` command line; returns the exit code."""
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit becomes an OSError, not a kill
+    _received.clear()
+    for signum in _STOP_SIGNALS:
+        if signal.getsignal(signum) is not signal.SIG_IGN:  # nohup's and a background job's choice stands
+            signal.signal(signum, _stop)
     top, parsers = _build_parser()
     args = vars(top.parse_args(argv))
     command = args.pop("command")
@@ -318,25 +426,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         if config.pop("print_config", False):
             print(json.dumps(config, indent=1, default=str))
             return 0
+        _refuse_input_as_output(config, "log_file", "log file")
+        _refuse_input_as_output(config, "per_point", "--per-point output")
         _configure_logging(config)
         return HANDLERS[command](config)
-    except InputError as error:
-        print(f"pcstream: error: {error}", file=sys.stderr)
-        return 2
-    except PcstreamError as error:
-        print(f"pcstream: failed: {error}", file=sys.stderr)
-        return 1
-    except OSError as error:
-        print(f"pcstream: failed: {error}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("pcstream: interrupted; no output was written", file=sys.stderr)
-        return 130
-    except Exception as error:  # a bug: one line by default, the traceback with -vv
-        log.debug("internal error", exc_info=True)
+    except KeyboardInterrupt as error:
+        return _interrupted(error)
+    except BrokenPipeError:
+        return _broken_pipe()
+    except BaseException as error:
+        if _received:  # a library turned the interrupt into an error of its own (lazrs: an I/O error)
+            return _interrupted(error)
+        if isinstance(error, InputError):
+            print(f"pcstream: error: {error}", file=sys.stderr)
+            return 2
+        if isinstance(error, PcstreamError):
+            print(f"pcstream: failed: {error}", file=sys.stderr)
+            return 1
+        if isinstance(error, OSError):
+            where = f"{error.filename}: " if getattr(error, "filename", None) else ""
+            print(f"pcstream: failed: {where}{describe_os_error(error, os.path.dirname(error.filename or '.') or '.')}",
+                  file=sys.stderr)
+            return 1
+        if not isinstance(error, Exception):
+            raise
+        log.debug("internal error", exc_info=True)  # a bug: one line by default, the traceback with -vv
         print(f"pcstream: internal error: {type(error).__name__}: {error} (rerun with -vv for details)",
               file=sys.stderr)
         return 1
+    finally:
+        for signum in _STOP_SIGNALS:
+            if signal.getsignal(signum) is _stop:
+                signal.signal(signum, signal.SIG_DFL if signum != signal.SIGINT else signal.default_int_handler)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ values; ``--stage-option STAGE.KEY=VALUE`` may repeat (VALUE is read as TOML, el
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Mapping
 from dataclasses import MISSING, Field
-from typing import Any
+from types import UnionType
+from typing import Any, Union, get_args, get_origin
 
 from pcstream.errors import InputError
 
@@ -33,32 +35,31 @@ def _default(field: Field[Any]) -> Any:
     return field.default_factory()  # type: ignore[misc,operator]
 
 
-def _argparse_kwargs(field: Field[Any]) -> dict[str, Any]:
-    kind = str(field.type)
+def _argparse_kwargs(field: Field[Any], hint: Any) -> dict[str, Any]:
+    """How argparse reads the field of type ``hint`` (its annotation, resolved)."""
     help_text = field.metadata["help"]
-    if kind == "bool":
+    kinds = [a for a in get_args(hint) if a is not type(None)] if get_origin(hint) in (Union, UnionType) else [hint]
+    kind, origin = kinds[0], get_origin(kinds[0])
+    if kind is bool:
         return {"action": "store_true", "help": help_text}
-    if kind.startswith("tuple[int"):
-        return {"type": _comma(int), "help": help_text + " (comma-separated)"}
-    if kind.startswith("tuple[str"):
-        return {"type": _comma(str), "help": help_text + " (comma-separated)"}
-    if kind.startswith("Mapping"):
+    if origin is tuple:
+        return {"type": _comma(get_args(kind)[0]), "help": help_text + " (comma-separated)"}
+    if origin is Mapping or kind is Mapping:
         return {"action": "append", "metavar": "STAGE.KEY=VALUE", "help": help_text}
-    if kind.startswith("int"):
-        return {"type": int, "help": help_text}
-    if kind.startswith("float"):
-        return {"type": float, "help": help_text}
+    if kinds in ([int], [float]):
+        return {"type": kind, "help": help_text}
     return {"help": help_text}
 
 
 def add_engine_options(parser: Any, *, fixed: frozenset[str] = frozenset()) -> None:
     """Add one flag per :class:`RunOptions` field (except ``fixed`` ones) to ``parser``."""
-    from pcstream.engine.options import option_fields
+    from pcstream.engine.options import option_fields, option_types
 
+    hints = option_types()
     for field in option_fields():
         if field.name in _SKIP or field.name in fixed:
             continue
-        kwargs = _argparse_kwargs(field)
+        kwargs = _argparse_kwargs(field, hints.get(field.name, str))
         default = _default(field)
         parser.option(field.metadata["flag"], dest=field.name, default=default, **kwargs)
 

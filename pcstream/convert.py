@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from pcstream.errors import InputError
+from pcstream.files import Lock
 from pcstream.io import DEFAULT_CHUNK_POINTS, WriteOptions, format_of, open_reader, open_writer
 from pcstream.progress import progress_bar
 
@@ -23,7 +24,7 @@ class ConvertResult(NamedTuple):
 
 def same_file(a: Path, b: Path) -> bool:
     """True when ``a`` and ``b`` name the same file (also through links)."""
-    if a.resolve() == b.resolve():
+    if os.path.realpath(a) == os.path.realpath(b):  # Path.resolve raises on a symlink loop
         return True
     return a.exists() and b.exists() and os.path.samefile(a, b)
 
@@ -33,7 +34,8 @@ def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
             quiet: bool = True) -> ConvertResult:
     """Convert ``src`` to ``dst`` (formats by extension), streamed ``chunk_size`` points at a time.
 
-    The output appears atomically: on any error or interruption nothing is left at ``dst``.
+    The output appears atomically: on any error or interruption nothing is left at ``dst``;
+    while it is written, ``dst`` is locked (:class:`pcstream.files.Lock`) against other runs.
     """
     src, dst = Path(src), Path(dst)
     if chunk_size < 1:
@@ -41,7 +43,7 @@ def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     format_of(dst)
     if same_file(src, dst):
         raise InputError(f"{dst}: the output path is the input file; choose another output")
-    with open_reader(src) as reader:
+    with open_reader(src) as reader, Lock(dst):
         with open_writer(dst, reader.header, options) as writer, \
                 progress_bar(f"convert {src.name}", reader.count, quiet=quiet) as bar:
             # LAS to LAS of the same layout: the records go through as read, never decoded

@@ -10,7 +10,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from pcstream._typing import FloatArray, PathLikeStr, as_points, count_nonfinite
+import numpy as np
+
+from pcstream._typing import FloatArray, PathLikeStr, as_points, count_nonfinite, squares_overflow
 from pcstream.io import read_coordinates
 from pcstream.meshio import Mesh, as_mesh, load_mesh
 from pcstream.metrics import cd, cd_l1, emd, fps, hd, nn_distances, nnd_cv, p2f, p2f_distances, vnnd
@@ -45,6 +47,9 @@ def _points(name: str, value: FloatArray | PathLikeStr, drop_invalid: bool = Fal
     if bad:
         raise ValueError(f"{label}: {bad:,} of {len(points):,} points have NaN or infinite coordinates, which no "
                          f"distance is defined for{hint}")
+    if squares_overflow(points.min(axis=0), points.max(axis=0)):
+        raise ValueError(f"{label}: the coordinates span {np.ptp(points, axis=0).max():.3g}, too far for squared "
+                         "distances to stay finite")
     return points
 
 

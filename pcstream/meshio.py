@@ -18,6 +18,7 @@ import numpy as np
 import open3d as o3d
 
 from pcstream._typing import FloatArray, IntArray, PathLikeStr, as_points
+from pcstream.files import create_temporary
 from pcstream.errors import FormatError, InputError
 
 __all__ = ["Mesh", "Normalized", "MESH_SUFFIXES", "as_mesh", "load_mesh", "save_mesh", "normalize_mesh"]
@@ -103,7 +104,8 @@ def save_mesh(path: PathLikeStr, mesh: Mesh) -> None:
                                        o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
     if path.suffix.lower() == ".stl":
         legacy.compute_triangle_normals()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial{path.suffix}")
+    fd, tmp = create_temporary(path, suffix=f".partial{path.suffix}")  # open3d picks the format by suffix
+    os.close(fd)
     try:
         if not o3d.io.write_triangle_mesh(tmp, legacy, write_ascii=path.suffix.lower() == ".off"):
             raise InputError(f"{path}: could not write the mesh")

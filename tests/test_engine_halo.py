@@ -214,7 +214,11 @@ def test_a_failing_stage_names_itself_and_the_tile_and_writes_no_output(tmp_path
     with pytest.raises(ProcessingError, match=r"^t_bad: (failed on tile \d+: ValueError: odd tile|keep has shape)"):
         run(src, tmp_path / "o.las", stages=("t_bad",), scheduler="sync", quiet=True, tile_points=100,
             tile_store=str(tmp_path / "store"))
-    assert not (tmp_path / "o.las").exists() and (tmp_path / "store").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no output, no tile store, no lock, no temporary
+    with pytest.raises(ProcessingError):  # --keep-tiles keeps the store of a failed run
+        run(src, tmp_path / "o.las", stages=("t_bad",), scheduler="sync", quiet=True, tile_points=100,
+            tile_store=str(tmp_path / "store"), keep_tiles=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
 
 
 @settings(max_examples=200, deadline=None)

@@ -68,10 +68,10 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_bytes(tmp_path: Path, shared
     _wait_for_markers(store, 4, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate()
-    assert list(out.parent.iterdir()) == []  # no output, no partial file
+    assert [p.name for p in out.parent.iterdir()] == [".a.las.lock"]  # no output, no partial file; a stale lock
     tiles = _finish(tmp_path, src, out, store)
     assert tiles["resumed"] >= 4 and tiles["tasks"] >= 8
-    assert not store.exists()
+    assert not store.exists() and [p.name for p in out.parent.iterdir()] == ["a.las"]  # the stale lock taken over
     clean = tmp_path / "clean.las"
     run(src, clean, stages=("none",), scheduler="sync", tile_points=100, quiet=True, memory="1GiB")
     assert out.read_bytes() == clean.read_bytes()  # the slow stage keeps every point, as "none" does

@@ -8,32 +8,34 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import pyproj
-
 import numpy as np
+import pyproj
+import zarr
 
 from pcstream.engine.options import RunOptions
 from pcstream.engine.outputs import explain, write_scores
-from pcstream.engine.plan import Plan, Survey, make_plan, survey
+from pcstream.engine.plan import MIB, Plan, Survey, make_plan, survey
 from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
 from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, run_task, vm_hwm
-from pcstream.convert import same_file
-from pcstream.errors import InputError, ProcessingError
+from pcstream.engine.targets import check_targets
+from pcstream.errors import InputError, ProcessingError, describe_os_error, is_disk_full
+from pcstream.files import Lock
 from pcstream.io.base import WriteOptions
 from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
-from pcstream.tiling.store import TileStore, create_store, las_packing, read_marker, write_points
+from pcstream.tiling.store import TileStore, create_store, is_store, las_packing, read_marker, remove_store, write_points
 
 log = logging.getLogger("pcstream")
 
@@ -70,19 +72,8 @@ def _refuse_geographic(sv: Survey, stages: list[Stage], assume_metric: bool) -> 
                          "(e.g. UTM) first, or pass --assume-metric if they are metres in a local frame")
 
 
-def _refuse_overwriting_inputs(sv: Survey, opts: RunOptions, dst: Path) -> None:
-    """No file the run writes may be one of its inputs: the output replaces its target when
-    the run ends, so ``-o`` naming an input would destroy it."""
-    written = [dst / Path(p).name for p in sv.paths] if opts.split_by_source else [dst]
-    written += [Path(p) for p in (opts.scores, opts.report) if p is not None]
-    for path in written:
-        if any(same_file(path, Path(p)) for p in sv.paths):
-            raise InputError(f"{path}: is one of the inputs, which the run would overwrite; write elsewhere")
-
-
 def _check_request(sv: Survey, stages: list[Stage], opts: RunOptions, dst: Path) -> None:
     """Refuse, before any work, a request the inputs or the output format cannot meet."""
-    _refuse_overwriting_inputs(sv, opts, dst)
     _refuse_geographic(sv, stages, opts.assume_metric)
     names = ", ".join(s.name for s in stages)
     if opts.scores is not None and not any(s.scores for s in stages):
@@ -185,52 +176,116 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
     if not paths:
         raise InputError("src: expected at least one input file")
     dst = Path(dst)
+    stages = [get_stage(name) for name in opts.stages]
+    store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
+    check_targets(opts, dst, store, paths)
+    if opts.dry_run:
+        plan = _plan(paths, stages, opts, dst, store)[0]
+        print(plan.describe())
+        return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
+    with Lock(dst, "output"), Lock(store, "tile store"):  # one run at a time on each
+        return _run(paths, stages, opts, dst, store)
+
+
+def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
+          store: Path) -> tuple[Plan, Survey]:
+    cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
+    sv = survey(paths, drop_invalid=opts.drop_invalid)
+    _check_request(sv, stages, opts, dst)
+    return make_plan(sv, stages, opts, cluster=cluster), sv
+
+
+def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path) -> dict[str, Any]:
     clock = {"start": time.perf_counter()}
     client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
 
     def phase_done(name: str) -> None:
         clock[name], client_peak[name] = time.perf_counter(), vm_hwm()
 
-    stages = [get_stage(name) for name in opts.stages]
-    store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
-    cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
-    sv = survey(paths, drop_invalid=opts.drop_invalid)
-    _check_request(sv, stages, opts, dst)
-    plan = make_plan(sv, stages, opts, cluster=cluster)
+    plan, sv = _plan(paths, stages, opts, dst, store)
     stage_options, generated_total = _exact_count(opts, plan)
-    if plan.advice and not opts.dry_run:
+    if plan.advice:
         log.warning("%s", plan.advice)
-    if opts.dry_run:
-        print(plan.describe())
-        return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
     phase_done("planning")
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
-    if not open_for_resume(store, fp, restart=opts.restart):
-        _tile(store, plan, fp, opts)
-    phase_done("tiling")
-    cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
-                     plan.task_threads, opts.noise_action, opts.high_noise, opts.classes, scores=opts.scores is not None,
-                     sensor=plan.sensor)
-    # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
-    with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
-                  memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
-        infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
-        peaks = ex.peaks()
-    phase_done("processing")
-    counts = _stitch(store, plan, infos, dst, opts, generated_total)
-    side = _side_outputs(store, plan, cfg, opts)
-    phase_done("stitching")
-    peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
-    attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
-    report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()),
-                          dropped_invalid=sv.dropped_invalid, infos=infos, partial_seconds=partial_seconds,
-                          peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo, tasks=len(plan.tasks),
-                          resumed=resumed, retries=attempts - len(plan.tasks), deduplicated=counts.deduplicated,
-                          surplus=counts.surplus,
-                          seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
-                          client_peak_by_phase=client_peak,
-                          config=opts.as_dict(), sensor=plan.sensor, angular_spacing=cfg.angular_spacing)
-    report.update(side)
+    resuming = open_for_resume(store, fp, restart=opts.restart)
+    with _store_lifetime(store, plan, opts):
+        if not resuming:
+            _tile(store, plan, fp, opts)
+        phase_done("tiling")
+        cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
+                         plan.task_threads, opts.noise_action, opts.high_noise, opts.classes,
+                         scores=opts.scores is not None, sensor=plan.sensor)
+        # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
+        with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
+                      memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
+            infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
+            peaks = ex.peaks()
+        phase_done("processing")
+        counts = _stitch(store, plan, infos, dst, opts, generated_total)
+        side = _side_outputs(store, plan, cfg, opts)
+        phase_done("stitching")
+        peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
+        attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
+        report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()),
+                              dropped_invalid=sv.dropped_invalid, infos=infos, partial_seconds=partial_seconds,
+                              peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo,
+                              tasks=len(plan.tasks), resumed=resumed, retries=attempts - len(plan.tasks),
+                              deduplicated=counts.deduplicated, surplus=counts.surplus,
+                              seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
+                              client_peak_by_phase=client_peak, config=opts.as_dict(), sensor=plan.sensor,
+                              angular_spacing=cfg.angular_spacing)
+        report.update(side)
+        _warn_unjudged(report, opts, dst)
+        if opts.report:
+            write_report(opts.report, report)
+    return report
+
+
+@contextmanager
+def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]:
+    """The tile store outlives the block only where a rerun can use it: after an interrupt
+    once tiled (the rerun resumes), or with ``keep_tiles``. A failure removes it too (a full
+    disk becomes a :class:`ProcessingError` saying what the store needed)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        if is_store(store) and _tiled(store):
+            log.warning("interrupted: the tile store %s is kept; rerun the same command to resume, or delete it",
+                        store)
+        elif is_store(store):
+            _remove(store)
+        raise
+    except BaseException as error:
+        full = is_disk_full(error, store.parent)
+        if is_store(store) and not opts.keep_tiles:
+            _remove(store)
+        if full:
+            raise ProcessingError(f"{store}: disk full while the run wrote its tile store, results or output "
+                                  f"({describe_os_error(error, store.parent)}); the run needs up to "
+                                  f"{plan.est_disk / MIB:,.0f} MiB of temporary disk beside its output: free space, "
+                                  "or put the tile store on a larger disk with --tile-store"
+                                  + ("" if opts.keep_tiles else "; the tile store was removed")) from None
+        raise
+    if not opts.keep_tiles:
+        _remove(store)
+
+
+def _tiled(store: Path) -> bool:
+    try:
+        return bool(zarr.open_group(str(store), mode="r").attrs.get("tiled"))
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def _remove(store: Path) -> None:
+    kept = remove_store(store)
+    if kept:
+        log.warning("%s: files that are not the tile store's were left there: %s", store, ", ".join(kept))
+
+
+def _warn_unjudged(report: dict[str, Any], opts: RunOptions, dst: Path) -> None:
+    """Warnings for a run whose classes selected no point, or whose output holds none."""
     first = next(iter(report["stages"].values()), None)
     if opts.classes is not None and report["input_points"] and first is not None and not first["input"]:
         log.warning("none of the %s input points is in classes %s (or every one is noise or withheld already): "
@@ -240,11 +295,6 @@ def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | o
         removed = ", ".join(f"{name} {int(t['removed']):,}" for name, t in report["stages"].items() if t["removed"])
         log.warning("every one of the %s input points was judged noise (%s): %s holds no points",
                     f"{report['input_points']:,}", removed, dst)
-    if opts.report:
-        write_report(opts.report, report)
-    if not opts.keep_tiles:
-        shutil.rmtree(store)
-    return report
 
 
 def _side_outputs(store: Path, plan: Plan, cfg: TaskConfig, opts: RunOptions) -> dict[str, Any]:

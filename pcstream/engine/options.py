@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import os
 import re
+import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from functools import cache
+from typing import Any, Union, get_args, get_origin, get_type_hints
 
 from dask.utils import parse_bytes
 
@@ -20,7 +22,7 @@ from pcstream.engine.sensor import parse_sensor_origin
 from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
 
-__all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields"]
+__all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields", "option_types", "conform"]
 
 NOISE_ACTIONS = ("drop", "classify", "withhold")
 THRESHOLD_SCOPES = ("global", "tile")
@@ -98,9 +100,8 @@ class RunOptions:
     dry_run: bool = _opt(False, "print the plan and exit without processing", "--dry-run", fingerprint=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "stages", tuple(self.stages))
-        if self.classes is not None:
-            object.__setattr__(self, "classes", tuple(int(c) for c in self.classes))
+        for name, hint in option_types().items():  # TOML and Python callers give any type: check each
+            object.__setattr__(self, name, conform(name, getattr(self, name), hint))
         sensor = parse_sensor_origin(self.sensor_origin)  # a TOML list becomes "X,Y,Z"
         object.__setattr__(self, "sensor_origin", sensor if isinstance(sensor, str) else ",".join(map(repr, sensor)))
         self.validate()
@@ -187,6 +188,67 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     return str(value)
+
+
+@cache
+def option_types() -> dict[str, Any]:
+    """Field name → its resolved type annotation (``tuple[int, ...] | None``, ...)."""
+    hints = get_type_hints(RunOptions)
+    return {f.name: hints[f.name] for f in fields(RunOptions) if f.name != "sensor_origin"}  # parsed on its own
+
+
+def _words(hint: Any) -> str:
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join("none" if a is type(None) else _words(a) for a in args)
+    if origin is tuple:
+        return f"a list of {dict([(int, 'whole numbers'), (str, 'names')]).get(args[0], args[0])} (or comma-separated text)"
+    if origin is Mapping or hint is Mapping:
+        return "a table"
+    return {bool: "true or false", int: "a whole number", float: "a number", str: "text"}.get(hint, str(hint))
+
+
+def conform(name: str, value: Any, hint: Any) -> Any:
+    """``value`` as option ``name`` of type ``hint`` holds it (a list or comma-separated text
+    becomes a tuple, an int a float where a float is declared), or :class:`InputError`
+    naming the option, what it takes and what it got."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return conform(name, value, arg)
+            except InputError:
+                continue
+    elif origin is tuple:
+        items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) else value
+        if isinstance(items, (list, tuple)):
+            kind = args[0]
+            if kind is int and all(isinstance(v, str) and re.fullmatch(r"[+-]?\d+", v) for v in items):
+                items = [int(v) for v in items]  # comma-separated text
+            try:
+                return tuple(conform(name, v, kind) for v in items)
+            except InputError:
+                pass
+    elif origin is Mapping or hint is Mapping:
+        if isinstance(value, Mapping):
+            return value
+    elif hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if is_whole(value):
+            return value
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    else:
+        return value
+    raise InputError(f"{name}: expected {_words(hint)}, got {value!r}")
 
 
 def option_fields() -> list[Any]:

@@ -15,32 +15,32 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.tasks import SCORE_DTYPE
+from pcstream.files import replacing
 from pcstream.stages import get_stage
 from pcstream.tiling.store import TileStore, read_extra
 
 __all__ = ["write_scores", "explain"]
 
 
-def _npy(path: Path, parts: Sequence[np.ndarray] | Any, total: int) -> None:
-    with open(path, "wb") as fh:
-        np.lib.format.write_array_header_1_0(fh, {"descr": np.lib.format.dtype_to_descr(SCORE_DTYPE),
-                                                 "fortran_order": False, "shape": (total,)})
-        for records in parts:
-            fh.write(np.ascontiguousarray(records, SCORE_DTYPE).tobytes())
+def _npy(fh: IO[bytes], parts: Sequence[np.ndarray] | Any, total: int) -> None:
+    np.lib.format.write_array_header_1_0(fh, {"descr": np.lib.format.dtype_to_descr(SCORE_DTYPE),
+                                             "fortran_order": False, "shape": (total,)})
+    for records in parts:
+        fh.write(np.ascontiguousarray(records, SCORE_DTYPE).tobytes())
 
 
-def _parquet(path: Path, parts: Sequence[np.ndarray] | Any) -> None:
+def _parquet(fh: IO[bytes], parts: Sequence[np.ndarray] | Any) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     schema = pa.schema([("source", pa.uint16()), ("index", pa.int64()), ("score", pa.float64())])
-    with pq.ParquetWriter(path, schema) as writer:
+    with pq.ParquetWriter(fh, schema) as writer:
         for records in parts:
             writer.write_table(pa.table({name: records[name] for name in ("source", "index", "score")},
                                         schema=schema))
@@ -51,12 +51,8 @@ def write_scores(store: TileStore, tasks: Sequence[TaskSpec], dst: str | os.Path
     dst = Path(dst)
     total = sum(len(read_extra(store, t.tile, t.part, "scores")) for t in tasks)
     parts = (read_extra(store, t.tile, t.part, "scores") for t in tasks)
-    tmp = dst.with_name(f".{dst.name}.partial")
-    try:
-        _npy(tmp, parts, total) if dst.suffix == ".npy" else _parquet(tmp, parts)
-        os.replace(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with replacing(dst) as fh:
+        _npy(fh, parts, total) if dst.suffix == ".npy" else _parquet(fh, parts)
     return total
 
 

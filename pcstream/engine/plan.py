@@ -22,6 +22,7 @@ below were measured phase by phase and the fixed costs raised to 150 / 120 MiB.
 """
 from __future__ import annotations
 
+import logging
 import math
 import os
 from dataclasses import dataclass, field, replace
@@ -30,7 +31,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcstream._typing import count_nonfinite
+from pcstream._typing import count_nonfinite, squares_overflow
 from pcstream.engine.sensor import Sensor, range_reach, resolve_sensor
 from pcstream.errors import InputError
 from pcstream.io.base import FiniteReader, Reader
@@ -42,6 +43,8 @@ from pcstream.engine.tilesize import (Candidate, box_candidates, candidate, cand
 from pcstream.tiling.boxes import Tiling
 from pcstream.tiling.grid import TileGrid, cubic_grid, grid_for, halo_widths, tile_counts
 from pcstream.tiling.store import SLAB_BYTES, prefetched
+
+log = logging.getLogger("pcstream")
 
 __all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
 
@@ -269,7 +272,11 @@ def _bounds(sv: Survey) -> tuple[tuple[float, ...], tuple[float, ...]]:
                     his.append(xyz.max(axis=0))
     if not los:
         raise InputError(f"{sv.paths[0]}: the input holds no points")
-    return tuple(np.min(los, axis=0).tolist()), tuple(np.max(his, axis=0).tolist())
+    lo, hi = np.min(los, axis=0), np.max(his, axis=0)
+    if squares_overflow(lo, hi):
+        raise InputError(f"{sv.paths[0]}: the coordinates span {np.subtract(hi, lo).max():.3g}, too far for squared "
+                         "distances to stay finite; shift and scale them to a smaller range first")
+    return tuple(lo.tolist()), tuple(hi.tolist())
 
 
 def _spacing(sv: Survey, lo: tuple[float, ...], hi: tuple[float, ...]) -> float:
@@ -331,6 +338,11 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     cores = cores or os.cpu_count() or 1
     h0 = sv.headers[0]
     budget = options.memory_bytes
+    physical = _physical_memory()
+    if cluster is None and physical and budget > physical:
+        log.warning("memory: the budget %s is more than this machine's %.1f GiB of memory: the run plans as if it "
+                    "had it and may be killed by the system before it stops itself; give at most --memory %dMiB",
+                    options.memory, physical / 2**30, physical // MIB)
     halo = float(sum(stage.halo(sv.spacing) for stage in stages))  # a first guess, for sizing tiles
     area = max(float(np.prod(np.subtract(sv.hi, sv.lo)[:2])), sv.spacing**2)
     density = max(sv.count, 1) / area
@@ -376,7 +388,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
                    + task_slots(w, t) * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
-                         f"needs at least {need / MIB:,.0f} MiB")
+                         f"needs at least {math.ceil(need / MIB):,} MiB")
     if options.tile_points is not None:
         workers, threads, rows_max = fits[0]
         core_max = _core_points(rows_max, halo, density)
@@ -414,6 +426,14 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
                 workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
                 client_bytes, memory_limit, budget,
                 sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None), sensor, reach)
+
+
+def _physical_memory() -> int:
+    """This machine's memory in bytes (0 when the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        return 0
 
 
 def _task_bytes(costs: tuple[tuple[float, float], ...], rows: float, task_threads: int) -> float:

@@ -6,6 +6,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from pcstream.files import replacing
+
 __all__ = ["build_report", "write_report", "stage_totals", "summary"]
 
 
@@ -60,7 +62,8 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
 
 def write_report(path: str | Path, report: dict[str, Any]) -> None:
     """Write ``report`` as indented JSON to ``path``."""
-    Path(path).write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    with replacing(Path(path), "w") as fh:
+        fh.write(json.dumps(report, indent=2, sort_keys=True) + "\n")
 
 
 def summary(report: dict[str, Any]) -> str:

@@ -8,7 +8,6 @@ naming what changed, unless ``restart``.
 from __future__ import annotations
 
 import hashlib
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ import zarr
 
 from pcstream import __version__
 from pcstream.errors import InputError
+from pcstream.tiling.store import STORE_MARKER, is_store, remove_store, strangers
 
 __all__ = ["fingerprint", "fingerprint_key", "changes", "open_for_resume", "default_store", "WEIGHTS_DIR"]
 
@@ -92,12 +92,23 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
     """True when ``store`` is a fully tiled store of this fingerprint (resume it).
 
     A store of another fingerprint is refused (:class:`InputError` naming what changed)
-    unless ``restart``, which discards it; so is a directory that is not a tile store.
+    unless ``restart``, which discards it. A path that is not a tile store (no marker) is
+    refused, ``restart`` or not, and never deleted; an empty directory is used as it is.
     """
     if not store.exists():
         return False
+    if not is_store(store):
+        if store.is_dir() and not any(store.iterdir()):
+            return False
+        raise InputError(f"{store}: exists and is not a pcstream tile store (it has no {STORE_MARKER}); "
+                         "nothing was deleted: choose another tile_store (--tile-store) or remove it yourself")
     if restart:
-        shutil.rmtree(store)
+        others = strangers(store)
+        if others:
+            raise InputError(f"{store}: the tile store also holds files that are not its own "
+                             f"({', '.join(others[:5])}{' ...' if len(others) > 5 else ''}); nothing was deleted: "
+                             "move them out, or choose another tile_store (--tile-store)")
+        remove_store(store)
         return False
     try:
         attrs: dict[str, Any] = dict(zarr.open_group(str(store), mode="r").attrs)

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from pcstream import __version__
+from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, ProcessingError
 from pcstream.engine.plan import MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm, vm_rss
@@ -202,6 +203,25 @@ def worker_environ() -> dict[str, Any]:
 
 
 @contextmanager
+def _workers_deaf_to_ctrl_c() -> Iterator[None]:
+    """Ignore SIGINT in this process while the cluster starts its workers, which inherit that
+    (an ignored signal stays ignored across exec, and Python then installs no KeyboardInterrupt
+    handler): the SIGINT a terminal's Ctrl-C sends the whole process group then reaches this
+    process alone, which stops the workers as it leaves :func:`executor`, instead of each
+    worker printing a traceback. A Ctrl-C during those seconds of start-up is not seen; a
+    worker the nanny restarts later ignores it through
+    :class:`pcstream.engine.worker_plugin.IgnoreCtrlC`."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
              store: Path) -> Iterator[Executor]:
     """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT).
@@ -223,6 +243,8 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     import dask
     from distributed import Client, LocalCluster
 
+    from pcstream.engine.worker_plugin import IgnoreCtrlC
+
     memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
               "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
     # no statistical profiler: it samples every thread's stack every 10 ms holding the GIL, and
@@ -233,12 +255,15 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
         # the workers' scratch space lives in the tile store, so it goes when the store does. No
         # dashboard; the scheduler's HTTP routes (health, metrics) on a free loopback port, not
         # 8787: a second run or a user's own cluster holds that one
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
-                               memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
-                               scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                               local_directory=str(store / "dask-worker-space"))
+        with _workers_deaf_to_ctrl_c():
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
+                                   memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
+                                   scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+                                   local_directory=str(store / "dask-worker-space"))
         try:
             with Client(cluster, set_as_default=False) as client:
+                client.register_plugin(IgnoreCtrlC())
                 yield Executor(client, retries, memory_limit)
         finally:
             cluster.close(timeout=10)
+            stop_resource_tracker()

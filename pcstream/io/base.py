@@ -5,9 +5,11 @@ names the file), exposes :attr:`header`, and yields :class:`PointChunk` s of at 
 points from :meth:`Reader.chunks` (which checks ``n`` and calls the format's ``_chunks``)
 without ever holding the whole file.
 
-A writer writes into a hidden temporary file beside its target; :meth:`close` renames it
-into place, :meth:`abort` (or any exception inside ``with``) removes it, so a failed or
-interrupted write leaves neither target nor temporary file. :meth:`Writer.write` checks each
+A writer writes into a hidden temporary file beside its target, created exclusively under an
+unpredictable name (:func:`pcstream.files.create_temporary`); :meth:`close` renames it into
+place, :meth:`abort` (or any exception inside ``with``) removes it, so a failed or
+interrupted write leaves neither target nor temporary file. An ``OSError`` while writing
+(a full disk) becomes a :class:`ProcessingError` naming the target. :meth:`Writer.write` checks each
 chunk against ``like.dims`` (:func:`checked_attributes`) before the format's ``_write`` sees it.
 """
 from __future__ import annotations
@@ -15,14 +17,17 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import BinaryIO
 
 import numpy as np
 
 from pcstream._typing import FloatArray
-from pcstream.errors import FormatError, InputError
+from pcstream.errors import FormatError, InputError, PcstreamError, ProcessingError, describe_os_error
+from pcstream.files import create_temporary
 from pcstream.io.points import DEFAULT_CHUNK_POINTS, CloudHeader, PointChunk
 
 __all__ = ["Reader", "FiniteReader", "Writer", "WriteOptions", "checked_attributes"]
@@ -55,6 +60,15 @@ class Reader(ABC):
             raise InputError(f"{self.path}: no such file")
         if self.path.is_dir():
             raise InputError(f"{self.path}: is a directory, not a point-cloud file")
+        if not self.path.is_file():  # a FIFO would block the open for ever, a device never ends
+            raise InputError(f"{self.path}: is not a regular file (a pipe, socket or device)")
+        try:
+            with open(self.path, "rb"):
+                pass
+        except PermissionError:
+            raise InputError(f"{self.path}: cannot read the file (permission denied)") from None
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot open the file: {exc.strerror or exc}") from None
         if self.path.stat().st_size == 0:
             raise FormatError(f"{self.path}: the file is empty")
 
@@ -145,16 +159,26 @@ def _points(n: object) -> int:
 class Writer(ABC):
     """Chunked writer of one file, atomic: nothing appears at ``path`` unless closed cleanly."""
 
+    #: what a failed write raises: ``OSError``, and a codec's own error that wraps one
+    _io_errors: tuple[type[BaseException], ...] = (OSError,)
+
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader, options: WriteOptions = WriteOptions()) -> None:
         self.path = Path(path)
         self.like = like
         self.options = options
         if not self.path.parent.is_dir():
             raise InputError(f"{self.path}: the output directory {self.path.parent} does not exist")
-        self.tmp_path = self.path.with_name(f".{self.path.name}.{os.getpid()}.partial")
+        if self.path.is_dir():
+            raise InputError(f"{self.path}: is a directory; name an output file")
+        self.tmp_path: Path | None = None  # created by :meth:`_open_temporary`
         self.count = 0
         self.dropped_invalid = 0  # points a writer dropped under ``drop_invalid``
         self._done = False
+
+    def _open_temporary(self, mode: str = "wb") -> BinaryIO:
+        """The file object of this writer's new temporary file (formats call it once)."""
+        fd, self.tmp_path = create_temporary(self.path)
+        return os.fdopen(fd, mode)
 
     def write(self, chunk: PointChunk) -> None:
         """Append ``chunk``'s points; its attributes must be exactly ``like.dims``, castable to
@@ -163,7 +187,18 @@ class Writer(ABC):
             attrs = checked_attributes(chunk, self.like.dims)
         except ValueError as exc:
             raise InputError(f"{self.path}: {exc}") from None
-        self._write(PointChunk(chunk.xyz, attrs))
+        with self._naming_failures():
+            self._write(PointChunk(chunk.xyz, attrs))
+
+    @contextmanager
+    def _naming_failures(self) -> Iterator[None]:
+        """An ``OSError`` (or a codec's wrapped I/O error) as a :class:`ProcessingError` naming the target."""
+        try:
+            yield
+        except PcstreamError:
+            raise
+        except self._io_errors as exc:
+            raise ProcessingError(f"{self.path}: cannot write: {describe_os_error(exc, self.path.parent)}") from None
 
     @abstractmethod
     def _write(self, chunk: PointChunk) -> None:
@@ -191,8 +226,11 @@ class Writer(ABC):
         if self._done:
             return
         try:
-            self._finish()
-            os.replace(self.tmp_path, self.path)
+            with self._naming_failures():
+                self._finish()
+                if self.tmp_path is None:
+                    self._open_temporary().close()  # a format that wrote nothing: an empty file
+                os.replace(self.tmp_path, self.path)
         except BaseException:
             self.abort()
             raise
@@ -206,7 +244,8 @@ class Writer(ABC):
         try:
             self._discard()
         finally:
-            self.tmp_path.unlink(missing_ok=True)
+            if self.tmp_path is not None:
+                self.tmp_path.unlink(missing_ok=True)
 
     def __enter__(self) -> "Writer":
         return self

@@ -14,6 +14,7 @@ precision. LAZ is written when the target's extension is ``.laz``.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import struct
@@ -26,6 +27,7 @@ import numpy as np
 from laspy.vlrs.vlrlist import VLRList
 
 from pcstream._typing import FloatArray
+from pcstream.files import replacing
 from pcstream.errors import InputError
 from pcstream.io import base
 from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_extra_dims, choose_quantisation,
@@ -45,6 +47,7 @@ _WAVEFORM_FORMATS = (4, 5, 9, 10)
 _LAS_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, struct.error, ValueError, IndexError, EOFError)
 _INT32 = np.iinfo(np.int32)
 _LAS_HEADER_MIN = 227
+LAZ_COUNT_PROBE = 128  # points decoded past a LAZ's count to find a short count (see Reader._check_compressed_count)
 
 
 _CRS_WKT: dict[tuple[object, ...], str | None] = {}  # CRS records → WKT (see Reader._crs_wkt)
@@ -84,6 +87,7 @@ class Reader(base.Reader):
         record = header.point_format.size
         if header.are_points_compressed and not header.vlrs.get("LasZipVlr"):
             raise self.fail("compressed point format but no LASzip VLR")
+        laszip = header.vlrs.get("LasZipVlr")[0].record_data_bytes() if header.are_points_compressed else b""
         if not header.are_points_compressed and header.offset_to_point_data + header.point_count * record > self._size:
             whole = (self._size - header.offset_to_point_data) // record
             raise self.fail(f"truncated: the header says {header.point_count} points of {record} bytes, "
@@ -100,7 +104,66 @@ class Reader(base.Reader):
             las.point_source
         except _LAS_ERRORS as exc:
             raise self.fail(f"bad compressed data: {exc}") from None
+        if header.are_points_compressed:
+            self._check_compressed_count(header, laszip)
+        else:
+            self._check_record_count(header)
         return las
+
+    def _short_count(self, more: str) -> FormatError:
+        return self.fail(f"the header says {self._las_count:,} points, but {more}: its point count is wrong "
+                         "(the file was edited or cut); refusing to read only part of it")
+
+    def _check_record_count(self, header: laspy.LasHeader) -> None:
+        """An uncompressed file's point data must end where the header's count says: whole
+        records beyond it, before the EVLRs or waveform packets (or the end), mean a short count."""
+        self._las_count = header.point_count
+        record = header.point_format.size
+        ends = [self._size]
+        if header.version.minor >= 4 and header.number_of_evlrs and header.start_of_first_evlr:
+            ends.append(header.start_of_first_evlr)
+        if header.version.minor >= 3 and header.global_encoding.waveform_data_packets_internal \
+                and header.start_of_waveform_data_packet_record:
+            ends.append(header.start_of_waveform_data_packet_record)
+        end = min(e for e in ends if e >= header.offset_to_point_data)
+        beyond = (end - header.offset_to_point_data) // record - header.point_count
+        if beyond > 0:
+            raise self._short_count(f"{header.point_count + beyond:,} whole point records lie in its point data")
+
+    def _check_compressed_count(self, header: laspy.LasHeader, laszip: bytes) -> None:
+        """A LAZ whose chunks hold more points than the header's count: variable-size chunks
+        record their counts (compared exactly); with fixed-size chunks the last chunk is decoded
+        :data:`LAZ_COUNT_PROBE` points past the count, which fails on a true count (the
+        arithmetic decoder runs out of bytes: at most 8 extra points decode from what is left
+        in the shared files) and succeeds on a count short by at least that many."""
+        self._las_count = count = header.point_count
+        try:
+            vlr = lazrs.LazVlr(laszip)
+        except _LAS_ERRORS as exc:
+            raise self.fail(f"bad LASzip VLR: {exc}") from None
+        with open(self.path, "rb") as fh:
+            try:
+                fh.seek(header.offset_to_point_data)
+                table = lazrs.read_chunk_table(fh, vlr) if vlr.uses_variable_size_chunks() else None
+            except _LAS_ERRORS as exc:
+                raise self.fail(f"bad chunk table: {exc}") from None
+            if table is not None:
+                recorded = sum(int(points) for points, _ in table)
+                if recorded > count:
+                    raise self._short_count(f"its chunk table records {recorded:,}")
+                return
+            if count == 0:
+                return
+            fh.seek(0)
+            las = laspy.LasReader(fh, closefd=False, laz_backend=laspy.LazBackend.Lazrs, read_evlrs=False)
+            last = (count - 1) // vlr.chunk_size() * vlr.chunk_size()
+            las.header.point_count = count + LAZ_COUNT_PROBE
+            try:
+                las.seek(last)
+                las.read_points(count - last + LAZ_COUNT_PROBE)
+            except _LAS_ERRORS:
+                return  # the data ends where the count says (or is corrupt: reading it will say so)
+        raise self._short_count(f"its last chunk decodes at least {LAZ_COUNT_PROBE} points more")
 
     def _check_layout(self) -> None:
         """Magic bytes, version, and where the VLRs and the points lie, before laspy reads on."""
@@ -114,6 +177,9 @@ class Reader(base.Reader):
             raise self.fail(f"unsupported LAS version {head[24]}.{head[25]}")
         if head[104] & 0x3F > 10:  # bits 6-7 flag compression
             raise self.fail(f"unsupported point format {head[104] & 0x3F}")
+        scale, offset = struct.unpack_from("<3d", head, 131), struct.unpack_from("<3d", head, 155)
+        if not all(math.isfinite(s) and s != 0 for s in scale) or not all(map(math.isfinite, offset)):
+            raise self.fail(f"bad LAS header: scale {scale} and offset {offset} must be finite, the scale non-zero")
         header_size, start, vlr_count = struct.unpack_from("<HII", head, 94)
         if not _LAS_HEADER_MIN <= header_size <= start <= self._size:
             raise self.fail(f"bad LAS header: header size {header_size} and point data start {start} do not fit "
@@ -283,6 +349,8 @@ class Writer(base.Writer):
     """Chunked LAS/LAZ writer. After writing, :attr:`chosen_scale` / :attr:`chosen_offset`
     hold the quantisation used and :attr:`dropped_invalid` the NaN/inf points dropped."""
 
+    _io_errors = (OSError, lazrs.LazrsError)  # lazrs reports a failed write as its own error
+
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
                  options: base.WriteOptions = base.WriteOptions()) -> None:
         super().__init__(path, like, options)
@@ -379,6 +447,10 @@ class Writer(base.Writer):
                 and np.array_equal(decoder.scale, header.scales) and np.array_equal(decoder.offset, header.offsets))
 
     def write_records(self, records: np.ndarray) -> None:
+        with self._naming_failures():
+            self._write_records(records)
+
+    def _write_records(self, records: np.ndarray) -> None:
         point_format = self._layout.header.point_format
         if records.dtype != point_format.dtype():
             raise ValueError(f"{self.path}: records of another layout than point format {point_format.id}'s")
@@ -477,7 +549,7 @@ class Writer(base.Writer):
 
     def _writer(self) -> laspy.LasWriter:
         if self._las is None:
-            self._file = open(self.tmp_path, "w+b")
+            self._file = self._open_temporary("w+b")
             backend = laspy.LazBackend.LazrsParallel if self.compress else None
             self._las = laspy.LasWriter(self._file, self._layout.header, do_compress=self.compress,
                                         laz_backend=backend, closefd=False)
@@ -499,10 +571,23 @@ class Writer(base.Writer):
                                     evlr_offsets=[int(s) for s in starts[:-1]]))
         self._file.close()
         self._copy_waveforms()
+        self._announce_recounted_returns(writer.header)
         if self.dropped_invalid:
             log.warning("%s: dropped %d points with NaN/inf coordinates", self.path, self.dropped_invalid)
         if self._clipped_intensity:
             log.warning("%s: %d intensity values clipped into 0..65535", self.path, self._clipped_intensity)
+
+    def _announce_recounted_returns(self, written: laspy.LasHeader) -> None:
+        """Warn when every point of a LAS source was written but the output's counts by return
+        (recounted from the records) differ from the source header's: a header that misstated them."""
+        if "pcstream_las" not in self.like.meta or written.point_count != self.like.count:
+            return
+        stated = [int(c) for c in self._layout.header.number_of_points_by_return]
+        counted = [int(c) for c in written.number_of_points_by_return]
+        if stated != counted:
+            trim = max((i for i, pair in enumerate(zip(stated, counted)) if any(pair)), default=0) + 1
+            log.warning("%s: the source header's point counts by return %s differ from its records' %s; the "
+                        "output states the records' counts", self.path, stated[:trim], counted[:trim])
 
     def _copy_waveforms(self) -> None:
         """Waveform point formats point into a ``.wdp`` file beside the LAS: copy the source's."""
@@ -517,9 +602,8 @@ class Writer(base.Writer):
             log.warning("%s: waveform point format %d but no .wdp file beside the source %s: the wavepacket "
                         "offsets point into a file that is not there", self.path, header.point_format.id, source)
         elif sibling.resolve() != target.resolve():
-            partial = target.with_name(f".{target.name}.{os.getpid()}.partial")
-            shutil.copyfile(sibling, partial)
-            os.replace(partial, target)
+            with replacing(target) as out, open(sibling, "rb") as source:
+                shutil.copyfileobj(source, out)
 
     def _discard(self) -> None:
         if self._file is not None:

@@ -89,6 +89,11 @@ class Reader(base.Reader):
         if needed > available:
             raise self.fail(f"truncated: header declares shape {shape} ({needed} bytes) but only {available} bytes "
                             "follow the header")
+        row = int(np.prod(shape[1:], dtype=object)) * dtype.itemsize if shape else 0
+        if row and available - needed >= row:
+            raise self.fail(f"the header declares shape {shape}, but {available - needed:,} bytes more follow its "
+                            f"data, room for {(available - needed) // row:,} more rows: its shape is wrong (the "
+                            "file was edited or cut); refusing to read only part of it")
         return shape, dtype
 
     def _load(self) -> np.ndarray:
@@ -125,7 +130,7 @@ class Writer(PatchingWriter):
         self._dtype = np.dtype([(c, self.encoder.dtype.newbyteorder("<")) for c in "xyz"] + [
             (k, np.dtype(dt).base.newbyteorder("<"), np.dtype(dt).shape) for k, dt in like.dims.items()])
         self._header = npy_header(self._dtype, 0)
-        self._file = open(self.tmp_path, "wb")
+        self._file = self._open_temporary()
         self._file.write(self._header)
 
     def _write(self, chunk: PointChunk) -> None:

@@ -137,7 +137,8 @@ class Writer(base.Writer):
         xyz_type = pa.from_numpy_dtype(self.encoder.dtype)
         metadata = {k: v for k, v in (("pcstream_las", like.meta.get("pcstream_las")), ("crs_wkt", like.crs_wkt)) if v}
         self._schema = pa.schema([pa.field(c, xyz_type) for c in "xyz"] + fields, metadata=metadata)
-        self._writer = pq.ParquetWriter(self.tmp_path, self._schema)
+        self._file = self._open_temporary()
+        self._writer = pq.ParquetWriter(self._file, self._schema)
 
     def _write(self, chunk: PointChunk) -> None:
         attrs = chunk.attrs
@@ -157,6 +158,10 @@ class Writer(base.Writer):
         if self.encoder.offset_auto:
             self._writer.add_key_value_metadata({"pcstream_origin": format_origin(self.encoder.origin).strip()})
         self._writer.close()
+        self._file.close()
 
     def _discard(self) -> None:
-        self._writer.close()
+        try:
+            self._writer.close()
+        finally:
+            self._file.close()

@@ -27,7 +27,7 @@ from typing import BinaryIO
 import lzf
 import numpy as np
 
-from pcstream.errors import InputError
+from pcstream.errors import FormatError, InputError
 from pcstream.io import base
 from pcstream.io.points import CloudHeader, PointChunk
 from pcstream.io.precision import PatchingWriter, XyzEncoder, decode_text, encode_text, format_origin, parse_origin, xyz_records
@@ -163,11 +163,16 @@ class Reader(base.Reader):
             lines = count_data_lines(self.path, self._offset)
             if lines < self._points:
                 raise self.fail(f"truncated: header declares {self._points} points but holds {lines} data lines")
+            if lines > self._points:
+                raise self._short_count(f"{lines:,} data lines follow it")
             return
         needed = self._points * self._record.itemsize
         if self.data == "binary" and needed > available:
             raise self.fail(f"truncated: header declares {self._points} points ({needed} bytes) "
                             f"but only {available} bytes follow the header")
+        if self.data == "binary" and available - needed >= self._record.itemsize:
+            raise self._short_count(f"{available - needed:,} bytes more follow its data, room for "
+                                    f"{(available - needed) // self._record.itemsize:,} more points")
         if self.data == "binary_compressed" and self._points:
             with open(self.path, "rb") as f:
                 f.seek(self._offset)
@@ -182,6 +187,10 @@ class Reader(base.Reader):
                 raise self.fail(f"truncated: compressed block of {compressed} bytes cannot hold {needed} bytes "
                                 f"({available - 8} bytes follow the header)")
             self._compressed = compressed
+
+    def _short_count(self, more: str) -> FormatError:
+        return self.fail(f"the header declares {self._points:,} points (WIDTH x HEIGHT), but {more}: its counts "
+                         "are wrong (the file was edited or cut); refusing to read only part of it")
 
     def _dims(self) -> dict[str, np.dtype]:
         dims: dict[str, np.dtype] = {}
@@ -313,7 +322,7 @@ class Writer(PatchingWriter):
         self._dtype = np.dtype([(n, f"<{_KIND[t]}{s}", (c,) if c > 1 else ()) for n, t, s, c in fields])
         self._fields = names[len(names) - len(self._sources):]
         head = self._header(fields)
-        self._file = open(self.tmp_path, "wb")
+        self._file = self._open_temporary()
         self._file.write(head)
 
     def _header(self, fields: list[tuple[str, str, int, int]]) -> bytes:

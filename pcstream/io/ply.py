@@ -75,7 +75,7 @@ class Reader(base.Reader):
         if missing:
             raise self.fail(f"vertex element has no {'/'.join(missing)} property")
         self._dtype = vertex.dtype
-        self._skip = self._check_size(elements[:index], vertex)
+        self._skip = self._check_size(elements[:index], vertex, elements[index + 1:])
         self.header = self._header(vertex, comments)
 
     def _parse_header(self, f: BinaryIO) -> tuple[str, list[Element], dict[str, str]]:
@@ -118,15 +118,21 @@ class Reader(base.Reader):
             raise self.fail(f"element {name!r} has duplicate property names")
         return Element(name, count, np.dtype([(p, _ENDIAN[fmt] + t) for p, t in props]))
 
-    def _check_size(self, before: list[Element], vertex: Element) -> int:
-        """Rows (ascii) or bytes (binary) before the vertices; FormatError if the file is short."""
+    def _check_size(self, before: list[Element], vertex: Element, after: list[Element]) -> int:
+        """Rows (ascii) or bytes (binary) before the vertices; FormatError if the file is short,
+        or holds more rows than its elements declare (a vertex count smaller than the data)."""
         if self.ascii:
             skip = sum(e.rows for e in before)
             available = count_data_lines(self.path, self._offset)
             if available < skip + vertex.rows:
-                after = f" after {skip} rows of other elements" if skip else ""
-                raise self.fail(f"truncated: header declares {vertex.rows} vertices{after} but only {available} "
+                where = f" after {skip} rows of other elements" if skip else ""
+                raise self.fail(f"truncated: header declares {vertex.rows} vertices{where} but only {available} "
                                 "data lines follow the header")
+            declared = skip + vertex.rows + sum(e.rows for e in after)
+            if available > declared:
+                raise self.fail(f"the header declares {declared:,} data lines ({vertex.rows:,} vertices), but "
+                                f"{available:,} follow it: its counts are wrong (the file was edited or cut); "
+                                "refusing to read only part of it")
             return skip
         if any(e.dtype is None for e in before):
             raise self.fail("an element with list properties precedes the vertices; cannot locate them")
@@ -136,6 +142,13 @@ class Reader(base.Reader):
         if needed > available:
             raise self.fail(f"truncated: header declares {vertex.rows} vertices ({needed} bytes of data) "
                             f"but only {available} bytes follow the header")
+        if all(e.dtype is not None for e in after):  # elements with lists after the vertices have no fixed size
+            declared = needed + sum(e.rows * e.dtype.itemsize for e in after if e.dtype is not None)
+            if available - declared >= self._dtype.itemsize:
+                raise self.fail(f"the header declares {vertex.rows:,} vertices, but {available - declared:,} bytes "
+                                f"more follow its data, room for {(available - declared) // self._dtype.itemsize:,} "
+                                "more: its counts are wrong (the file was edited or cut); refusing to read only "
+                                "part of it")
         return skip
 
     def _header(self, vertex: Element, comments: dict[str, str]) -> CloudHeader:
@@ -260,7 +273,7 @@ class Writer(PatchingWriter):
         head += b"element vertex "
         self._count_at = len(head)
         head += "".join([" " * _COUNT_WIDTH] + [f"\nproperty {t} {c}" for c, t in zip(names, types)]).encode("ascii")
-        self._file = open(self.tmp_path, "wb")
+        self._file = self._open_temporary()
         self._file.write(head + b"\nend_header\n")
 
     def _write(self, chunk: PointChunk) -> None:

@@ -255,7 +255,7 @@ class Writer(PatchingWriter):
             self._origin_at = len(head)
             head += format_origin(None).encode("ascii") + b"\n"
         head += (self.delimiter.join(columns) + "\n").encode("utf-8")
-        self._file = open(self.tmp_path, "wb")
+        self._file = self._open_temporary()
         self._file.write(head)
 
     def _write(self, chunk: PointChunk) -> None:

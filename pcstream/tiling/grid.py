@@ -184,15 +184,15 @@ class TileGrid:
         return lo * scale + offset, hi * scale + offset
 
     def neighbours(self, tile: int) -> list[int]:
-        """Ids of the tiles whose halo can overlap ``tile``'s core (excluding ``tile``)."""
-        reach = [math.ceil(h / s) for h, s in zip(self.halo, self.size)]
+        """Ids of the tiles whose halo can overlap ``tile``'s core (excluding ``tile``), ascending.
+
+        A halo wider than a tile reaches several tiles out, at most to the grid's edges (a tiny
+        input's tiles can be far narrower than its halo)."""
         cell = self.cell_of(tile)
-        out = []
-        for d in np.ndindex(*(2 * r + 1 for r in reach)):
-            c = [ci + di - r for ci, di, r in zip(cell, d, reach)]
-            if all(0 <= ci < n for ci, n in zip(c, self.shape)) and tuple(c) != cell:
-                out.append(int(self._ids(np.asarray([c]).T)[0]))
-        return out
+        ranges = [np.arange(max(c - r, 0), min(c + r, n - 1) + 1) for c, n, r in
+                  zip(cell, self.shape, (math.ceil(h / s) if n > 1 else 0 for h, s, n in zip(self.halo, self.size, self.shape)))]
+        ids = self._ids(np.stack(np.meshgrid(*ranges, indexing="ij")).reshape(3, -1))
+        return ids[ids != tile].tolist()
 
 
 def grid_for(lo: FloatArray, hi: FloatArray, *, count: int, tile_points: int, halo: float,

@@ -17,6 +17,9 @@ Layout of the store directory (a Zarr v3 group)::
     index/offsets          (T + 1,) int64, tile t's rows are offsets[t]:offsets[t + 1]
     results/tile-000007/part-000-attempt-<uuid>.npy   one file per task attempt (write_result)
     results/tile-000007/part-000.done.json   completion marker naming the winning attempt
+    pcstream-tile-store.json   the marker that proves the directory is a tile store: only a
+                           directory holding it is ever removed, and then only the entries
+                           above (and the engine's carry/, spacing/ and dask-worker-space/)
 
 The store is built by an external sort in two sequential passes. Pass 1 packs each read
 chunk (owners plus halo copies) into records, sorts them by tile and appends them to one
@@ -49,12 +52,16 @@ from pcstream.io.las_points import RecordDecoder
 from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
 
-__all__ = ["TileData", "TileStore", "create_store", "las_packing", "write_points", "write_result", "read_result", "read_marker",
-           "read_extra", "CHUNK_BYTES", "SLAB_BYTES"]
+__all__ = ["TileData", "TileStore", "create_store", "remove_store", "is_store", "strangers", "las_packing", "write_points",
+           "write_result", "read_result", "read_marker", "read_extra", "CHUNK_BYTES", "SLAB_BYTES", "STORE_MARKER"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
 SLAB_BYTES = 16 * 2**20  # pass 2's write buffer (rounded down to whole Zarr chunks)
 MIN_ROW_CHUNK = 4_096
+STORE_MARKER = "pcstream-tile-store.json"
+# every entry a tile store may hold: its own, the engine's per-task files, the Dask workers' scratch space
+STORE_ENTRIES = ("zarr.json", "points", "index", "results", "spill.bin", "carry", "spacing", "dask-worker-space",
+                 STORE_MARKER)
 PACK_BLOCK = 1 << 14  # records packed per block: the block stays in cache while every column is copied in
 _Item = TypeVar("_Item")
 
@@ -170,13 +177,49 @@ class TileStore:
         return xyz, attrs
 
 
+def is_store(path: Path) -> bool:
+    """Whether ``path`` is a directory holding a tile store's marker."""
+    return (path / STORE_MARKER).is_file()
+
+
+def strangers(path: Path) -> list[str]:
+    """The names in the directory ``path`` that no tile store holds (:data:`STORE_ENTRIES`)."""
+    return sorted(e.name for e in os.scandir(path) if e.name not in STORE_ENTRIES)
+
+
+def remove_store(path: Path) -> list[str]:
+    """Delete the tile store at ``path``: only the entries a store holds (:data:`STORE_ENTRIES`),
+    then the directory once empty. Returns the names of what else was there, kept (with the
+    directory and its marker). ``ValueError`` when ``path`` holds no store marker: nothing is deleted."""
+    if not is_store(path):
+        raise ValueError(f"{path}: not a pcstream tile store (no {STORE_MARKER}): nothing removed")
+    kept = strangers(path)
+    for entry in os.scandir(path):
+        if entry.name in kept or entry.name == STORE_MARKER:
+            continue
+        if entry.is_dir(follow_symlinks=False):
+            shutil.rmtree(entry.path)
+        else:
+            os.unlink(entry.path)
+    if not kept:
+        (path / STORE_MARKER).unlink()
+        path.rmdir()
+    return kept
+
+
 def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: dict[str, Any],
                  packing: dict[str, Any] | None = None) -> None:
-    """Create an empty store at ``path`` (replacing any) recording ``grid``, columns, ``attrs``
-    and the rows' ``packing`` (see :func:`las_packing`; None: decoded columns)."""
-    if path.exists():
-        shutil.rmtree(path)
-    zarr.open_group(str(path), mode="w",  # the attributes in one write of zarr.json, not one per key
+    """Create an empty store at ``path`` (an old store there is removed first; an empty
+    directory is used) recording ``grid``, columns, ``attrs`` and the rows' ``packing`` (see
+    :func:`las_packing`; None: decoded columns). ``ValueError`` when ``path`` holds other files."""
+    if is_store(path):
+        remove_store(path)
+    if path.exists() and (not path.is_dir() or any(os.scandir(path))):
+        raise ValueError(f"{path}: exists and is not an empty directory or a pcstream tile store")
+    path.mkdir(exist_ok=True)
+    (path / STORE_MARKER).write_text(json.dumps({"pcstream_tile_store": 1}) + "\n")
+    # mode "a" creates the group in the empty directory (mode "w" would clear whatever is there)
+    zarr.open_group(str(path), mode="a",  # the attributes in one write of zarr.json, not one per key
                     attributes={**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "packing": packing,
                                 "tiled": False})
 

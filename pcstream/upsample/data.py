@@ -21,6 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
+from pcstream.files import replacing
 
 __all__ = ["PatchSet", "cut_patches", "las_clouds", "mesh_clouds", "part_clouds", "build_patches",
            "load_or_build", "sample_batch", "GT_SIZE", "INPUT_SIZE"]
@@ -130,16 +131,15 @@ def load_or_build(data: Mapping[str, Any], cache_dir: Path) -> tuple[PatchSet, P
     key = hashlib.sha256(json.dumps(dict(data), sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir / f"patches-{key}.npz"
     if path.exists():
-        z = np.load(path)
+        z = np.load(path, allow_pickle=False)
         names = json.loads(str(z["names"]))
         return (PatchSet(z["train_gt"], z["train_source"], names["train"]),
                 PatchSet(z["val_gt"], z["val_source"], names["val"]))
     train, val = build_patches(data)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".partial.npz")
-    np.savez(partial, train_gt=train.gt, train_source=train.source, val_gt=val.gt, val_source=val.source,
-             names=json.dumps({"train": train.names, "val": val.names}))
-    partial.replace(path)
+    with replacing(path) as fh:
+        np.savez(fh, train_gt=train.gt, train_source=train.source, val_gt=val.gt, val_source=val.source,
+                 names=json.dumps({"train": train.names, "val": val.names}))
     return train, val
 
 

@@ -12,6 +12,10 @@ from typing import Any
 
 import torch
 
+from pcstream.errors import InputError
+from pcstream.files import replacing
+from pcstream.upsample.checkpoint import load_checkpoint
+
 __all__ = ["export", "plot_curve", "read_log", "git_commit"]
 
 
@@ -71,12 +75,15 @@ def _final(rows: list[dict[str, str]], kind: str, n: int = 50) -> float | None:
 
 def export(checkpoint: Path, weights_dir: Path, *, log_csv: Path, name: str = "punet_x4") -> Path:
     """Write ``weights_dir/<name>.pt`` (float32 state dict) and ``<name>.json`` (the card)."""
-    state = torch.load(checkpoint, weights_only=False)
+    state = load_checkpoint(checkpoint)
+    missing = [k for k in ("model", "step", "wall_s", "config") if k not in state]
+    if missing or not isinstance(state["model"], dict):
+        raise InputError(f"{checkpoint}: not a training checkpoint of pcstream train (no {', '.join(missing) or 'model'})")
     weights_dir.mkdir(parents=True, exist_ok=True)
     weights = {k: v.detach().to(torch.float32).contiguous() for k, v in state["model"].items()}
     pt = weights_dir / f"{name}.pt"
-    torch.save(weights, pt.with_suffix(".partial"))
-    pt.with_suffix(".partial").replace(pt)
+    with replacing(pt) as fh:
+        torch.save(weights, fh)
     rows = [r for r in read_log(log_csv) if int(r["step"]) <= int(state["step"])]
     val = [(int(r["step"]), float(r["val_cd"])) for r in rows if not math.isnan(float(r["val_cd"]))]
     cfg: dict[str, Any] = state["config"]

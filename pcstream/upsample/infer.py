@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
+from pcstream.upsample.checkpoint import load_state_dict
 from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsample.registry import Upsampler, build_model, get_upsampler
 from pcstream.upsample.surface import project_to_surface
@@ -67,16 +68,13 @@ def load_model(weights: str, *, name: str = "punet", device: str = "cpu") -> nn.
 
     ``weights`` is a state dict file or a training checkpoint holding one under ``"model"``.
     """
-    import torch
-
     model = build_model(name)
+    state = load_state_dict(weights, device=device)
     try:
-        state = torch.load(weights, map_location=device, weights_only=True)
-        if isinstance(state, dict) and isinstance(state.get("model"), dict):
-            state = state["model"]
         model.load_state_dict(state)
-    except (OSError, RuntimeError, KeyError, TypeError, AttributeError) as err:
-        raise InputError(f"{weights}: not a {name} state dict ({err})") from err
+    except (RuntimeError, KeyError, TypeError, AttributeError) as err:
+        first = str(err).strip().splitlines()[0]
+        raise InputError(f"{weights}: not a {name} state dict ({first})") from None
     return model.to(device).eval()
 
 

@@ -67,6 +67,10 @@ def _check(options: Mapping[str, Any]) -> None:
     weights = o["weights"]
     require(weights is None or Path(str(weights)).is_file(), "punet", "weights", "a state dict file", weights)
     get_upsampler(str(o["model"]))  # InputError naming the registered ones
+    if weights is not None:  # a bad file is refused here, before any tile is made (loads torch)
+        from pcstream.upsample.infer import load_model
+
+        load_model(str(weights), name=str(o["model"]))
 
 
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:

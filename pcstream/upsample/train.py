@@ -32,6 +32,8 @@ import torch
 
 from pcstream._typing import is_number, is_whole
 from pcstream.errors import InputError
+from pcstream.files import replacing
+from pcstream.upsample.checkpoint import load_checkpoint
 from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
 from pcstream.upsample.export import export, git_commit, plot_curve
 from pcstream.upsample.losses import chamfer, emd, repulsion
@@ -101,8 +103,10 @@ def load_config(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         cfg = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise InputError(f"{path}: cannot read the training config ({err})") from err
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, not a training config") from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: cannot read the training config ({err})") from None
     check_config(cfg, path)
     base = path.resolve().parent
     data = cfg["data"]
@@ -144,9 +148,8 @@ def _fidelity(step: int, t: Mapping[str, Any], pred: torch.Tensor, gt: torch.Ten
 
 
 def _save(path: Path, state: dict[str, Any]) -> None:
-    partial = path.with_suffix(".partial")
-    torch.save(state, partial)
-    partial.replace(path)
+    with replacing(path) as fh:
+        torch.save(state, fh)
 
 
 def _truncate_log(path: Path, step: int) -> None:
@@ -175,7 +178,7 @@ def train(cfg: Mapping[str, Any], *, resume: bool = True) -> Path:
     torch.manual_seed(int(t["seed"]))
     step, wall = 0, 0.0
     if resume and ckpt_path.exists():
-        state = torch.load(ckpt_path, weights_only=False)
+        state = load_checkpoint(ckpt_path)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         rng.bit_generator.state = state["numpy_rng"]

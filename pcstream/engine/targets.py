@@ -1,0 +1,67 @@
+"""What a run writes, checked before any work is done: the output, the side outputs, the tile store.
+
+A run writes its output (a file, or a directory with ``split_by_source``), the scores file,
+the report, the explanations (a directory) and the tile store. Each is refused up front,
+naming the path, when it could not be written at the end: it is one of the inputs, an
+existing directory where a file goes (or a file where a directory goes), under a
+directory that does not exist, or in a directory this process cannot write.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from pcstream.convert import same_file
+from pcstream.engine.options import RunOptions
+from pcstream.errors import InputError
+
+__all__ = ["check_targets"]
+
+
+def _writable_parent(path: Path, what: str) -> None:
+    parent = path.parent
+    if not parent.is_dir():
+        raise InputError(f"{path}: the {what}'s directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write the {what} in {parent} (permission denied)")
+
+
+def _file_target(path: Path, what: str, inputs: Sequence[str]) -> None:
+    if any(same_file(path, Path(p)) for p in inputs):
+        raise InputError(f"{path}: is one of the inputs, which the run would overwrite; write elsewhere")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; the {what} is a file: name one")
+    _writable_parent(path, what)
+
+
+def _directory_target(path: Path, what: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: is a file; the {what} is a directory: name a new or existing directory")
+    ancestor = next(p for p in (path, *path.parents) if p.exists())
+    if not ancestor.is_dir():
+        raise InputError(f"{path}: cannot make the {what} under {ancestor}, which is a file")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write the {what} in {ancestor} (permission denied)")
+
+
+def check_targets(opts: RunOptions, dst: Path, store: Path, inputs: Sequence[str]) -> None:
+    """:class:`InputError` naming the first path the run could not write (see the module doc)."""
+    if opts.split_by_source:
+        _directory_target(dst, "output (--split-by-source)")
+        for path in inputs:
+            written = dst / Path(path).name
+            if any(same_file(written, Path(p)) for p in inputs):
+                raise InputError(f"{written}: is one of the inputs, which the run would overwrite; write elsewhere")
+    else:
+        _file_target(dst, "output", inputs)
+    for path, what in ((opts.scores, "scores file"), (opts.report, "report")):
+        if path is not None:
+            _file_target(Path(path), what, inputs)
+    if opts.explain is not None:
+        _directory_target(Path(opts.explain), "explanations (--explain)")
+    if any(same_file(store, Path(p)) for p in inputs):
+        raise InputError(f"{store}: is one of the inputs; choose another tile_store (--tile-store)")
+    if store.exists() and not store.is_dir():
+        raise InputError(f"{store}: is a file; the tile store is a directory: choose another (--tile-store)")
+    _writable_parent(store, "tile store")

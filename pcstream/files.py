@@ -1,0 +1,158 @@
+"""Safe file handling: exclusive temporaries beside their target, and locks on what a run writes.
+
+Temporaries (:func:`create_temporary`, :func:`replacing`): created with ``O_EXCL`` under an
+unpredictable name in the target's own directory (``.NAME.<random>.partial``), so a planted
+file or symlink is never opened and the final ``os.replace`` stays on one filesystem.
+
+Locks (:class:`Lock`): ``.NAME.lock`` beside the output (or tile store) it guards, held with
+``flock`` for the whole run and naming its holder (pid, host, start time). A second run is
+refused naming the holder; the kernel drops the lock of a killed run, so its file is taken
+over at once. The holder removes what killed runs left of the target's temporaries.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import logging
+import os
+import socket
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+from pcstream.errors import InputError
+
+__all__ = ["create_temporary", "replacing", "temporaries", "Lock", "TEMP_SUFFIX", "LOCK_SUFFIX"]
+
+log = logging.getLogger("pcstream")
+
+TEMP_SUFFIX = ".partial"
+LOCK_SUFFIX = ".lock"
+
+
+def create_temporary(target: Path, suffix: str = TEMP_SUFFIX) -> tuple[int, Path]:
+    """A new, empty file beside ``target`` (``O_EXCL``, the permissions ``open`` would give it)
+    named ``.NAME.<random><suffix>``: its open descriptor and path. ``InputError`` when the
+    directory does not exist or cannot be written."""
+    if not target.parent.is_dir():
+        raise InputError(f"{target}: the output directory {target.parent} does not exist")
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix, dir=target.parent)
+    except PermissionError:
+        raise InputError(f"{target}: cannot write in {target.parent} (permission denied)") from None
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # what a plain open() would have given the output
+    return fd, Path(name)
+
+
+def temporaries(target: Path) -> list[Path]:
+    """The temporaries of ``target`` present in its directory (this run's or a killed run's)."""
+    prefix = f".{target.name}."
+    try:
+        entries = list(os.scandir(target.parent))
+    except OSError:
+        return []
+    return [Path(e.path) for e in entries if e.name.startswith(prefix) and TEMP_SUFFIX in e.name[len(prefix):]
+            and e.is_file(follow_symlinks=False)]
+
+
+@contextmanager
+def replacing(target: Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """A file object to write ``target``'s new contents into: a temporary renamed onto
+    ``target`` when the block ends cleanly, removed when it raises."""
+    fd, tmp = create_temporary(target)
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _holder(path: Path) -> dict[str, Any]:
+    try:
+        info: dict[str, Any] = json.loads(path.read_text())
+        return info
+    except (OSError, ValueError):
+        return {}
+
+
+def _describe(holder: dict[str, Any]) -> str:
+    if not holder:
+        return "another pcstream run"
+    started = holder.get("started")
+    when = f", started {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(started))}" if started else ""
+    return f"pcstream run pid {holder.get('pid')} on host {holder.get('host')}{when}"
+
+
+class Lock:
+    """An exclusive lock on ``target`` (an output file, directory or tile store) for one run.
+
+    ``acquire()`` raises :class:`InputError` naming the run that holds it; ``release()``
+    removes the lock file. Use as a context manager.
+    """
+
+    def __init__(self, target: Path, what: str = "output") -> None:
+        self.target = Path(target)
+        self.what = what
+        self.path = self.target.with_name(f".{self.target.name}{LOCK_SUFFIX}")
+        self._fd: int | None = None
+
+    def acquire(self) -> "Lock":
+        while self._fd is None:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except FileNotFoundError:
+                raise InputError(f"{self.target}: the directory {self.target.parent} does not exist") from None
+            except PermissionError:
+                raise InputError(f"{self.target}: cannot create the lock {self.path} (permission denied)") from None
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    raise InputError(f"{self.path}: is a symbolic link, not a pcstream lock; remove it") from None
+                raise
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise InputError(f"{self.target}: the {self.what} is in use by {_describe(_holder(self.path))}; "
+                                 f"wait for it to finish, or stop it") from None
+            if not self._same_file(fd):  # the holder removed the file between our open and flock
+                os.close(fd)
+                continue
+            self._fd = fd
+        previous = _holder(self.path)
+        if previous:
+            log.info("%s: took over the lock left by %s (no longer running)", self.target, _describe(previous))
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                        "started": time.time()}).encode(), 0)
+        for stale in temporaries(self.target):  # a killed run's: no live run writes them now
+            stale.unlink(missing_ok=True)
+        return self
+
+    def _same_file(self, fd: int) -> bool:
+        try:
+            return os.stat(self.path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            return False
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "Lock":
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
