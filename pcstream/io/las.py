@@ -47,6 +47,7 @@ _WAVEFORM_FORMATS = (4, 5, 9, 10)
 _LAS_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, struct.error, ValueError, IndexError, EOFError)
 _INT32 = np.iinfo(np.int32)
 _LAS_HEADER_MIN = 227
+LAZ_CHUNK_BYTES = 2**31  # at most this many bytes of points in one LAZ chunk (lazrs allocates a chunk at once)
 LAZ_COUNT_PROBE = 128  # points decoded past a LAZ's count to find a short count (see Reader._check_compressed_count)
 
 
@@ -70,10 +71,10 @@ class Reader(base.Reader):
             h = self._las.header
             self._decoder = RecordDecoder(h.point_format, np.array(h.scales, np.float64), np.array(h.offsets, np.float64))
             self.header = self._describe()
+            self._raw_bounds = self._header_raw_bounds() if check_bounds else None
         except BaseException:
             self._file.close()
             raise
-        self._raw_bounds = self._header_raw_bounds() if check_bounds else None
         self._warned_bounds = False
 
     def _open(self) -> laspy.LasReader:
@@ -186,10 +187,48 @@ class Reader(base.Reader):
                             f"a file of {self._size} bytes")
         self._file.seek(0)
         try:
-            parse_records(self._file.read(start)[header_size:], vlr_count, extended=False)
+            records = parse_records(self._file.read(start)[header_size:], vlr_count, extended=False)
         except ValueError as exc:
             raise self.fail(f"bad VLRs: {exc}") from None
+        laszip = next((r.record_data for r in records if r.user_id == "laszip encoded" and r.record_id == 22204), None)
+        if head[104] & 0x80 and laszip is not None:
+            self._check_chunk_table_size(head, header_size, start, laszip)
         self._file.seek(0)
+
+    def _check_chunk_table_size(self, head: bytes, header_size: int, start: int, laszip: bytes) -> None:
+        """The LAZ chunk table's offset and chunk count must fit the file and the point count:
+        lazrs allocates what the table's header says before reading it, and a corrupt count
+        aborts the process (out of memory) instead of raising."""
+        if len(laszip) < 34 or len(laszip) != 34 + 6 * struct.unpack_from("<H", laszip, 32)[0]:
+            raise self.fail(f"bad LASzip VLR: {len(laszip)} bytes do not hold the items it declares")
+        items = [struct.unpack_from("<HHH", laszip, 34 + 6 * i) for i in range((len(laszip) - 34) // 6)]
+        record = struct.unpack_from("<H", head, 105)[0]
+        if not items or sum(size for _, size, _ in items) != record:
+            raise self.fail(f"bad LASzip VLR: its items ({len(items)}) describe {sum(s for _, s, _ in items)} bytes "
+                            f"a point, the header {record}")
+        chunk_size = struct.unpack_from("<I", laszip, 12)[0]
+        if chunk_size == 0 or (chunk_size != 0xFFFFFFFF and chunk_size * record > LAZ_CHUNK_BYTES):
+            raise self.fail(f"bad LASzip VLR: chunks of {chunk_size:,} points (decoding one would take "
+                            f"{chunk_size * record / 2**30:,.1f} GiB)")
+        count = struct.unpack_from("<I", head, 107)[0]
+        if head[25] >= 4 and header_size >= 255:
+            self._file.seek(247)
+            count = max(count, struct.unpack("<Q", self._file.read(8))[0])
+        self._file.seek(start)
+        offset = struct.unpack("<q", self._file.read(8).ljust(8, b"\0"))[0]
+        if offset == -1:  # written last: the file's final 8 bytes hold the offset
+            self._file.seek(max(self._size - 8, 0))
+            offset = struct.unpack("<q", self._file.read(8).ljust(8, b"\0"))[0]
+        if offset <= 0:
+            return  # no chunk table (lazrs reads the chunks in order)
+        if not start + 8 <= offset <= self._size - 8:
+            raise self.fail(f"bad chunk table: its offset {offset} lies outside the compressed points "
+                            f"({start + 8}..{self._size - 8})")
+        self._file.seek(offset)
+        _, chunks = struct.unpack("<II", self._file.read(8))
+        most = count if chunk_size == 0xFFFFFFFF else -(-count // max(chunk_size, 1))
+        if chunks > most + 1:
+            raise self.fail(f"bad chunk table: {chunks:,} chunks for {count:,} points in chunks of {chunk_size:,}")
 
     def _describe(self) -> CloudHeader:
         h = self._las.header
@@ -212,7 +251,9 @@ class Reader(base.Reader):
         h = self._las.header
         if not (np.any(h.mins) or np.any(h.maxs)):
             return None
-        return (np.asarray(h.mins) - h.offsets) / h.scales - 1, (np.asarray(h.maxs) - h.offsets) / h.scales + 1
+        with np.errstate(all="ignore"):  # a scale so small that the bounds overflow: no bounds to check against
+            lo, hi = (np.asarray(h.mins) - h.offsets) / h.scales - 1, (np.asarray(h.maxs) - h.offsets) / h.scales + 1
+        return (lo, hi) if np.isfinite(lo).all() and np.isfinite(hi).all() else None
 
     def _crs_wkt(self, h: laspy.LasHeader) -> str | None:
         # pyproj takes ~50 ms per parse, and a survey of many tiles opens each file three times

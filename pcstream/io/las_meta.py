@@ -120,6 +120,8 @@ def read_template(source: BinaryIO, header: laspy.LasHeader) -> LasTemplate:
     if header.version.minor >= 4 and header.number_of_evlrs:
         pos = header.start_of_first_evlr
         for index in range(header.number_of_evlrs):
+            if not 0 <= pos <= size:
+                raise ValueError(f"EVLR {index} starts at byte {pos}, outside the file's {size} bytes")
             source.seek(pos)
             raw = source.read(_EVLR_HEAD.size)
             if len(raw) < _EVLR_HEAD.size:

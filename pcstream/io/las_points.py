@@ -140,8 +140,9 @@ class RecordDecoder:
                 block[:, axis] = part[:, axis]
             flat = block.reshape(-1)  # a C-contiguous view: the rest runs on flat memory
             _fold_range(flat, lo, hi)
-            np.multiply(flat, self._scale[:flat.size], out=flat)
-            np.add(flat, self._offset[:flat.size], out=flat)
+            with np.errstate(over="ignore"):  # a corrupt header's huge scale: infinite coordinates, refused later
+                np.multiply(flat, self._scale[:flat.size], out=flat)
+                np.add(flat, self._offset[:flat.size], out=flat)
         raw_lo, raw_hi = lo.reshape(-1, 3).min(axis=0), hi.reshape(-1, 3).max(axis=0)
         return xyz, raw_lo.astype(np.int64), raw_hi.astype(np.int64)
 

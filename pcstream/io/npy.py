@@ -12,6 +12,7 @@ NPY has no room for metadata: ``pcstream_las``, the CRS and an origin cannot be 
 from __future__ import annotations
 
 import os
+import tokenize
 from collections.abc import Iterator
 
 import numpy as np
@@ -79,7 +80,7 @@ class Reader(base.Reader):
                 version = np.lib.format.read_magic(f)
                 read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
                 shape, _, dtype = read(f)
-            except ValueError as exc:
+            except (ValueError, SyntaxError, TypeError, tokenize.TokenError) as exc:  # numpy parses it as Python literals
                 raise self.fail(f"bad .npy header: {exc}") from None
             offset = f.tell()
         if dtype.hasobject:

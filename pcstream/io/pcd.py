@@ -110,7 +110,7 @@ class Reader(base.Reader):
         counts = keys.get("COUNT", ["1"] * len(names))
         if not len(names) == len(sizes) == len(types) == len(counts):
             raise self.fail("bad header: FIELDS, SIZE, TYPE and COUNT have different lengths")
-        if not all(v.isdigit() and int(v) > 0 for v in sizes + counts):
+        if not all(v.isascii() and v.isdigit() and int(v) > 0 for v in sizes + counts):
             raise self.fail("bad header: SIZE and COUNT must be positive integers")
         stored: list[tuple[str, np.dtype]] = []
         fields: dict[str, np.dtype] = {}
@@ -133,7 +133,7 @@ class Reader(base.Reader):
     def _meta(self, keys: dict[str, list[str]], comments: dict[str, str]) -> dict[str, object]:
         def integer(key: str, default: int | None) -> int:
             value = keys.get(key, [str(default)] if default is not None else [])
-            if len(value) != 1 or not value[0].isdigit():
+            if len(value) != 1 or not (value[0].isascii() and value[0].isdigit()):
                 raise self.fail(f"bad header: {key} must be one non-negative integer, got {value}")
             return int(value[0])
         points = integer("POINTS", None) if "POINTS" in keys else None
@@ -209,7 +209,8 @@ class Reader(base.Reader):
 
     @staticmethod
     def _xyz(columns: dict[str, np.ndarray]) -> np.ndarray:
-        return np.stack([columns["x"], columns["y"], columns["z"]], axis=1).astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):  # float16 or garbage: NaN/inf, refused where it matters
+            return np.stack([columns["x"], columns["y"], columns["z"]], axis=1).astype(np.float64)
 
     def _columns(self, n: int) -> Iterator[dict[str, np.ndarray]]:
         """Field name → ``(≤ n,)`` or ``(≤ n, k)`` arrays, for every stored point in order."""

@@ -95,7 +95,7 @@ class Reader(base.Reader):
                     comments[words[1]] = " ".join(words[2:])
             elif words[0] == "format" and len(words) == 3 and words[1] in _ENDIAN and fmt is None:
                 fmt = words[1]
-            elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elif words[0] == "element" and len(words) == 3 and words[2].isascii() and words[2].isdigit():
                 elements.append((words[1], int(words[2]), []))
             elif words[0] == "property" and elements and len(words) == 3 and words[1] in PLY_TYPES:
                 props = elements[-1][2]

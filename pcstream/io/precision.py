@@ -19,6 +19,7 @@ carried as one base64 token (:func:`encode_text`).
 from __future__ import annotations
 
 import base64
+import re
 from typing import BinaryIO
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -164,8 +165,11 @@ def parse_dims(text: str) -> dict[str, np.dtype]:
     for token in text.split():
         name, _, rest = token.partition(":")
         kind, _, shape = rest.partition(":")
-        base = np.dtype(kind)
-        if not name or base.kind not in "biuf":
+        try:
+            base = np.dtype(kind)
+        except TypeError:
+            raise ValueError(f"pcstream_dims: bad type in {token!r}") from None
+        if not name or base.kind not in "biuf" or (shape and not re.fullmatch(r"[0-9]+(x[0-9]+)*", shape)):
             raise ValueError(f"pcstream_dims: bad entry {token!r}")
         dims[name] = np.dtype((base, tuple(int(k) for k in shape.split("x")))) if shape else base
     return dims

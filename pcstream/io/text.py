@@ -70,7 +70,7 @@ def _bad_line(line: str, dtype: np.dtype, delimiter: str | None) -> str:
         return f"expected {len(names)} values, got {len(tokens)}"
     for token, name in zip(tokens, names):
         try:
-            np.loadtxt([token], dtype=dtype[name], ndmin=1)
+            np.loadtxt([token], dtype=dtype[name], comments=None, ndmin=1)
         except ValueError:
             return f"column {name!r}: {token.strip()!r} is not a valid {dtype[name].name}"
     return "unparsable values"
