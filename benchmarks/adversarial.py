@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import io
 import os
+import runpy
 import sys
 import tempfile
 import time
@@ -24,16 +24,6 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import save  # noqa: E402
-
-
-def _load(name: str) -> Any:
-    path = HERE.parent / "tests" / "adversarial" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"pcstream_adversarial_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def run_case(kinds: Any, case: Any) -> dict[str, Any]:
@@ -67,7 +57,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="run the cases whose id contains this")
     args = parser.parse_args()
-    kinds = _load("kinds")
+    kinds = runpy.run_path(str(HERE.parent / "tests" / "adversarial" / "conftest.py"))["kinds"]  # the tests' table
     rows = [run_case(kinds, case) for case in kinds.cases() if args.only in case.id]
     commands = list(dict.fromkeys(r["command"] for r in rows))
     by_kind: dict[str, dict[str, str]] = {}

@@ -7,12 +7,14 @@ input with its output, point count, status and error.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import multiprocessing
 import os
 import signal
 from collections.abc import Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from glob import glob
 from pathlib import Path
@@ -24,7 +26,7 @@ from pcstream.convert import convert
 from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, Interrupted, PcstreamError, describe_os_error
 from pcstream.files import Lock, replacing
-from pcstream.io import FORMATS, DEFAULT_CHUNK_POINTS, WriteOptions
+from pcstream.io import FORMATS, DEFAULT_CHUNK_POINTS, WriteOptions, open_reader
 from pcstream.progress import progress_bar
 
 __all__ = ["BatchEntry", "expand_inputs", "batch_convert", "MANIFEST_NAME"]
@@ -78,14 +80,43 @@ def _output_for(src: Path, out_dir: Path, fmt: str) -> Path:
     return out_dir / f"{src.stem}.{fmt}"
 
 
+# in a conversion process: whether a conversion runs, and whether the batch was stopped (SIGUSR1)
+_state = {"converting": False, "stopped": False}
+INTERRUPTED = "interrupted before it finished"
+
+
 def _convert_one(src: Path, dst: Path, chunk_size: int, options: WriteOptions) -> BatchEntry:
+    if _state["stopped"]:  # queued before the batch was stopped: not started
+        return _entry(src, dst, "interrupted", INTERRUPTED)
+    _state["converting"] = True
+    before = _identity(dst)
     try:
         result = convert(src, dst, chunk_size=chunk_size, options=options, quiet=True)
+    except Interrupted:
+        if _identity(dst) not in (None, before):  # stopped after its output was in place: it is done
+            return _entry(src, dst, "ok", None, _count(dst))
+        return _entry(src, dst, "interrupted", INTERRUPTED)
     except PcstreamError as error:
         return _entry(src, dst, "failed", str(error))
     except OSError as error:
         return _entry(src, dst, "failed", f"{src}: {describe_os_error(error, dst.parent)}")
+    finally:
+        _state["converting"] = False
     return _entry(src, dst, "ok", None, result.points)
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(inode, mtime) of ``path``, or None when there is none: tells a new file from an old one."""
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        return None
+    return stat.st_ino, stat.st_mtime_ns
+
+
+def _count(path: Path) -> int:
+    with open_reader(path) as reader:
+        return reader.count
 
 
 def _load_manifest(out_dir: Path) -> dict[str, BatchEntry]:
@@ -150,7 +181,7 @@ def batch_convert(inputs: list[Path], out_dir: Path, *, fmt: str, memory: str | 
             _convert_all(todo, entries, workers, chunk_size, options, quiet, skipped=len(inputs) - len(todo))
         except KeyboardInterrupt as interrupt:
             for src, dst in todo:
-                entries.setdefault(src, _entry(src, dst, "interrupted", "interrupted before it finished"))
+                entries.setdefault(src, _entry(src, dst, "interrupted", INTERRUPTED))
             manifest = _write_manifest(out_dir, [entries[src] for src in inputs])
             done = sum(e.status == "ok" for e in entries.values())
             raise Interrupted(getattr(interrupt, "signum", signal.SIGINT),
@@ -170,37 +201,46 @@ def _entry(src: Path, dst: Path, status: str, error: str | None, count: int | No
 def _convert_all(todo: list[tuple[Path, Path]], entries: dict[Path, BatchEntry], workers: int, chunk_size: int,
                  options: WriteOptions, quiet: bool, *, skipped: int) -> None:
     """Convert ``todo`` ((input, output) pairs) in ``workers`` processes, recording each in ``entries``
-    as it finishes. On an interrupt the conversions under way are stopped (their temporaries
-    removed) before it propagates."""
+    as it finishes. On an interrupt the conversions under way stop (their writers remove their
+    temporaries), none starts, and what had finished is recorded before the interrupt goes on."""
     with progress_bar("convert files", skipped + len(todo), quiet=quiet, unit="files") as bar:
         bar.advance(skipped)
         # spawn, not fork: a forked child inherits lazrs's thread pool without its threads and hangs
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_signals)
+        futures: dict[Future[BatchEntry], Path] = {}
         try:
             futures = {pool.submit(_convert_one, src, dst, chunk_size, options): src for src, dst in todo}
             for future in as_completed(futures):
                 entries[futures[future]] = future.result()
                 bar.advance(1)
         except BaseException:
-            processes = list(getattr(pool, "_processes", {}).values())  # the stdlib offers no public handle
-            pool.shutdown(wait=False, cancel_futures=True)
-            for process in processes:
-                process.terminate()
-            for process in processes:
-                process.join()
+            for future in futures:
+                future.cancel()  # those not yet handed to a process
+            for process in list(getattr(pool, "_processes", {}).values()):  # the stdlib offers no public handle
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(process.pid, signal.SIGUSR1)  # stop the conversion under way and any queued after it
             raise
         finally:
             pool.shutdown(wait=True)
-            stop_resource_tracker()
+            for future, src in futures.items():
+                if src not in entries and future.done() and not future.cancelled() and future.exception() is None:
+                    entries[src] = future.result()
+    del pool, futures
+    gc.collect()  # the pool's semaphores go now, while the resource tracker still runs (not on an interrupt:
+    stop_resource_tracker()  # what the traceback holds goes at exit, and the tracker with it)
 
 
 def _worker_signals() -> None:
-    """In a conversion process: Ctrl-C is the parent's to handle; SIGTERM (the parent stopping
-    it) unwinds the conversion, whose writer then removes its temporary file."""
+    """In a conversion process: Ctrl-C is the parent's to handle; SIGUSR1 (the parent stopping
+    the batch) unwinds the conversion under way, whose writer then removes its temporary file."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _terminated)
+    signal.signal(signal.SIGUSR1, _stop_conversion)
 
 
-def _terminated(signum: int, frame: Any) -> None:
-    raise Interrupted(signum)
+def _stop_conversion(signum: int, frame: Any) -> None:
+    """Stop the batch in this process: the conversion under way raises (never the pool's own
+    machinery, in a process waiting for work), and none queued starts."""
+    _state["stopped"] = True
+    if _state["converting"]:
+        raise Interrupted(signum)

@@ -9,6 +9,7 @@ its standard output went away (``pcstream info x.las | head -3``).
 """
 from __future__ import annotations
 
+import _thread
 import argparse
 import json
 import logging
@@ -16,6 +17,8 @@ import math
 import os
 import signal
 import sys
+import threading
+import time
 import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -388,11 +391,35 @@ _received: list[int] = []  # the signal that stopped this run, once one has
 
 def _stop(signum: int, frame: Any) -> None:
     """Stop the run where it is (its cleanup then runs: temporaries removed, workers stopped);
-    a second signal during that cleanup is ignored, so the cleanup finishes."""
-    if _received:
+    a second signal during that cleanup is ignored, so the cleanup finishes. While native
+    worker threads write into arrays this thread owns, the stop waits for them (see
+    :func:`_unsafe_to_interrupt`)."""
+    if _received or _deferred:
+        return
+    if _unsafe_to_interrupt():
+        _deferred.append(signum)
+        threading.Thread(target=_redeliver, args=(signum,), name="pcstream-redeliver", daemon=True).start()
         return
     _received.append(signum)
     raise Interrupted(signum)
+
+
+_deferred: list[int] = []  # a signal waiting for native worker threads to finish
+
+
+def _unsafe_to_interrupt() -> bool:
+    """Whether scipy's cKDTree is running queries in threads of its own (``workers > 1``): it
+    joins them from this thread, and an exception raised in that join frees the arrays they
+    are still writing into (a segmentation fault)."""
+    return any(getattr(getattr(t, "_target", None), "__module__", None) == "scipy.spatial._ckdtree"
+               for t in threading.enumerate())
+
+
+def _redeliver(signum: int) -> None:
+    while _unsafe_to_interrupt():
+        time.sleep(0.005)
+    _deferred.clear()
+    _thread.interrupt_main(signum)  # the handler runs again in the main thread, now safely
 
 
 def _interrupted(error: BaseException) -> int:
@@ -413,6 +440,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``pcstream`` command line; returns the exit code."""
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a file-size limit becomes an OSError, not a kill
     _received.clear()
+    _deferred.clear()
     for signum in _STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:  # nohup's and a background job's choice stands
             signal.signal(signum, _stop)

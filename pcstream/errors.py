@@ -39,13 +39,14 @@ def _free(directory: os.PathLike[str] | str | None) -> int | None:
 
 def is_disk_full(error: BaseException, directory: os.PathLike[str] | str | None = None) -> bool:
     """Whether ``error`` (raised while writing, maybe wrapped by a codec or by pcstream) means that
-    the disk or quota is full: ENOSPC / EDQUOT, or a short write (numpy's "N requested and M
-    written") with under 1 MiB left on ``directory``'s filesystem."""
+    the disk or quota is full: ENOSPC / EDQUOT, or a failed or short write that says no more
+    (numpy's "N requested and M written", lazrs's "Failed to call write") with under 1 MiB left
+    on ``directory``'s filesystem."""
     text = str(error)
     if getattr(error, "errno", None) in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "disk full" in text:
         return True
     free = _free(directory)
-    return "written" in text and free is not None and free < 2**20
+    return "writ" in text.lower() and free is not None and free < 2**20
 
 
 def describe_os_error(error: BaseException, directory: os.PathLike[str] | str | None = None) -> str:

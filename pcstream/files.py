@@ -1,7 +1,8 @@
 """Safe file handling: exclusive temporaries beside their target, and locks on what a run writes.
 
 Temporaries (:func:`create_temporary`, :func:`replacing`): created with ``O_EXCL`` under an
-unpredictable name in the target's own directory (``.NAME.<random>.partial``), so a planted
+unpredictable name in the target's own directory (``.NAME.<random>.partial``; a hidden NAME
+keeps its one dot), so a planted
 file or symlink is never opened and the final ``os.replace`` stays on one filesystem.
 
 Locks (:class:`Lock`): ``.NAME.lock`` beside the output (or tile store) it guards, held with
@@ -24,7 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-from pcstream.errors import InputError
+from pcstream.errors import InputError, ProcessingError, describe_os_error
 
 __all__ = ["create_temporary", "replacing", "temporaries", "Lock", "TEMP_SUFFIX", "LOCK_SUFFIX"]
 
@@ -34,6 +35,11 @@ TEMP_SUFFIX = ".partial"
 LOCK_SUFFIX = ".lock"
 
 
+def _hidden(name: str) -> str:
+    """``name`` as a hidden file's name (``.name``; a hidden name stays as it is)."""
+    return name if name.startswith(".") else f".{name}"
+
+
 def create_temporary(target: Path, suffix: str = TEMP_SUFFIX) -> tuple[int, Path]:
     """A new, empty file beside ``target`` (``O_EXCL``, the permissions ``open`` would give it)
     named ``.NAME.<random><suffix>``: its open descriptor and path. ``InputError`` when the
@@ -41,7 +47,7 @@ def create_temporary(target: Path, suffix: str = TEMP_SUFFIX) -> tuple[int, Path
     if not target.parent.is_dir():
         raise InputError(f"{target}: the output directory {target.parent} does not exist")
     try:
-        fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=suffix, dir=target.parent)
+        fd, name = tempfile.mkstemp(prefix=f"{_hidden(target.name)}.", suffix=suffix, dir=target.parent)
     except PermissionError:
         raise InputError(f"{target}: cannot write in {target.parent} (permission denied)") from None
     umask = os.umask(0)
@@ -52,7 +58,7 @@ def create_temporary(target: Path, suffix: str = TEMP_SUFFIX) -> tuple[int, Path
 
 def temporaries(target: Path) -> list[Path]:
     """The temporaries of ``target`` present in its directory (this run's or a killed run's)."""
-    prefix = f".{target.name}."
+    prefix = f"{_hidden(target.name)}."
     try:
         entries = list(os.scandir(target.parent))
     except OSError:
@@ -101,40 +107,66 @@ class Lock:
     def __init__(self, target: Path, what: str = "output") -> None:
         self.target = Path(target)
         self.what = what
-        self.path = self.target.with_name(f".{self.target.name}{LOCK_SUFFIX}")
+        self.path = self.target.with_name(f"{_hidden(self.target.name)}{LOCK_SUFFIX}")
         self._fd: int | None = None
 
     def acquire(self) -> "Lock":
         while self._fd is None:
-            try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
-            except FileNotFoundError:
-                raise InputError(f"{self.target}: the directory {self.target.parent} does not exist") from None
-            except PermissionError:
-                raise InputError(f"{self.target}: cannot create the lock {self.path} (permission denied)") from None
-            except OSError as exc:
-                if exc.errno == errno.ELOOP:
-                    raise InputError(f"{self.path}: is a symbolic link, not a pcstream lock; remove it") from None
-                raise
+            fd, created = self._open()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
+            except BaseException as exc:
                 os.close(fd)
-                raise InputError(f"{self.target}: the {self.what} is in use by {_describe(_holder(self.path))}; "
-                                 f"wait for it to finish, or stop it") from None
+                if isinstance(exc, BlockingIOError):
+                    raise InputError(f"{self.target}: the {self.what} is in use by {_describe(_holder(self.path))}; "
+                                     f"wait for it to finish, or stop it") from None
+                if created:  # interrupted before holding it: the file this call made goes too
+                    self.path.unlink(missing_ok=True)
+                raise
             if not self._same_file(fd):  # the holder removed the file between our open and flock
                 os.close(fd)
                 continue
             self._fd = fd
+        try:
+            self._claim()
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def _open(self) -> tuple[int, bool]:
+        """The lock file's descriptor, and whether this call created the file."""
+        flags = os.O_RDWR | os.O_NOFOLLOW | os.O_CLOEXEC
+        try:
+            try:
+                return os.open(self.path, flags | os.O_CREAT | os.O_EXCL, 0o644), True
+            except FileExistsError:
+                return os.open(self.path, flags), False
+        except FileNotFoundError:
+            raise InputError(f"{self.target}: the directory {self.target.parent} does not exist") from None
+        except PermissionError:
+            raise InputError(f"{self.target}: cannot create the lock {self.path} (permission denied)") from None
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise InputError(f"{self.path}: is a symbolic link, not a pcstream lock; remove it") from None
+            raise ProcessingError(f"{self.path}: cannot create the lock: "
+                                  f"{describe_os_error(exc, self.path.parent)}") from None
+
+    def _claim(self) -> None:
+        """Write this run into the held lock and remove a killed run's temporaries of the target."""
+        assert self._fd is not None
         previous = _holder(self.path)
         if previous:
             log.info("%s: took over the lock left by %s (no longer running)", self.target, _describe(previous))
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                        "started": time.time()}).encode(), 0)
+        try:
+            os.ftruncate(self._fd, 0)
+            os.pwrite(self._fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                            "started": time.time()}).encode(), 0)
+        except OSError as exc:
+            raise ProcessingError(f"{self.path}: cannot write the lock: {describe_os_error(exc, self.path.parent)}") \
+                from None
         for stale in temporaries(self.target):  # a killed run's: no live run writes them now
             stale.unlink(missing_ok=True)
-        return self
 
     def _same_file(self, fd: int) -> bool:
         try:

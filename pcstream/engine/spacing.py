@@ -89,7 +89,8 @@ def reference_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], 
     cumulative = np.cumsum([merged[b] for b in order])
     wanted = {order[int(np.searchsorted(cumulative, r, side="right"))] for r in ranks}
     below = int(sum(merged[b] for b in order if b < min(wanted)))
-    values = np.sort(np.concatenate([_in_bins(np.load(_file(cfg, t, angular)), wanted) for t in tasks]))
+    values = np.sort(np.concatenate([_in_bins(np.load(_file(cfg, t, angular), allow_pickle=False), wanted)
+                                     for t in tasks]))
     return float(np.mean([values[r - below] for r in ranks]))
 
 

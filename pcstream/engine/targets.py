@@ -55,9 +55,9 @@ def check_targets(opts: RunOptions, dst: Path, store: Path, inputs: Sequence[str
                 raise InputError(f"{written}: is one of the inputs, which the run would overwrite; write elsewhere")
     else:
         _file_target(dst, "output", inputs)
-    for path, what in ((opts.scores, "scores file"), (opts.report, "report")):
-        if path is not None:
-            _file_target(Path(path), what, inputs)
+    for side, what in ((opts.scores, "scores file"), (opts.report, "report")):
+        if side is not None:
+            _file_target(Path(side), what, inputs)
     if opts.explain is not None:
         _directory_target(Path(opts.explain), "explanations (--explain)")
     if any(same_file(store, Path(p)) for p in inputs):

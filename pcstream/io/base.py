@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import BinaryIO
+from typing import BinaryIO, cast
 
 import numpy as np
 
@@ -178,7 +178,7 @@ class Writer(ABC):
     def _open_temporary(self, mode: str = "wb") -> BinaryIO:
         """The file object of this writer's new temporary file (formats call it once)."""
         fd, self.tmp_path = create_temporary(self.path)
-        return os.fdopen(fd, mode)
+        return cast(BinaryIO, os.fdopen(fd, mode))  # binary for every mode the formats pass
 
     def write(self, chunk: PointChunk) -> None:
         """Append ``chunk``'s points; its attributes must be exactly ``like.dims``, castable to
@@ -230,6 +230,7 @@ class Writer(ABC):
                 self._finish()
                 if self.tmp_path is None:
                     self._open_temporary().close()  # a format that wrote nothing: an empty file
+                assert self.tmp_path is not None
                 os.replace(self.tmp_path, self.path)
         except BaseException:
             self.abort()

@@ -28,7 +28,7 @@ from laspy.vlrs.vlrlist import VLRList
 
 from pcstream._typing import FloatArray
 from pcstream.files import replacing
-from pcstream.errors import InputError
+from pcstream.errors import FormatError, InputError
 from pcstream.io import base
 from pcstream.io.las_meta import (LAS_VERSIONS, LasLayout, Quantisation, add_extra_dims, choose_quantisation,
                                   crs_summary, decode_las_meta, describe, encode_las_meta, fix_header,
@@ -643,8 +643,8 @@ class Writer(base.Writer):
             log.warning("%s: waveform point format %d but no .wdp file beside the source %s: the wavepacket "
                         "offsets point into a file that is not there", self.path, header.point_format.id, source)
         elif sibling.resolve() != target.resolve():
-            with replacing(target) as out, open(sibling, "rb") as source:
-                shutil.copyfileobj(source, out)
+            with replacing(target) as out, open(sibling, "rb") as packets:
+                shutil.copyfileobj(packets, out)
 
     def _discard(self) -> None:
         if self._file is not None:

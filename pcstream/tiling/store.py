@@ -446,7 +446,7 @@ def read_result(store: TileStore, tile: int, part: int) -> TileData:
     info = read_marker(store.path, tile, part)
     if info is None:
         raise KeyError(f"tile {tile} part {part} has no completion marker")
-    rec = np.load(_tile_dir(store.path, tile) / info["attempt"])
+    rec = np.load(_tile_dir(store.path, tile) / info["attempt"], allow_pickle=False)
     attrs = {name: rec[f"c{i:03d}"] for i, name in enumerate(store.names)}
     return TileData(rec["xyz"], attrs, np.zeros(len(rec), bool), rec["source"], rec["index"])
 
@@ -456,4 +456,4 @@ def read_extra(store: TileStore, tile: int, part: int, name: str) -> np.ndarray:
     info = read_marker(store.path, tile, part)
     if info is None:
         raise KeyError(f"tile {tile} part {part} has no completion marker")
-    return np.load(_tile_dir(store.path, tile) / f"{info['attempt'][:-4]}.{name}.npy")
+    return np.load(_tile_dir(store.path, tile) / f"{info['attempt'][:-4]}.{name}.npy", allow_pickle=False)

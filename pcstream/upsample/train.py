@@ -171,22 +171,26 @@ def train(cfg: Mapping[str, Any], *, resume: bool = True) -> Path:
     out = Path(t["out_dir"])
     log_csv = Path(t["log_csv"])
     ckpt_path = out / "checkpoint.pt"
-    train_set, val_set = load_or_build(cfg["data"], out)
     model = build_model(str(t.get("model", "punet")), ratio=int(t["ratio"]))
     opt = torch.optim.Adam(model.parameters(), lr=float(t["lr"]), betas=(0.9, 0.999))
     rng = np.random.default_rng(int(t["seed"]))
     torch.manual_seed(int(t["seed"]))
     step, wall = 0, 0.0
-    if resume and ckpt_path.exists():
+    if resume and ckpt_path.exists():  # before the data is built: a bad checkpoint fails at once
         state = load_checkpoint(ckpt_path)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = state["numpy_rng"]
-        torch.set_rng_state(state["torch_rng"])
-        step, wall = int(state["step"]), float(state["wall_s"])
+        try:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            rng.bit_generator.state = state["numpy_rng"]
+            torch.set_rng_state(state["torch_rng"])
+            step, wall = int(state["step"]), float(state["wall_s"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise InputError(f"{ckpt_path}: not a checkpoint of this training ({type(err).__name__}: {err}); "
+                             "move it away to start over") from None
         _truncate_log(log_csv, step)
     elif log_csv.exists():
         log_csv.unlink()
+    train_set, val_set = load_or_build(cfg["data"], out)
     log_csv.parent.mkdir(parents=True, exist_ok=True)
     new_log = not log_csv.exists()
     with log_csv.open("a", newline="") as f:
