@@ -419,7 +419,7 @@ def _redeliver(signum: int) -> None:
     while _unsafe_to_interrupt():
         time.sleep(0.005)
     _deferred.clear()
-    _thread.interrupt_main(signum)  # the handler runs again in the main thread, now safely
+    _thread.interrupt_main(signal.Signals(signum))  # the handler runs again in the main thread, now safely
 
 
 def _interrupted(error: BaseException) -> int:
