@@ -17,6 +17,7 @@ import fcntl
 import json
 import logging
 import os
+import re
 import socket
 import tempfile
 import time
@@ -58,13 +59,15 @@ def create_temporary(target: Path, suffix: str = TEMP_SUFFIX) -> tuple[int, Path
 
 def temporaries(target: Path) -> list[Path]:
     """The temporaries of ``target`` present in its directory (this run's or a killed run's)."""
-    prefix = f"{_hidden(target.name)}."
+    # exactly what create_temporary makes: the prefix, mkstemp's 8 random characters, the suffix
+    # (a temporary of "out.laz.ply" is not one of "out.laz")
+    pattern = re.compile(re.escape(f"{_hidden(target.name)}.") + r"[a-z0-9_]{8}" + re.escape(TEMP_SUFFIX)
+                         + r"(\.[A-Za-z0-9]+)?")
     try:
         entries = list(os.scandir(target.parent))
     except OSError:
         return []
-    return [Path(e.path) for e in entries if e.name.startswith(prefix) and TEMP_SUFFIX in e.name[len(prefix):]
-            and e.is_file(follow_symlinks=False)]
+    return [Path(e.path) for e in entries if pattern.fullmatch(e.name) and e.is_file(follow_symlinks=False)]
 
 
 @contextmanager

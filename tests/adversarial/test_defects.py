@@ -169,6 +169,14 @@ def test_a_stale_lock_and_a_killed_runs_temporaries_are_taken_over(adversarial: 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.ply"] and not stale.exists()
 
 
+def test_taking_over_a_lock_spares_the_temporaries_of_other_outputs(tmp_path: Path) -> None:
+    mine, theirs = create_temporary(tmp_path / "out.laz"), create_temporary(tmp_path / "out.laz.ply")
+    for fd, _ in (mine, theirs):
+        os.close(fd)
+    with Lock(tmp_path / "out.laz"):
+        assert not mine[1].exists() and theirs[1].exists()
+
+
 def test_a_planted_lock_link_is_refused_and_its_target_kept(tmp_path: Path) -> None:
     victim = tmp_path / "victim.txt"
     victim.write_text("precious")
