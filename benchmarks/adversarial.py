@@ -1,6 +1,6 @@
 """The adversarial sweep as a table: every bad input kind × every command that reads it.
 
-Runs each case of ``tests/adversarial/kinds.py`` as the test does (the CLI in this process,
+Runs each case (at most CASE_LIMIT_S seconds: past that it counts as a hang) of ``tests/adversarial/kinds.py`` as the test does (the CLI in this process,
 stderr captured) and records, per case, the exit code, whether the contract held (the test's
 checks: exit code, one error line naming the file, no traceback, nothing left, inputs
 untouched) and the error line. Prints the Markdown table (kind × command → exit code, ✗ for a
@@ -15,6 +15,7 @@ import contextlib
 import io
 import os
 import runpy
+import signal
 import sys
 import tempfile
 import time
@@ -24,6 +25,17 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import save  # noqa: E402
+
+
+CASE_LIMIT_S = 120
+
+
+class Hang(BaseException):
+    """A case ran past CASE_LIMIT_S (a BaseException: the CLI's handlers must not catch it)."""
+
+
+def _expire(signum: int, frame: Any) -> None:
+    raise Hang()
 
 
 def run_case(kinds: Any, case: Any) -> dict[str, Any]:
@@ -39,10 +51,17 @@ def run_case(kinds: Any, case: Any) -> dict[str, Any]:
         cwd = os.getcwd()
         os.chdir(inputs)
         start = time.perf_counter()
+        previous = signal.signal(signal.SIGALRM, _expire)
+        signal.alarm(CASE_LIMIT_S)
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
                 code = main(kinds.argv_for(case, bad, good, out))
+        except Hang:
+            code = -1
+            err.write(f"\nno answer within {CASE_LIMIT_S} s (a hang)\n")
         finally:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, previous)
             os.chdir(cwd)
         seconds = time.perf_counter() - start
         lines = [line for line in err.getvalue().splitlines() if line.strip()]
