@@ -210,7 +210,7 @@ def _workers_deaf_to_ctrl_c() -> Iterator[None]:
     process alone, which stops the workers as it leaves :func:`executor`, instead of each
     worker printing a traceback. A Ctrl-C during those seconds of start-up is not seen; a
     worker the nanny restarts later ignores it through
-    :class:`pcstream.engine.worker_plugin.IgnoreCtrlC`."""
+    :class:`pcstream.engine.worker_plugin.WorkerSetup`."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -243,7 +243,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     import dask
     from distributed import Client, LocalCluster
 
-    from pcstream.engine.worker_plugin import IgnoreCtrlC
+    from pcstream.engine.worker_plugin import WorkerSetup
 
     memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
               "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
@@ -262,7 +262,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
                                    local_directory=str(store / "dask-worker-space"))
         try:
             with Client(cluster, set_as_default=False) as client:
-                client.register_plugin(IgnoreCtrlC())
+                client.register_plugin(WorkerSetup())
                 yield Executor(client, retries, memory_limit)
         finally:
             cluster.close(timeout=10)
