@@ -244,7 +244,7 @@ def makespan(c: Candidate, slots: int, task_threads: int = 1) -> float:
     task-seconds where 119 smaller tasks of 1 thread took 958 (the second thread worth 1.3
     threads, bigger tiles included); the extra-byte file at 250 k, 4 tasks of 2 threads one at
     a time ran in 106 s, 8 tasks of 1 thread two at a time in 106.5 s (worth about 1; 0.16 while
-    distributed's profiler still ran in the workers). Session 9, same VM and hour, lone-star
+    distributed's profiler still ran in the workers). On one VM within one hour, lone-star
     at 1.6 GiB: PU-Net took 180 task-seconds per million core points in 1-thread tasks (1 M,
     19 tasks two at a time) and 125 in 2-thread tasks (4 M, 32 tasks one at a time): the
     second thread worth 0.44, so 0.5 → 0.4; at 0.5 the 4 M plan ran one 2-thread task at a
