@@ -210,22 +210,13 @@ def _inputs_of(config: dict[str, Any]) -> list[Path]:
     return [Path(p) for p in named if isinstance(p, str)]
 
 
-def _refuse_input_as_output(config: dict[str, Any], key: str, what: str) -> None:
+def _refuse_bad_output(config: dict[str, Any], key: str, what: str) -> None:
     """:class:`InputError` when the file the command writes under ``key`` is one it reads, or
-    cannot be a file at all."""
-    from pcstream.convert import same_file
+    cannot be written (see :func:`pcstream.files.check_output_file`)."""
+    from pcstream.files import check_output_file
 
-    target = config.get(key)
-    if not target:
-        return
-    path = Path(target)
-    if any(same_file(path, source) for source in _inputs_of(config)):
-        raise InputError(f"{path}: the {what} is one of this command's inputs, which writing it would change; "
-                         "write elsewhere")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory; the {what} is a file: name one")
-    if not path.parent.is_dir():
-        raise InputError(f"{path}: the {what}'s directory {path.parent} does not exist")
+    if config.get(key):
+        check_output_file(Path(config[key]), what, _inputs_of(config))
 
 
 def _configure_logging(config: dict[str, Any]) -> None:
@@ -387,6 +378,7 @@ HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "train": _cmd_train, "info": 
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received: list[int] = []  # the signal that stopped this run, once one has
+_deferred: list[int] = []  # a signal waiting for native worker threads to finish
 
 
 def _stop(signum: int, frame: Any) -> None:
@@ -402,9 +394,6 @@ def _stop(signum: int, frame: Any) -> None:
         return
     _received.append(signum)
     raise Interrupted(signum)
-
-
-_deferred: list[int] = []  # a signal waiting for native worker threads to finish
 
 
 def _unsafe_to_interrupt() -> bool:
@@ -454,8 +443,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if config.pop("print_config", False):
             print(json.dumps(config, indent=1, default=str))
             return 0
-        _refuse_input_as_output(config, "log_file", "log file")
-        _refuse_input_as_output(config, "per_point", "--per-point output")
+        _refuse_bad_output(config, "log_file", "log file")
+        _refuse_bad_output(config, "per_point", "--per-point output")
         _configure_logging(config)
         return HANDLERS[command](config)
     except KeyboardInterrupt as error:

@@ -6,11 +6,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 from pcstream.errors import InputError
-from pcstream.files import Lock
+from pcstream.files import Lock, same_file
 from pcstream.io import DEFAULT_CHUNK_POINTS, WriteOptions, format_of, open_reader, open_writer
 from pcstream.progress import progress_bar
 
-__all__ = ["ConvertResult", "convert", "same_file"]
+__all__ = ["ConvertResult", "convert"]
 
 
 class ConvertResult(NamedTuple):
@@ -20,13 +20,6 @@ class ConvertResult(NamedTuple):
     output: Path
     points: int
     dropped: int
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """True when ``a`` and ``b`` name the same file (also through links)."""
-    if os.path.realpath(a) == os.path.realpath(b):  # Path.resolve raises on a symlink loop
-        return True
-    return a.exists() and b.exists() and os.path.samefile(a, b)
 
 
 def convert(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,

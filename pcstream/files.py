@@ -21,19 +21,52 @@ import re
 import socket
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
 from pcstream.errors import InputError, ProcessingError, describe_os_error
 
-__all__ = ["create_temporary", "replacing", "temporaries", "Lock", "TEMP_SUFFIX", "LOCK_SUFFIX"]
+__all__ = ["create_temporary", "replacing", "temporaries", "Lock", "same_file", "refuse_input", "check_output_file",
+           "check_parent",
+           "TEMP_SUFFIX", "LOCK_SUFFIX"]
 
 log = logging.getLogger("pcstream")
 
 TEMP_SUFFIX = ".partial"
 LOCK_SUFFIX = ".lock"
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """True when ``a`` and ``b`` name the same file (also through links)."""
+    if os.path.realpath(a) == os.path.realpath(b):  # Path.resolve raises on a symlink loop
+        return True
+    return a.exists() and b.exists() and os.path.samefile(a, b)
+
+
+def refuse_input(path: Path, what: str, inputs: Iterable[str | os.PathLike[str]]) -> None:
+    """:class:`InputError` when ``path``, where the ``what`` goes, is one of ``inputs``."""
+    if any(same_file(path, Path(p)) for p in inputs):
+        raise InputError(f"{path}: is one of the inputs, which writing the {what} would overwrite; write elsewhere")
+
+
+def check_output_file(path: Path, what: str, inputs: Iterable[str | os.PathLike[str]]) -> None:
+    """:class:`InputError` naming ``path`` when the ``what`` (a file) cannot be written there:
+    it is one of ``inputs``, a directory, or under a directory that does not exist or that this
+    process cannot write."""
+    refuse_input(path, what, inputs)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory; the {what} is a file: name one")
+    check_parent(path, what)
+
+
+def check_parent(path: Path, what: str) -> None:
+    """:class:`InputError` unless ``path``'s directory exists and this process can write in it."""
+    if not path.parent.is_dir():
+        raise InputError(f"{path}: the {what}'s directory {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write the {what} in {path.parent} (permission denied)")
 
 
 def _hidden(name: str) -> str:

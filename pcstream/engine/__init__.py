@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pyproj
-import zarr
 
 from pcstream.engine.options import RunOptions
 from pcstream.engine.outputs import explain, write_scores
@@ -35,7 +34,8 @@ from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
-from pcstream.tiling.store import TileStore, create_store, is_store, las_packing, read_marker, remove_store, write_points
+from pcstream.tiling.store import (TileStore, create_store, is_store, is_tiled, las_packing, read_marker, remove_store,
+                                   write_points)
 
 log = logging.getLogger("pcstream")
 
@@ -250,7 +250,7 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
     try:
         yield
     except KeyboardInterrupt:
-        if is_store(store) and _tiled(store):
+        if is_store(store) and is_tiled(store):
             log.warning("interrupted: the tile store %s is kept; rerun the same command to resume, or delete it",
                         store)
         elif is_store(store):
@@ -269,13 +269,6 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
         raise
     if not opts.keep_tiles:
         _remove(store)
-
-
-def _tiled(store: Path) -> bool:
-    try:
-        return bool(zarr.open_group(str(store), mode="r").attrs.get("tiled"))
-    except (OSError, ValueError, KeyError):
-        return False
 
 
 def _remove(store: Path) -> None:

@@ -12,27 +12,11 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from pcstream.convert import same_file
 from pcstream.engine.options import RunOptions
 from pcstream.errors import InputError
+from pcstream.files import check_output_file, check_parent, refuse_input
 
 __all__ = ["check_targets"]
-
-
-def _writable_parent(path: Path, what: str) -> None:
-    parent = path.parent
-    if not parent.is_dir():
-        raise InputError(f"{path}: the {what}'s directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{path}: cannot write the {what} in {parent} (permission denied)")
-
-
-def _file_target(path: Path, what: str, inputs: Sequence[str]) -> None:
-    if any(same_file(path, Path(p)) for p in inputs):
-        raise InputError(f"{path}: is one of the inputs, which the run would overwrite; write elsewhere")
-    if path.is_dir():
-        raise InputError(f"{path}: is a directory; the {what} is a file: name one")
-    _writable_parent(path, what)
 
 
 def _directory_target(path: Path, what: str) -> None:
@@ -50,18 +34,15 @@ def check_targets(opts: RunOptions, dst: Path, store: Path, inputs: Sequence[str
     if opts.split_by_source:
         _directory_target(dst, "output (--split-by-source)")
         for path in inputs:
-            written = dst / Path(path).name
-            if any(same_file(written, Path(p)) for p in inputs):
-                raise InputError(f"{written}: is one of the inputs, which the run would overwrite; write elsewhere")
+            refuse_input(dst / Path(path).name, "output", inputs)
     else:
-        _file_target(dst, "output", inputs)
+        check_output_file(dst, "output", inputs)
     for side, what in ((opts.scores, "scores file"), (opts.report, "report")):
         if side is not None:
-            _file_target(Path(side), what, inputs)
+            check_output_file(Path(side), what, inputs)
     if opts.explain is not None:
         _directory_target(Path(opts.explain), "explanations (--explain)")
-    if any(same_file(store, Path(p)) for p in inputs):
-        raise InputError(f"{store}: is one of the inputs; choose another tile_store (--tile-store)")
+    refuse_input(store, "tile store", inputs)
     if store.exists() and not store.is_dir():
         raise InputError(f"{store}: is a file; the tile store is a directory: choose another (--tile-store)")
-    _writable_parent(store, "tile store")
+    check_parent(store, "tile store")

@@ -111,14 +111,13 @@ class Reader(base.Reader):
             self._check_record_count(header)
         return las
 
-    def _short_count(self, more: str) -> FormatError:
-        return self.fail(f"the header says {self._las_count:,} points, but {more}: its point count is wrong "
+    def _short_count(self, count: int, more: str) -> FormatError:
+        return self.fail(f"the header says {count:,} points, but {more}: its point count is wrong "
                          "(the file was edited or cut); refusing to read only part of it")
 
     def _check_record_count(self, header: laspy.LasHeader) -> None:
         """An uncompressed file's point data must end where the header's count says: whole
         records beyond it, before the EVLRs or waveform packets (or the end), mean a short count."""
-        self._las_count = header.point_count
         record = header.point_format.size
         ends = [self._size]
         if header.version.minor >= 4 and header.number_of_evlrs and header.start_of_first_evlr:
@@ -129,7 +128,8 @@ class Reader(base.Reader):
         end = min(e for e in ends if e >= header.offset_to_point_data)
         beyond = (end - header.offset_to_point_data) // record - header.point_count
         if beyond > 0:
-            raise self._short_count(f"{header.point_count + beyond:,} whole point records lie in its point data")
+            raise self._short_count(header.point_count,
+                                    f"{header.point_count + beyond:,} whole point records lie in its point data")
 
     def _check_compressed_count(self, header: laspy.LasHeader, laszip: bytes) -> None:
         """A LAZ whose chunks hold more points than the header's count: variable-size chunks
@@ -137,7 +137,7 @@ class Reader(base.Reader):
         :data:`LAZ_COUNT_PROBE` points past the count, which fails on a true count (the
         arithmetic decoder runs out of bytes: at most 8 extra points decode from what is left
         in the shared files) and succeeds on a count short by at least that many."""
-        self._las_count = count = header.point_count
+        count = header.point_count
         try:
             vlr = lazrs.LazVlr(laszip)
         except _LAS_ERRORS as exc:
@@ -151,20 +151,19 @@ class Reader(base.Reader):
             if table is not None:
                 recorded = sum(int(points) for points, _ in table)
                 if recorded > count:
-                    raise self._short_count(f"its chunk table records {recorded:,}")
-                return
-            if count == 0:
-                return
-            fh.seek(0)
-            las = laspy.LasReader(fh, closefd=False, laz_backend=laspy.LazBackend.Lazrs, read_evlrs=False)
-            last = (count - 1) // vlr.chunk_size() * vlr.chunk_size()
-            las.header.point_count = count + LAZ_COUNT_PROBE
-            try:
-                las.seek(last)
-                las.read_points(count - last + LAZ_COUNT_PROBE)
-            except _LAS_ERRORS:
-                return  # the data ends where the count says (or is corrupt: reading it will say so)
-        raise self._short_count(f"its last chunk decodes at least {LAZ_COUNT_PROBE} points more")
+                    raise self._short_count(count, f"its chunk table records {recorded:,}")
+            elif count:
+                fh.seek(0)
+                las = laspy.LasReader(fh, closefd=False, laz_backend=laspy.LazBackend.Lazrs, read_evlrs=False)
+                last = (count - 1) // vlr.chunk_size() * vlr.chunk_size()
+                las.header.point_count = count + LAZ_COUNT_PROBE
+                try:
+                    las.seek(last)
+                    las.read_points(count - last + LAZ_COUNT_PROBE)
+                except _LAS_ERRORS:
+                    pass  # the data ends where the count says (or is corrupt: reading it will say so)
+                else:
+                    raise self._short_count(count, f"its last chunk decodes at least {LAZ_COUNT_PROBE} points more")
 
     def _check_layout(self) -> None:
         """Magic bytes, version, and where the VLRs and the points lie, before laspy reads on."""

@@ -52,7 +52,7 @@ from pcstream.io.las_points import RecordDecoder
 from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
 
-__all__ = ["TileData", "TileStore", "create_store", "remove_store", "is_store", "strangers", "las_packing", "write_points",
+__all__ = ["TileData", "TileStore", "create_store", "remove_store", "is_store", "is_tiled", "strangers", "las_packing", "write_points",
            "write_result", "read_result", "read_marker", "read_extra", "CHUNK_BYTES", "SLAB_BYTES", "STORE_MARKER"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
@@ -180,6 +180,14 @@ class TileStore:
 def is_store(path: Path) -> bool:
     """Whether ``path`` is a directory holding a tile store's marker."""
     return (path / STORE_MARKER).is_file()
+
+
+def is_tiled(path: Path) -> bool:
+    """Whether the store at ``path`` holds every point (its tiling pass finished)."""
+    try:
+        return bool(zarr.open_group(str(path), mode="r").attrs.get("tiled"))
+    except (OSError, ValueError, KeyError):
+        return False
 
 
 def strangers(path: Path) -> list[str]:
