@@ -328,10 +328,9 @@ def _point_kinds() -> list[Kind]:
 
 
 def _mesh_kinds() -> list[Kind]:
-    off = OFF.read_text()
     return [
         Kind("mesh: empty OFF", "mesh", _text("empty.off", b"")),
-        Kind("mesh: OFF counts beyond the data", "mesh", _text("cut.off", off[:len(off) // 3])),
+        Kind("mesh: OFF counts beyond the data", "mesh", _edit(OFF, "cut.off", _cut(1 / 3))),
         Kind("mesh: OFF face index out of range", "mesh",
              _text("index.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")),
         Kind("mesh: OBJ face index out of range", "mesh", _text("index.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")),
