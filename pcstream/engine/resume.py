@@ -103,11 +103,7 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
         raise InputError(f"{store}: exists and is not a pcstream tile store (it has no {STORE_MARKER}); "
                          "nothing was deleted: choose another tile_store (--tile-store) or remove it yourself")
     if restart:
-        others = strangers(store)
-        if others:
-            raise InputError(f"{store}: the tile store also holds files that are not its own "
-                             f"({', '.join(others[:5])}{' ...' if len(others) > 5 else ''}); nothing was deleted: "
-                             "move them out, or choose another tile_store (--tile-store)")
+        _refuse_strangers(store)
         remove_store(store)
         return False
     try:
@@ -123,4 +119,15 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
     if diff:
         raise InputError(f"{store}: the tile store was made by another run; changed: {'; '.join(diff[:5])}"
                          f"{' ...' if len(diff) > 5 else ''}. Use restart=True (--restart) to discard it")
+    if not attrs.get("tiled"):
+        _refuse_strangers(store)  # tiling rebuilds it, which removes what is the store's
     return bool(attrs.get("tiled"))
+
+
+def _refuse_strangers(store: Path) -> None:
+    """:class:`InputError` when ``store``, about to be removed or rebuilt, holds files that are not its own."""
+    others = strangers(store)
+    if others:
+        raise InputError(f"{store}: the tile store also holds files that are not its own "
+                         f"({', '.join(others[:5])}{' ...' if len(others) > 5 else ''}); nothing was deleted: "
+                         "move them out, or choose another tile_store (--tile-store)")

@@ -66,6 +66,18 @@ def test_restart_removes_a_store_but_keeps_strangers_and_says_so(adversarial: Mo
     assert (store / "mine.txt").read_text() == "keep me" and (store / "zarr.json").exists()
 
 
+def test_a_store_to_rebuild_with_strangers_in_it_is_refused_and_kept(adversarial: ModuleType, tmp_path: Path) -> None:
+    import zarr
+
+    src, store = adversarial.DATA / "las" / "simple.las", tmp_path / "store"
+    common = ["-q", "--scheduler", "sync", "--tile-store", str(store), "--tile-points", "200"]
+    assert main(["denoise", str(src), "-o", str(tmp_path / "a.las"), "--keep-tiles", *common]) == 0
+    zarr.open_group(str(store), mode="r+").attrs["tiled"] = False  # as a run killed while tiling leaves it
+    (store / "mine.txt").write_text("keep me")
+    assert main(["denoise", str(src), "-o", str(tmp_path / "b.las"), *common]) == 2
+    assert (store / "mine.txt").read_text() == "keep me" and not (tmp_path / "b.las").exists()
+
+
 # 2. no code from data: every loader refuses a payload
 
 def test_no_checkpoint_loader_runs_a_crafted_payload(adversarial: ModuleType, tmp_path: Path) -> None:

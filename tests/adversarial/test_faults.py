@@ -158,11 +158,17 @@ def small_disk(tmp_path: Path) -> Path:
 
 
 def fill(disk: Path) -> Path:
-    """Take every free byte of ``disk`` with one ballast file."""
+    """Take every free byte of ``disk`` with one ballast file (the run writes meanwhile: what
+    one allocation cannot take, smaller ones and then single pages do)."""
     ballast = disk / "ballast"
     with open(ballast, "wb", buffering=0) as fh:
-        free = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
-        os.posix_fallocate(fh.fileno(), 0, max(free - 65536, 4096))
+        size = os.statvfs(disk).f_bavail * os.statvfs(disk).f_frsize
+        while size >= 65536:
+            try:
+                os.posix_fallocate(fh.fileno(), os.fstat(fh.fileno()).st_size, size)
+            except OSError:
+                size //= 2
+        fh.seek(0, os.SEEK_END)
         try:
             while fh.write(b"\0" * 4096):
                 pass
@@ -185,8 +191,13 @@ def test_a_full_disk_fails_cleanly_and_a_rerun_gives_the_same_bytes(phase: str, 
         proc = start(argv)
     else:
         proc = start(argv)
-        assert wait_for(proc, reached(phase, out)), "the run ended before the phase"
-        ballast = fill(small_disk)
+        try:
+            assert wait_for(proc, reached(phase, out)), "the run ended before the phase"
+            ballast = fill(small_disk)
+        except BaseException:
+            proc.kill()
+            proc.communicate()
+            raise
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err
     lines = err.strip().splitlines()
