@@ -57,6 +57,18 @@ def save(name: str, rows: list[dict[str, Any]], load: float, extra: dict[str, An
     return path
 
 
+def save_figure(fig: Any, title: str, name: str, dpi: int = 100) -> Path:
+    """A matplotlib figure titled ``title``, laid out and written as ``results/<name>.png``, then closed."""
+    from matplotlib import pyplot as plt
+
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = RESULTS / f"{name}.png"
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def table(rows: list[dict[str, Any]], columns: list[str]) -> str:
     """A Markdown table of ``rows`` with ``columns``."""
     def cell(value: Any) -> str:

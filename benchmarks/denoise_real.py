@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from _common import save_figure
 from pcstream.denoise import tpdn as tpdn_module
 from pcstream.denoise.explain import write_explanation
 from pcstream.denoise.normals import knn
@@ -132,12 +133,7 @@ def picture(name: str, xyz: np.ndarray, plane: np.ndarray, signed: np.ndarray, k
         ax.set_ylim(*np.percentile(dist_cm, [0.5, 99.5]) + [-2, 2])
     axes[0].set_ylabel("signed distance to the RANSAC plane (cm)")
     axes[0].legend(loc="upper right", markerscale=12, fontsize=8)
-    fig.suptitle(name)
-    fig.tight_layout()
-    path = RESULTS / f"denoise_real_{Path(name).stem}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, name, f"denoise_real_{Path(name).stem}", dpi=110)
 
 
 def lidar(name: str) -> dict[str, Any]:

@@ -3,7 +3,8 @@
     python examples/run_scan.py ../shared/data/las/autzen_trim.laz out.laz [--stage sor] [--memory 1GiB]
 
 The default stage, ``none``, passes every point through unchanged (a round trip through the
-tile store); ``sor`` drops statistical outliers. The full pipeline is ``stages=("tpdn", "punet")``.
+tile store); ``sor`` drops statistical outliers. The full pipeline is ``stages=("tpdn", "smooth", "punet")``
+(the default of ``pcstream run``; the paper's own is ``("tpdn", "punet")``).
 """
 from __future__ import annotations
 

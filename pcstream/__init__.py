@@ -1,7 +1,7 @@
 """pcstream: out-of-core denoising and upsampling of large point clouds.
 
 The public API: ``open``, ``read``, ``write`` (I/O), ``run`` (the engine), ``denoise``,
-``upsample`` and ``evaluate``. The heavy parts (torch, open3d, dask) load on first use.
+``smooth``, ``upsample`` and ``evaluate``. The heavy parts (torch, open3d, dask) load on first use.
 """
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "run": "pcstream.engine:run",
     "denoise": "pcstream.denoise",
+    "smooth": "pcstream.denoise.smooth:smooth",
     "upsample": "pcstream.upsample",
     "evaluate": "pcstream.evaluation:evaluate",
 }

@@ -31,6 +31,9 @@ from pcstream.errors import InputError, Interrupted, PcstreamError, describe_os_
 __all__ = ["main"]
 
 log = logging.getLogger("pcstream")
+# ``denoise --method``: the stages each runs
+DENOISERS: dict[str, tuple[str, ...]] = {"tpdn+smooth": ("tpdn", "smooth"), "tpdn": ("tpdn",), "smooth": ("smooth",),
+                                         "sor": ("sor",), "radius": ("radius",)}
 
 Handler = Callable[[dict[str, Any]], int]
 
@@ -90,15 +93,19 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     _common(convert)
     parsers["convert"] = convert
 
-    run = sub.add_parser("run", help="denoise and upsample a scan out of core (default stages tpdn,punet)")
+    run = sub.add_parser("run", help="denoise, smooth and upsample a scan out of core (default stages tpdn,smooth,punet)")
     run.add_argument("inputs", nargs="+", help="input file(s), globs or directories: one dataset")
+    run.option("--target-count", type=int, default=None,
+               help="exactly this many output points (kept inputs and generated ones; punet last)")
     add_engine_options(run)
     _common(run)
     parsers["run"] = run
 
-    denoise = sub.add_parser("denoise", help="'run' with one denoising stage (TPDn by default)")
+    denoise = sub.add_parser("denoise", help="'run' without upsampling (TPDn, then smoothing, by default)")
     denoise.add_argument("inputs", nargs="+", help="input file(s), globs or directories: one dataset")
-    denoise.option("--method", choices=["tpdn", "sor", "radius"], default="tpdn", help="denoiser (default tpdn)")
+    denoise.option("--method", choices=list(DENOISERS), default="tpdn+smooth",
+                   help="denoiser: TPDn's removal then smoothing onto the surface (default), one of them alone, "
+                        "or an outlier filter")
     add_engine_options(denoise, fixed=frozenset({"stages"}))
     _common(denoise)
     parsers["denoise"] = denoise
@@ -308,11 +315,13 @@ def _engine(config: dict[str, Any], **fixed: Any) -> int:
 
 
 def _cmd_run(config: dict[str, Any]) -> int:
-    return _engine(config)
+    if config["target_count"] is None:
+        return _engine(config)
+    return _engine(config, stage_options={"punet": {"target_count": config["target_count"]}})
 
 
 def _cmd_denoise(config: dict[str, Any]) -> int:
-    return _engine(config, stages=(config["method"],))
+    return _engine(config, stages=DENOISERS[config["method"]])
 
 
 def _cmd_upsample(config: dict[str, Any]) -> int:

@@ -211,3 +211,14 @@ def test_a_local_run_whose_budget_fits_no_worker_runs_in_this_process(tmp_path: 
     assert "the tasks run in this process" in report["plan"]
     assert report["output_points"] == 110_000
     assert list(report["peak_rss_bytes"]["processes"]) == [next(iter(report["peak_rss_bytes"]["processes"]))]
+
+
+def test_the_reported_client_peak_is_the_runs_not_the_callers(tmp_path: Path, shared) -> None:
+    """A program that held 800 MB before calling run(): the report's client peak does not
+    count it (the process's peak is started afresh at the run's start)."""
+    src = shared("las", "simple.las")
+    ballast = np.ones(100_000_000)  # 800 MB, touched
+    del ballast
+    report = run(src, tmp_path / "out.las", stages=("none",), scheduler="sync", quiet=True)
+    client = next(v for k, v in report["peak_rss_bytes"]["processes"].items() if k.startswith("client"))
+    assert client < 600 * 2**20

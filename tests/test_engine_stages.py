@@ -1,4 +1,4 @@
-"""The default stages (tpdn, punet) through the engine on a real crop with at least 8 tiles:
+"""The default stages (tpdn, smooth, punet) through the engine on a real crop with at least 8 tiles:
 counts add up, generated points carry the synthetic flag, nothing lands outside the input
 bounds grown by the halo."""
 from __future__ import annotations
@@ -8,6 +8,7 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from pcstream.engine import run
 from pcstream.testing import crop
@@ -35,7 +36,8 @@ def test_default_stages_counts_add_up_over_at_least_8_tiles(default_run: tuple[P
     n_in = laspy.read(src).header.point_count
     assert report["tiles"]["tasks"] >= 8 and report["input_points"] == n_in
     stages = report["stages"]
-    assert list(stages) == ["tpdn", "punet"]
+    assert list(stages) == ["tpdn", "smooth", "punet"]
+    assert stages["smooth"]["removed"] == stages["smooth"]["generated"] == 0
     expected = n_in - stages["tpdn"]["removed"] + stages["punet"]["generated"] - report["deduplicated_generated"]
     assert report["output_points"] == expected == laspy.read(out).header.point_count
     assert stages["punet"]["generated"] >= 2 * (n_in - stages["tpdn"]["removed"])
@@ -47,9 +49,11 @@ def test_generated_points_and_only_they_are_synthetic(default_run: tuple[Path, P
     assert not np.asarray(original.synthetic).any()
     synthetic = np.asarray(result.synthetic, bool)
     assert synthetic.sum() == report["stages"]["punet"]["generated"] - report["deduplicated_generated"]
-    kept = np.c_[result.X, result.Y, result.Z][~synthetic]
-    raw = {tuple(p) for p in np.c_[original.X, original.Y, original.Z].tolist()}
-    assert all(tuple(p) in raw for p in kept.tolist())  # original points unchanged, none invented
+    kept = np.c_[result.x, result.y, result.z][~synthetic]
+    assert len(kept) == len(original.points) - report["stages"]["tpdn"]["removed"]
+    # smoothing moves each kept point by at most a few noise levels (this scan: ~1 spacing)
+    moved, _ = cKDTree(np.c_[original.x, original.y, original.z]).query(kept)
+    assert np.median(moved) < 0.5 * report["spacing"] and moved.max() < 5 * report["spacing"]
 
 
 def test_no_output_point_lies_outside_the_input_bounds_grown_by_the_halo(default_run: tuple[Path, Path, dict]) -> None:

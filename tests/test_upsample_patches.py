@@ -288,10 +288,26 @@ def test_target_count_through_the_engine_writes_exactly_that_many_points(tmp_pat
     assert main(["upsample", str(src), "-o", str(tmp_path / "x.las"), "--target-count", "1000", "-q"]) == 2  # < inputs
     # --device left out does not override a stage option (its default used to be "cpu", always set)
     assert main(["upsample", str(src), "-o", str(tmp_path / "x.las"), "--stage-option", "punet.device=tpu", "-q"]) == 2
-    with pytest.raises(InputError, match="only when punet runs alone"):  # TPDn's removals are known only at the end
-        run(src, tmp_path / "y.las", stages=("tpdn", "punet"), stage_options={"punet": {"target_count": 5000}},
+    with pytest.raises(InputError, match="punet must be the last stage"):
+        run(src, tmp_path / "y.las", stages=("punet", "tpdn"), stage_options={"punet": {"target_count": 5000}},
             scheduler="sync", quiet=True)
     assert not (tmp_path / "y.las").exists()
+
+
+def test_run_target_count_counts_the_whole_output_after_removals(tmp_path, shared):
+    """The default pipeline (TPDn removes points, smooth moves them, PU-Net adds) meets an
+    exact count of all output points: kept inputs plus generated ones."""
+    from pcstream.cli import main
+
+    laspy = pytest.importorskip("laspy")
+    src, out, report = shared("las", "simple.las"), tmp_path / "out.las", tmp_path / "r.json"
+    assert main(["run", str(src), "-o", str(out), "--target-count", "4500", "--tile-points", "300",
+                 "--scheduler", "sync", "--report", str(report), "-q"]) == 0
+    rep, after = json.loads(report.read_text()), laspy.read(out)
+    assert rep["stages"]["tpdn"]["removed"] > 0 and rep["tiles"]["tasks"] >= 4
+    assert after.header.point_count == 4500 == rep["output_points"]
+    kept = laspy.read(src).header.point_count - rep["stages"]["tpdn"]["removed"]
+    assert int(np.asarray(after.synthetic, bool).sum()) == 4500 - kept
 
 
 def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):

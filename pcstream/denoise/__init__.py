@@ -1,4 +1,5 @@
-"""Denoising: TPDn (triangulation-based, parameter-free) and the SOR / radius baselines.
+"""Denoising: TPDn (triangulation-based, parameter-free), feature-preserving smoothing
+(:mod:`pcstream.denoise.smooth`, also ``pcstream.smooth``), and the SOR / radius baselines.
 
 Stage declarations live in :mod:`pcstream.denoise.stage` (imported by the engine by name).
 """

@@ -1,4 +1,4 @@
-"""Engine declarations of the denoising stages: ``TPDN``, ``SOR``, ``RADIUS``.
+"""Engine declarations of the denoising stages: ``TPDN``, ``SMOOTH``, ``SOR``, ``RADIUS``.
 
 Halos, in multiples of the dataset spacing s (median nearest-neighbour distance), for a
 surface sampled at about uniform density (k neighbours then reach sqrt(k / pi) / sqrt(rho)
@@ -13,6 +13,10 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
   tiles with a 25 s halo give the untiled decision on every surface point; a sparse
   outlier whose 16 neighbours lie farther than the halo can differ
   (tests/test_denoise_tpdn.py).
+* smooth: each iteration fits a point to those of its K = 48 nearest points within 10 s
+  (r_48 ≈ 8.3 s), as they were after the previous one: 20 s for two
+  (:func:`pcstream.denoise.smooth.reach`). The noise levels are a global statistic
+  (histograms of the core points' scales per class, merged exactly by adding counts).
 * SOR: the k-NN of a core point, k ≤ 50: r_50 ≈ 8.5 s → 10 s; the cloud mean and std come
   from a global statistic (count, sum, sum of squares of the core points' mean distances),
   so tiles match the untiled result up to rounding in the last bits of the limit.
@@ -41,11 +45,13 @@ import numpy as np
 from pcstream._typing import FloatArray, is_number, is_whole
 from pcstream.denoise.outliers import radius_outlier, sor_means
 from pcstream.denoise.explain import write_explanation
+from pcstream.denoise.smooth import NoiseHistogram, merge_histograms as merge_noise, noise_histogram, noise_scales
+from pcstream.denoise.smooth import reach, smooth
 from pcstream.denoise.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
 from pcstream.denoise.tpdn import Evidence, analyse, analysis_histograms, denoise
 from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, require
 
-__all__ = ["TPDN", "SOR", "RADIUS", "SorStat"]
+__all__ = ["TPDN", "SMOOTH", "SOR", "RADIUS", "SorStat"]
 
 
 TPDN_DEFAULTS: dict[str, Any] = {"degree": None, "thin": False}  # degree None: chosen by AIC
@@ -101,6 +107,47 @@ TPDN = Stage(
     options=tuple(TPDN_DEFAULTS),
     check=_tpdn_check,
     scores=True,
+)
+
+
+def _classes(attrs: dict[str, np.ndarray]) -> np.ndarray | None:
+    """Per-point labels that keep classes on their own surfaces (LAS classification), if any."""
+    return attrs.get("classification")
+
+
+def _local_spacing(xyz: FloatArray, ctx: StageContext) -> float | FloatArray:
+    """The spacing each point may expect: the angular spacing times its range in a sensor
+    frame, else the dataset's."""
+    if ctx.sensor is not None and ctx.angular_spacing is not None:
+        return ctx.angular_spacing * np.linalg.norm(xyz - ctx.sensor, axis=1)
+    return ctx.spacing
+
+
+def _smooth_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> NoiseHistogram:
+    labels = _classes(attrs)
+    core = np.asarray(ctx.core, dtype=bool)
+    scales = noise_scales(xyz, labels=labels, spacing=_local_spacing(xyz, ctx), threads=ctx.threads)
+    return noise_histogram(scales[core], None if labels is None else labels[core])
+
+
+def _smooth_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
+    return StageResult(moved=smooth(xyz, noise=ctx.stat, labels=_classes(attrs), spacing=_local_spacing(xyz, ctx),
+                                    threads=ctx.threads).xyz)
+
+
+# Memory: the K-NN rows of every point (384 bytes) and the k-d tree's query distances
+# (another 384 while it runs), the cloud's copies and the moves (~150 bytes); per thread
+# one block of fits (2 048 points × 48 neighbours × 15 monomials and the offsets and
+# weights, ~20 MB).
+SMOOTH = Stage(
+    name="smooth",
+    summary="feature-preserving smoothing: each point moved onto a robust local quadric (parameter-free)",
+    run=_smooth_run,
+    halo=reach,
+    bytes_per_point=1024.0,
+    thread_bytes=64.0 * 2**20,
+    global_stat=GlobalStat(partial=_smooth_partial, merge=merge_noise),
+    uses_spacing=True,
 )
 
 

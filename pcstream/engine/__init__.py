@@ -25,7 +25,7 @@ from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, 
 from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, executor, remote_shape
 from pcstream.engine.stitch import StitchCounts, stitch
-from pcstream.engine.tasks import TaskConfig, partial_task, run_task, vm_hwm
+from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm
 from pcstream.engine.targets import check_targets
 from pcstream.errors import InputError, ProcessingError, describe_os_error, is_disk_full
 from pcstream.files import Lock
@@ -196,6 +196,7 @@ def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
 
 
 def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path) -> dict[str, Any]:
+    reset_peak()  # the report's client peak is this run's, not the caller's history
     clock = {"start": time.perf_counter()}
     client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
 
@@ -203,7 +204,7 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
         clock[name], client_peak[name] = time.perf_counter(), vm_hwm()
 
     plan, sv = _plan(paths, stages, opts, dst, store)
-    stage_options, generated_total = _exact_count(opts, plan)
+    stage_options, target, whole = _exact_count(opts, plan)
     if plan.advice:
         log.warning("%s", plan.advice)
     phase_done("planning")
@@ -215,13 +216,14 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
         phase_done("tiling")
         cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
                          plan.task_threads, opts.noise_action, opts.high_noise, opts.classes,
-                         scores=opts.scores is not None, sensor=plan.sensor)
+                         scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole)
         # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
         with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
                       memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
             infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
             peaks = ex.peaks()
         phase_done("processing")
+        generated_total = target - _kept_inputs(infos) if whole and target is not None else target
         counts = _stitch(store, plan, infos, dst, opts, generated_total)
         side = _side_outputs(store, plan, cfg, opts)
         phase_done("stitching")
@@ -301,26 +303,36 @@ def _side_outputs(store: Path, plan: Plan, cfg: TaskConfig, opts: RunOptions) ->
     return out
 
 
-def _exact_count(opts: RunOptions, plan: Plan) -> tuple[dict[str, dict[str, Any]], int | None]:
-    """The stages' options for the tasks, and how many generated points to write (None: all).
+def _exact_count(opts: RunOptions, plan: Plan) -> tuple[dict[str, dict[str, Any]], int | None, bool]:
+    """The stages' options for the tasks, the output count asked for (None: any), and
+    whether it counts the whole output (True) or the generated points alone (False).
 
     ``punet.target_count`` N becomes a ratio that generates TARGET_SURPLUS more than the
     N − n missing points (n inputs; at least TARGET_SURPLUS_POINTS more a task) for the
-    stitcher to thin back to exactly N (seam duplicates come out of the surplus)."""
+    stitcher to thin back to exactly N (seam duplicates come out of the surplus). After
+    stages that remove points, the ratio is of each task's own input (the tasks scale it by
+    what the earlier stages kept, see :class:`TaskConfig`), and the stitcher writes N less
+    the input points kept."""
     options = {k: dict(v) for k, v in opts.stage_options.items()}
     punet = options.get("punet", {})
     if "target_count" not in punet:
-        return options, None
+        return options, None, False
     target, inputs = punet.pop("target_count"), int(plan.counts.sum())
-    if len(opts.stages) > 1:
-        raise InputError(f"punet.target_count: only when punet runs alone (pcstream upsample); after "
-                         f"{', '.join(s for s in opts.stages if s != 'punet')} the kept count is known only at the end: give a ratio")
+    if opts.stages[-1] != "punet":
+        raise InputError(f"punet.target_count: punet must be the last stage to meet an exact count, not "
+                         f"{', '.join(opts.stages)}")
     if target < inputs:  # its type, and ratio not given with it: checked with the options (punet's check)
         raise InputError(f"punet.target_count: expected at least the {inputs:,} input points, got {target:,}")
     missing = target - inputs
     surplus = max(missing * TARGET_SURPLUS, TARGET_SURPLUS_POINTS * len(plan.tasks)) if missing else 0
     punet["ratio"] = 1.0 + (missing + surplus) / max(inputs, 1)
-    return options, missing
+    whole = len(opts.stages) > 1
+    return options, target if whole else missing, whole
+
+
+def _kept_inputs(infos: list[dict[str, Any]]) -> int:
+    """Input points the tasks kept: their points less those the stages generated."""
+    return sum(info["points"] - sum(int(s["generated"]) for s in info["stages"]) for info in infos)
 
 
 def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions,

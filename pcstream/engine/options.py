@@ -39,7 +39,8 @@ def _opt(default: Any, help: str, flag: str, *, fingerprint: bool | str, factory
 class RunOptions:
     """Options of one engine run (see each field's ``metadata["help"]``)."""
 
-    stages: tuple[str, ...] = _opt(("tpdn", "punet"), "stages to run in order, e.g. tpdn,punet", "--stages",
+    stages: tuple[str, ...] = _opt(("tpdn", "smooth", "punet"), "stages to run in order, e.g. tpdn,smooth,punet "
+                                   "(the paper's pipeline: tpdn,punet)", "--stages",
                                    fingerprint=True)
     stage_options: Mapping[str, Mapping[str, Any]] = _opt(
         dict, "per-stage options: {stage: {option: value}} (TOML table [run.stage_options.<stage>])",

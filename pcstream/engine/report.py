@@ -15,13 +15,14 @@ def stage_totals(infos: Iterable[dict[str, Any]],
                  partial_seconds: Mapping[str, float] | None = None) -> dict[str, dict[str, float]]:
     """Per-stage sums over task infos: seconds (the final pass's, plus ``partial_seconds``,
     a stage's task-seconds in its global-statistic pass, also reported alone), input points,
-    removed, generated."""
+    removed, generated, moved."""
     totals: dict[str, dict[str, float]] = {}
     for info in infos:
         for entry in info.get("stages", []):
-            t = totals.setdefault(entry["stage"], {"seconds": 0.0, "input": 0, "removed": 0, "generated": 0})
+            t = totals.setdefault(entry["stage"], {"seconds": 0.0, "input": 0, "removed": 0, "generated": 0,
+                                                   "moved": 0})
             for key in t:
-                t[key] += entry[key]
+                t[key] += entry.get(key, 0)
     for name, seconds in (partial_seconds or {}).items():
         if name in totals:
             totals[name]["seconds"] += seconds
@@ -76,7 +77,9 @@ def summary(report: dict[str, Any]) -> str:
         lines.append(f"  spacing judged per range from the sensor at ({', '.join(f'{c:.6g}' for c in report['sensor'])}): "
                      f"{report['angular_spacing'] * 1000:.3g} mm per metre")
     for name, t in report["stages"].items():
-        lines.append(f"  {name}: {int(t['removed']):,} noise, {int(t['generated']):,} generated, {t['seconds']:.1f} s")
+        effect = (f"{int(t['moved']):,} moved onto the surface" if t.get("moved")
+                  else f"{int(t['removed']):,} noise, {int(t['generated']):,} generated")
+        lines.append(f"  {name}: {effect}, {t['seconds']:.1f} s")
     tiles = report["tiles"]
     surplus = f", {report['surplus_generated']:,} surplus generated points thinned" if report["surplus_generated"] else ""
     lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried; "

@@ -6,7 +6,8 @@ stages and writes the tile's core under a fresh attempt key, marker last.
 
 Applying a :class:`StageResult` to the tile's points: points already noise (class 7/18) or
 withheld, and points outside ``classes``, are not given to the stage and pass through
-unchanged. ``keep`` False drops a point, or classifies it (7, or 18 with ``high_noise``),
+unchanged. ``moved`` gives the judged points new coordinates (they keep everything else).
+``keep`` False drops a point, or classifies it (7, or 18 with ``high_noise``),
 or sets its withheld flag, by ``noise_action``. Generated points take every attribute from
 their nearest input point, get the ``synthetic`` flag, and belong to this tile when its
 core owns their coordinates.
@@ -29,7 +30,7 @@ from pcstream.stages import Partial, Stage, StageContext, StageResult, get_stage
 from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
 
 __all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm",
-           "vm_rss"]
+           "vm_rss", "reset_peak"]
 
 NOISE_CLASSES = (7, 18)
 
@@ -50,11 +51,19 @@ class TaskConfig:
     scores: bool = False  # keep the first scoring stage's scores of the core input points
     sensor: tuple[float, float, float] | None = None  # a single sensor frame's origin (see engine.sensor)
     angular_spacing: float | None = None  # with ``sensor``: median nearest-neighbour distance over range
+    # a generating stage's ratio is of the task's core before the stages ran (an exact count
+    # after stages that remove points): scaled by the core points it gets over those
+    ratio_of_input: bool = False
 
-    def context(self, core: np.ndarray, origin: np.ndarray, stage: str, **more: Any) -> StageContext:
-        """What a stage is told on a tile whose local frame starts at ``origin`` ((3,) global)."""
+    def context(self, core: np.ndarray, origin: np.ndarray, stage: str, *, initial_core: int | None = None,
+                **more: Any) -> StageContext:
+        """What a stage is told on a tile whose local frame starts at ``origin`` ((3,) global);
+        ``initial_core``: the task's core count before any stage ran (see ``ratio_of_input``)."""
         sensor = None if self.sensor is None else np.asarray(self.sensor, np.float64) - origin
-        return StageContext(core=core, spacing=self.spacing, options=self.stage_options.get(stage, {}),
+        options = self.stage_options.get(stage, {})
+        if self.ratio_of_input and initial_core is not None and "ratio" in options and core.any():
+            options = {**options, "ratio": max(1.0, float(options["ratio"]) * initial_core / int(core.sum()))}
+        return StageContext(core=core, spacing=self.spacing, options=options,
                             threads=self.threads, sensor=sensor, angular_spacing=self.angular_spacing, **more)
 
     def with_stat(self, index: int, stat: Any) -> "TaskConfig":
@@ -100,6 +109,17 @@ def vm_hwm() -> int:
     return _status_bytes("VmHWM")
 
 
+def reset_peak() -> None:
+    """Start this process's peak resident memory (VmHWM) afresh from what it holds now, so
+    that a run's report counts the run alone, not what the calling program did before
+    (Linux ``/proc/self/clear_refs``; elsewhere the peak stays the process's lifetime one)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
 def vm_rss() -> int:
     """Resident memory of this process now, in bytes (Linux VmRSS; 0 where unavailable)."""
     return _status_bytes("VmRSS")
@@ -128,6 +148,19 @@ def _mark_noise(points: _Points, noise: np.ndarray, cfg: TaskConfig) -> _Points:
     points.attrs[name] = points.attrs[name].copy()
     points.attrs[name][noise] = value
     return points
+
+
+def _moved(points: _Points, elig: np.ndarray, local: np.ndarray, origin: np.ndarray) -> tuple[_Points, int]:
+    """``points`` with the ``elig`` rows at new tile-local coordinates ``local: (E, 3)``, and
+    how many core points moved. Rows that did not move keep their global coordinates bit for
+    bit (local + origin may round)."""
+    rows = np.flatnonzero(elig)
+    changed = (local != points.local[rows]).any(axis=1)
+    rows, local = rows[changed], local[changed]
+    moved = replace(points, local=points.local.copy(), gxyz=points.gxyz.copy())
+    moved.local[rows] = local
+    moved.gxyz[rows] = local + origin
+    return moved, int(points.core[rows].sum())
 
 
 def _generated(points: _Points, elig: np.ndarray, new: np.ndarray, origin: np.ndarray,
@@ -159,6 +192,8 @@ def _call(stage: Stage, xyz: np.ndarray, attrs: dict[str, np.ndarray], ctx: Stag
     result: StageResult = _guarded(stage.name, where, stage.run, xyz, attrs, ctx)
     if result.keep is not None and np.shape(result.keep) != (len(xyz),):
         raise ProcessingError(f"{stage.name}: keep has shape {np.shape(result.keep)} for {len(xyz)} points ({where})")
+    if result.moved is not None and np.shape(result.moved) != (len(xyz), 3):
+        raise ProcessingError(f"{stage.name}: moved has shape {np.shape(result.moved)} for {len(xyz)} points ({where})")
     if result.generated is not None and (np.ndim(result.generated) != 2 or np.shape(result.generated)[1] != 3):
         raise ProcessingError(f"{stage.name}: generated has shape {np.shape(result.generated)}, "
                               f"expected (M, 3) ({where})")
@@ -193,17 +228,21 @@ def apply_stages(points: _Points, stages: list[Stage], cfg: TaskConfig, origin: 
     ``log`` and, when ``scored`` is given, the first scoring stage's :data:`SCORE_DTYPE` records
     to it. A stage with a merged statistic gets its partial pass's carry, when there is one."""
     where = str(spec)
+    initial_core = int(points.core.sum())
     for i, stage in enumerate(stages):
         elig = eligible(points, cfg.classes)
         stat = cfg.stats[i] if i < len(cfg.stats) else None
         start = time.perf_counter()
         xyz, core, attrs = points.local[elig], points.core[elig], {k: v[elig] for k, v in points.attrs.items()}
         carry = None if stat is None else _carried(cfg, spec, i, stage, xyz, core, attrs)
-        ctx = cfg.context(core, origin, stage.name, stat=stat, carry=carry)
+        ctx = cfg.context(core, origin, stage.name, initial_core=initial_core if stage.generates else None,
+                          stat=stat, carry=carry)
         result = _call(stage, xyz, attrs, ctx, where)
-        entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0}
+        entry = {"stage": stage.name, "input": int(ctx.core.sum()), "removed": 0, "generated": 0, "moved": 0}
         if scored is not None and not scored and result.scores is not None:
             scored.append(_scored(points, elig, result.scores))
+        if result.moved is not None:
+            points, entry["moved"] = _moved(points, elig, np.asarray(result.moved, np.float64), origin)
         gen = None
         if result.generated is not None and len(result.generated) and elig.any():
             gen = _generated(points, elig, np.asarray(result.generated, np.float64), origin, owns)

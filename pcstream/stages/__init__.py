@@ -44,11 +44,14 @@ class StageResult(NamedTuple):
     keep: (N,) bool, False for points the stage judges noise, or None (keep all).
     scores: (N,) float64 per-point score (e.g. TPDn saliency), or None.
     generated: (M, 3) float64 new points in the same tile-local frame, or None.
+    moved: (N, 3) float64 new tile-local coordinates of the N input points (a smoothing
+    stage), or None (none moves). A moved point keeps its attributes and identity.
     """
 
     keep: BoolArray | None = None
     scores: FloatArray | None = None
     generated: FloatArray | None = None
+    moved: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -163,6 +166,7 @@ STAGE_MODULES: dict[str, str] = {
     "tpdn": "pcstream.denoise.stage:TPDN",
     "sor": "pcstream.denoise.stage:SOR",
     "radius": "pcstream.denoise.stage:RADIUS",
+    "smooth": "pcstream.denoise.stage:SMOOTH",
     "punet": "pcstream.upsample.stage:PUNET",
 }
 
