@@ -32,7 +32,7 @@ def main(source: str, result: str, picture: str) -> None:
     before, after = load(source), load(result)
     centre, x0 = float(np.median(before.xyz[:, 1])), float(before.xyz[:, 0].min())
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, cloud, title in ((axes[0], before, "input"), (axes[1], after, "tpdn+smooth+punet")):
+    for ax, cloud, title in ((axes[0], before, "input"), (axes[1], after, "output")):
         inside = np.abs(cloud.xyz[:, 1] - centre) < HALF_SLAB
         generated = np.asarray(cloud.attrs["synthetic"], dtype=bool) & inside
         for mask, colour in ((inside & ~generated, "#3050c0"), (generated, "#c01020")):
