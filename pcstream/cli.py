@@ -134,6 +134,16 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     _common(evaluate, output=False)
     parsers["eval"] = evaluate
 
+    mesh = sub.add_parser("mesh", help="a triangle mesh from a point cloud (Poisson reconstruction, in memory)")
+    mesh.add_argument("input", help="the point cloud (any readable format)")
+    mesh.option("--depth", type=int, default=9, help="Poisson octree depth, 4-12 (default 9)")
+    mesh.option("--trim", type=float, default=0.02,
+                help="fraction of lowest-density vertices removed, in [0, 1) (default 0.02)")
+    mesh.option("--drop-invalid", action="store_true", default=False,
+                help="leave out points with NaN/inf coordinates instead of refusing")
+    _common(mesh)
+    parsers["mesh"] = mesh
+
     train = sub.add_parser("train", help="train the PU-Net upsampler (resumable; see configs/train_punet.toml)")
     train.add_argument("--config", required=True, help="training configuration (TOML)")
     train.option("--export", action="store_true", default=False,
@@ -213,7 +223,7 @@ def _check_config_value(path: str, key: str, value: Any, parser: "_Parser") -> N
 def _inputs_of(config: dict[str, Any]) -> list[Path]:
     """Every file the command reads (its inputs, ground truth, config)."""
     named: list[Any] = [*config.get("files", []), *config.get("inputs", []), config.get("prediction"),
-                        config.get("gt_points"), config.get("gt_mesh"), config.get("config"), config.get("weights")]
+                        config.get("input"), config.get("gt_points"), config.get("gt_mesh"), config.get("config"), config.get("weights")]
     return [Path(p) for p in named if isinstance(p, str)]
 
 
@@ -374,6 +384,25 @@ def _write_per_point(config: dict[str, Any], distances: Any) -> None:
     write(config["per_point"], points, like=like)
 
 
+def _cmd_mesh(config: dict[str, Any]) -> int:
+    from pcstream.io import read_coordinates
+    from pcstream.meshio import MESH_SUFFIXES, save_mesh
+    from pcstream.reconstruct import poisson_mesh
+
+    output = config["output"]
+    if output is None:
+        raise InputError("-o/--output is required")
+    if Path(output).suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"{output}: unknown mesh extension; known: {', '.join(MESH_SUFFIXES)}")
+    _refuse_bad_output(config, "output", "the mesh")
+    xyz = read_coordinates(config["input"], drop_nan=config["drop_invalid"])
+    result = poisson_mesh(xyz, depth=config["depth"], trim=config["trim"], name=str(config["input"]))
+    save_mesh(output, result.mesh)
+    log.info("%s: %s points → %s vertices, %s triangles (%s low-density vertices trimmed)", output,
+             f"{len(xyz):,}", f"{len(result.mesh.vertices):,}", f"{len(result.mesh.faces):,}", f"{result.trimmed:,}")
+    return 0
+
+
 def _cmd_train(config: dict[str, Any]) -> int:
     from pcstream.upsample.train import train_main
 
@@ -381,7 +410,7 @@ def _cmd_train(config: dict[str, Any]) -> int:
     return 0
 
 
-HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
+HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "mesh": _cmd_mesh, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
                                 "denoise": _cmd_denoise, "upsample": _cmd_upsample}
 
 

@@ -198,3 +198,21 @@ def test_engine_runs_smooth_tiled_as_untiled_on_real_las(tmp_path: Path, shared)
     original = np.stack([las.x, las.y, las.z], axis=1)
     moved, _ = cKDTree(original).query(whole)
     assert (moved > 0).mean() > 0.5  # the stage did move points
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 200), st.integers(1, 4), st.sampled_from(["duplicates", "line", "plane", "cluster"]),
+       st.integers(0, 2**31 - 1))
+def test_degenerate_clouds_come_back_finite(n: int, copies: int, shape: str, seed: int) -> None:
+    """Repeated points, lines, exact planes and tight clusters: no warning (the suite turns
+    them into errors), finite coordinates, no point moved farther than its cloud spans."""
+    rng = np.random.default_rng(seed)
+    base = {"duplicates": np.zeros((n, 3)) + rng.normal(size=3),
+            "line": np.outer(rng.uniform(size=n), rng.normal(size=3)),
+            "plane": np.column_stack([rng.uniform(size=(n, 2)), np.zeros(n)]),
+            "cluster": rng.normal(scale=1e-300, size=(n, 3))}[shape]
+    xyz = np.repeat(base, copies, axis=0)
+    labels = rng.integers(0, 3, len(xyz))
+    for out in (smooth(xyz), smooth(xyz, labels=labels)):
+        assert np.isfinite(out.xyz).all()
+        assert (out.moved <= np.ptp(xyz, axis=0).max() + 1e-300).all()

@@ -2,6 +2,7 @@
 `dask worker` processes on 127.0.0.1, a dead address, Ctrl-C leaving no worker behind."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -42,12 +43,17 @@ def _hold_port(port: int) -> socket.socket | None:
 
 def test_local_cluster_stays_under_the_budget_and_matches_sync(tmp_path: Path, shared) -> None:
     src = shared("las", "autzen_trim.laz")
-    held = _hold_port(8787)  # another cluster's dashboard: the run neither fails nor warns (warnings are errors)
-    try:
-        report = run(src, tmp_path / "local.laz", memory="1GiB", report=str(tmp_path / "report.json"), **COMMON)
+    held = _hold_port(8787)  # another cluster's dashboard: the run neither fails nor warns
+    try:  # a process of its own, as a user runs it: the client's memory is the run's, not this test session's
+        done = subprocess.run([sys.executable, "-W", "error", "-m", "pcstream", "run", str(src), "-o",
+                               str(tmp_path / "local.laz"), "--memory", "1GiB", "--report", str(tmp_path / "report.json"),
+                               "--stages", "none", "--tile-points", str(COMMON["tile_points"]), "-q"],
+                              capture_output=True, text=True, timeout=600)
     finally:
         if held is not None:
             held.close()
+    assert done.returncode == 0 and not done.stderr.strip(), done.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
     assert report["tiles"]["tasks"] >= 8
     assert any(k.startswith("worker") for k in report["peak_rss_bytes"]["processes"])
     assert 0 < report["peak_rss_bytes"]["total"] < 2**30

@@ -215,10 +215,13 @@ def test_a_local_run_whose_budget_fits_no_worker_runs_in_this_process(tmp_path: 
 
 def test_the_reported_client_peak_is_the_runs_not_the_callers(tmp_path: Path, shared) -> None:
     """A program that held 800 MB before calling run(): the report's client peak does not
-    count it (the process's peak is started afresh at the run's start)."""
+    count it (the process's peak is started afresh at the run's start). In a process of its
+    own, so that what this test session holds does not count either."""
     src = shared("las", "simple.las")
-    ballast = np.ones(100_000_000)  # 800 MB, touched
-    del ballast
-    report = run(src, tmp_path / "out.las", stages=("none",), scheduler="sync", quiet=True)
-    client = next(v for k, v in report["peak_rss_bytes"]["processes"].items() if k.startswith("client"))
+    code = (f"import json, numpy as np\nfrom pcstream.engine import run\nballast = np.ones(100_000_000)\ndel ballast\n"
+            f"report = run({str(src)!r}, {str(tmp_path / 'out.las')!r}, stages=('none',), scheduler='sync', quiet=True)\n"
+            "print(json.dumps(report['peak_rss_bytes']['processes']))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    peaks = json.loads(done.stdout.strip().splitlines()[-1])
+    client = next(v for k, v in peaks.items() if k.startswith("client"))
     assert client < 600 * 2**20

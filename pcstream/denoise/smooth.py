@@ -146,7 +146,8 @@ def _project(xyz: FloatArray, rows: slice, idx: IntArray, within: np.ndarray) ->
     dist = np.sqrt(np.einsum("bkd,bkd->bk", rel, rel))
     near = np.where(within, dist, 0.0)
     width = np.maximum(WIDTH * near.max(axis=1), tiny)
-    w = np.where(within, np.exp(-np.minimum(near / width[:, None], 30.0) ** 2), 0.0)
+    with np.errstate(over="ignore"):  # a point with no neighbour in reach has width ~0
+        w = np.where(within, np.exp(-np.minimum(near / width[:, None], 30.0) ** 2), 0.0)
     mean = np.einsum("bk,bkd->bd", w, rel) / w.sum(1)[:, None]
     centred = rel - mean[:, None]
     _, vecs = np.linalg.eigh((centred * w[..., None]).transpose(0, 2, 1) @ centred)
@@ -162,12 +163,14 @@ def _project(xyz: FloatArray, rows: slice, idx: IntArray, within: np.ndarray) ->
         residual = height - np.einsum("bmk,bm->bk", monomials[:, :6], coeffs)
         residual = np.where(valid, residual, 0.0)  # neighbours left out weigh nothing, whatever they are
         scale = np.maximum(1.4826 * _row_median(np.abs(residual), valid, count), 1e-9 * width)
-        weight = w * np.exp(-np.minimum(np.abs(residual) / (WELSCH * scale[:, None]), 30.0) ** 2)
+        with np.errstate(over="ignore"):  # a lone point's scale is ~0: its ratios go to inf, weight 0
+            weight = w * np.exp(-np.minimum(np.abs(residual) / (WELSCH * scale[:, None]), 30.0) ** 2)
     c0, c1, c2 = coeffs[:, 0], coeffs[:, 1], coeffs[:, 2]
     slope = 1.0 + c1 * c1 + c2 * c2
     move = (c0 / slope)[:, None] * (normal - c1[:, None] * t1 - c2[:, None] * t2)
     length = np.linalg.norm(move, axis=1)
-    move *= np.minimum(1.0, CAP * scale / np.maximum(length, tiny))[:, None]
+    limit = CAP * scale
+    move *= np.where(length > limit, limit / np.where(length > limit, length, 1.0), 1.0)[:, None]
     move[count < _LEAST] = 0.0
     return move, scale
 
@@ -259,7 +262,8 @@ def noise_histogram(scales: FloatArray, labels: np.ndarray | None = None) -> Noi
 
 
 def merge_histograms(a: NoiseHistogram, b: NoiseHistogram) -> NoiseHistogram:
-    return NoiseHistogram({label: a.counts.get(label, 0) + b.counts.get(label, 0)
+    none = np.zeros((2, _OCTAVES * _BINS_PER_OCTAVE), np.int64)
+    return NoiseHistogram({label: a.counts.get(label, none) + b.counts.get(label, none)
                            for label in sorted(set(a.counts) | set(b.counts))})
 
 
@@ -322,7 +326,8 @@ def smooth(xyz: FloatArray, *, noise: NoiseHistogram | float | None = None, labe
         for _ in range(iterations):
             move, scale[rows] = _fits(points, K, threads, near)
             length = np.linalg.norm(move, axis=1)
-            move *= np.minimum(1.0, NOISE_CAP * level / np.maximum(length, np.finfo(np.float64).tiny))[:, None]
+            limit = NOISE_CAP * level
+            move *= np.where(length > limit, limit / np.where(length > limit, length, 1.0), 1.0)[:, None]
             points = points + move
         out[rows] = points
     return SmoothResult(out, np.linalg.norm(out - xyz, axis=1), scale)
