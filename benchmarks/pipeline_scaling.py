@@ -1,4 +1,4 @@
-"""Pipeline scaling: `pcstream run` with the default stages (tpdn, punet) against input size and budget.
+"""Pipeline scaling: `pcstream run` with the default stages (tpdn, smooth, punet) against input size and budget.
 
 Builds inputs of 0.25 M, 1 M and 4 M points from ../shared/data/las/lone-star.laz (518 862
 points) and las_with_several_extra_byte_bloc.laz (697 721): a file larger than the source is
