@@ -16,6 +16,12 @@ tile; an untiled run gives the same points):
   (the paper's pipeline), TPDn + smoothing + PU-Net (pcstream's default), SOR + naive
   interpolation, and SOR + PCL MLS + naive interpolation.
 
+Poisson meshes (the paper's section 5.2, ``--meshing``): the dense outputs of PU-Net alone,
+SOR + PCL MLS + naive and the default pipeline meshed by ``pcstream mesh``'s reconstruction
+(depth 8), scored both ways against the ground-truth mesh with 100 000 samples of each:
+``mesh_to_gt`` (the reconstruction's samples to the true surface) and ``gt_to_mesh`` (the
+true surface's samples to the reconstruction), mean distances.
+
 Metrics (against the ground truth, the mesh for P2F): CD, HD, P2F mean and p95, V-NND,
 NND-CV, and ``edge``: the mean distance from the ground-truth points within 2 spacings of a
 sharp mesh edge (dihedral > 30°) to the output (how well a method keeps creases). Means
@@ -24,6 +30,7 @@ over TPDn + PU-Net) beside ours. JSON and Markdown to ``benchmarks/results/quali
 
     python benchmarks/quality.py --quick        # 6 meshes (every 4th), random inputs, 1 seed
     python benchmarks/quality.py                # 21 meshes, random + Poisson inputs, 3 seeds
+    python benchmarks/quality.py --quick --meshing --levels sigma1% --out quality_meshes
 """
 from __future__ import annotations
 
@@ -45,6 +52,7 @@ from pcstream.denoise.outliers import sor
 from pcstream.denoise.smooth import smooth
 from pcstream.denoise.tpdn import denoise
 from pcstream.meshio import Mesh, load_mesh
+from pcstream.reconstruct import poisson_mesh
 from pcstream.upsample import upsample
 from pcstream.upsample.baselines import naive_interpolate
 
@@ -97,6 +105,19 @@ def scores(out: np.ndarray, case: synth.SynthCase, edge_rows: np.ndarray) -> dic
     return row
 
 
+MESHED = ("PU-Net", "SOR + PCL MLS + naive", "TPDn + smooth + PU-Net (default)")
+MESH_SAMPLES = 100_000
+
+
+def mesh_scores(out: np.ndarray, case: synth.SynthCase, seed: int) -> dict[str, float]:
+    """Both-way mean distances between ``out``'s Poisson mesh and the ground-truth mesh."""
+    recon = poisson_mesh(out, depth=8).mesh
+    return {"mesh_to_gt": float(metrics.p2f_distances(synth.random_surface(recon, MESH_SAMPLES, seed=seed),
+                                                      case.mesh).mean()),
+            "gt_to_mesh": float(metrics.p2f_distances(synth.random_surface(case.mesh, MESH_SAMPLES, seed=seed),
+                                                      recon).mean())}
+
+
 def methods(xyz: np.ndarray, factor: float, seed: int) -> dict[str, Callable[[], np.ndarray]]:
     """The rows, each a thunk (the shared steps computed once)."""
     cache: dict[str, np.ndarray] = {}
@@ -132,7 +153,8 @@ def methods(xyz: np.ndarray, factor: float, seed: int) -> dict[str, Callable[[],
     return rows
 
 
-def run_cases(names: list[str], levels: list[str], inputs: list[str], seeds: list[int]) -> list[dict[str, Any]]:
+def run_cases(names: list[str], levels: list[str], inputs: list[str], seeds: list[int],
+              meshing: bool = False) -> list[dict[str, Any]]:
     factor = pcl_factor()
     records = []
     for name in names:
@@ -147,13 +169,17 @@ def run_cases(names: list[str], levels: list[str], inputs: list[str], seeds: lis
                     for row, thunk in methods(case.input_points, factor, seed).items():
                         start = time.perf_counter()
                         out = thunk()
-                        records.append({"mesh": name, "level": level, "input": method, "seed": seed, "method": row,
-                                        "seconds": time.perf_counter() - start, **scores(out, case, edge_rows)})
+                        record = {"mesh": name, "level": level, "input": method, "seed": seed, "method": row,
+                                  "seconds": time.perf_counter() - start, **scores(out, case, edge_rows)}
+                        if meshing and row in MESHED:
+                            record.update(mesh_scores(out, case, seed))
+                        records.append(record)
                 print(f"{name} {level} done", flush=True)
     return records
 
 
 METRICS = ("cd", "hd", "p2f_mean", "p2f_p95", "vnnd", "nnd_cv", "edge", "points")
+MESH_METRICS = ("mesh_to_gt", "gt_to_mesh")
 
 
 def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, list[float]]]]:
@@ -164,7 +190,7 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, li
     out: dict[str, dict[str, dict[str, list[float]]]] = defaultdict(dict)
     for (level, method), rows in groups.items():
         out[level][method] = {m: [float(np.nanmean([r[m] for r in rows])), float(np.nanstd([r[m] for r in rows]))]
-                              for m in METRICS}
+                              for m in METRICS + MESH_METRICS if m in rows[0]}
     return dict(out)
 
 
@@ -182,6 +208,11 @@ def markdown(summary: dict[str, dict[str, dict[str, list[float]]]], meta: dict[s
             cells = [f"{values[m][0] * scale[m]:.3g} ± {values[m][1] * scale[m]:.2g}" if m != "points"
                      else f"{values[m][0]:,.0f}" for m in METRICS]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        meshed = {m: v for m, v in rows.items() if "mesh_to_gt" in v}
+        if meshed:
+            lines += ["", "Poisson meshes (depth 8), mean distances ×1e-3: reconstruction → true surface, "
+                      "true surface → reconstruction", ""]
+            lines += [f"- {m}: {v['mesh_to_gt'][0] * 1e3:.3g}, {v['gt_to_mesh'][0] * 1e3:.3g}" for m, v in meshed.items()]
         base = rows.get("TPDn + PU-Net (paper)")
         if base:
             ratios = [f"{m}: {rows[m]['cd'][0] / base['cd'][0]:.2f} (paper {PAPER_RATIOS[m]['cd']}) CD, "
@@ -199,6 +230,7 @@ def main() -> None:
     parser.add_argument("--inputs", nargs="+", choices=["random", "poisson"], default=None)
     parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 3, --quick 1)")
     parser.add_argument("--meshes", nargs="+", default=None, help="mesh names (default all, --quick every 4th)")
+    parser.add_argument("--meshing", action="store_true", help="also mesh three dense rows and score the meshes")
     parser.add_argument("--out", default="quality", help="result name under benchmarks/results/")
     args = parser.parse_args()
     if not MESHES.exists():
@@ -209,7 +241,7 @@ def main() -> None:
     seeds = list(range(args.seeds if args.seeds is not None else (1 if args.quick else 3)))
     load = os.getloadavg()[0]
     start = time.perf_counter()
-    records = run_cases(names, args.levels, inputs, seeds)
+    records = run_cases(names, args.levels, inputs, seeds, meshing=args.meshing)
     summary = summarise(records)
     meta = {"when": time.strftime("%Y-%m-%d", time.gmtime()), "meshes": len(names), "inputs": inputs,
             "seeds": len(seeds), "pcl_factor": pcl_factor(), "levels": args.levels,
