@@ -150,7 +150,7 @@ def test_the_noise_level_is_the_noise_not_the_curvature() -> None:
         clean = synth.make_case(mesh, input_method="random", seed=5).input_points
         level = noise_level(noise_histogram(noise_scales(clean)))
         spacing = float(np.median(cKDTree(clean).query(clean, k=2)[0][:, 1]))
-        assert level < 5e-3 * spacing
+        assert level < 1e-3 * spacing
         assert smooth(clean).moved.max() <= ITERATIONS * NOISE_CAP * level * (1 + 1e-6)
 
 

@@ -59,7 +59,6 @@ WIDTH = 0.6  # the spatial Gaussian's width, in units of the K-th neighbour's di
 WELSCH = 2.5  # residuals this many robust scales off the quadric keep weight e^-1
 CAP = 3.0  # the largest move, in robust residual scales
 NOISE_K, NOISE_K_WIDE = 10, 16  # neighbours of the fits that measure the noise level
-SAMPLE = 8  # about one point in SAMPLE measures it (see _sampled)
 NOISE_CAP = 6.0  # the largest move, in noise levels (benchmarks/smooth_tune.py)
 _BINS_PER_OCTAVE = 64  # resolution of the noise histogram: 1.1 % in scale
 _LOWEST, _OCTAVES = -80, 120  # log₂ range of the histogram: 2⁻⁸⁰ … 2⁴⁰ coordinate units
@@ -137,8 +136,7 @@ def _row_median(values: FloatArray, valid: np.ndarray, count: np.ndarray) -> Flo
     return 0.5 * (low + np.where(count[:] > 0, high, low))
 
 
-def _project(xyz: FloatArray, rows: slice | IntArray, idx: IntArray,
-             within: np.ndarray) -> tuple[FloatArray, FloatArray]:
+def _project(xyz: FloatArray, rows: slice, idx: IntArray, within: np.ndarray) -> tuple[FloatArray, FloatArray]:
     """(B, 3) moves and (B,) robust residual scales of the points ``rows`` of ``xyz``, whose
     neighbours (the point itself included) are ``idx: (B, K)``, those with ``within``
     ((B, K) bool) False left out."""
@@ -178,18 +176,17 @@ def _project(xyz: FloatArray, rows: slice | IntArray, idx: IntArray,
 
 
 class _Neighbours(NamedTuple):
-    """Each point's nearest points, nearest first (rows: (N, k) int), which of them lie within
-    its fits' radius (within: (N, k) bool), and that radius (radius: (N,))."""
+    """Each point's nearest points, nearest first (rows: (N, k) int), and which of them lie
+    within its fits' radius (within: (N, k) bool)."""
 
     rows: IntArray
     within: np.ndarray
-    radius: FloatArray
 
 
 def _neighbours(xyz: FloatArray, k: int, radius: FloatArray, threads: int) -> _Neighbours:
     """The k nearest points of every point of ``xyz``, and which lie within (N,) ``radius``."""
     dist, rows = cKDTree(xyz).query(xyz, k=min(k, len(xyz)), workers=threads)
-    return _Neighbours(rows, dist <= radius[:, None], radius)
+    return _Neighbours(rows, dist <= radius[:, None])
 
 
 def _fits(xyz: FloatArray, k: int, threads: int, near: _Neighbours) -> tuple[FloatArray, FloatArray]:
@@ -231,10 +228,10 @@ def _classes(xyz: FloatArray, labels: np.ndarray | None) -> list[tuple[int, np.n
 
 def noise_scales(xyz: FloatArray, *, labels: np.ndarray | None = None, spacing: float | FloatArray | None = None,
                  threads: int = 1) -> FloatArray:
-    """(N, 2) robust residual scales of the quadrics of the sampled points (about one in
-    ``SAMPLE``) over their ``NOISE_K`` and ``NOISE_K_WIDE`` nearest points of their own
-    class (coordinate units), within ``RADIUS`` spacings (``spacing``: as for
-    :func:`smooth`); NaN for the other points and for a class of at most ``NOISE_K_WIDE``."""
+    """(N, 2) robust residual scales of each point's quadrics over its ``NOISE_K`` and
+    ``NOISE_K_WIDE`` nearest points of its own class (coordinate units), within ``RADIUS``
+    spacings (``spacing``: as for :func:`smooth`); NaN for the points of a class of at most
+    ``NOISE_K_WIDE`` points."""
     xyz = as_points("xyz", xyz)
     radius = _radius(xyz, spacing)
     out = np.full((len(xyz), 2), np.nan)
@@ -246,35 +243,7 @@ def noise_scales(xyz: FloatArray, *, labels: np.ndarray | None = None, spacing: 
 
 
 def _class_scales(xyz: FloatArray, threads: int, near: _Neighbours) -> FloatArray:
-    """(N, 2) scales of the sampled points (see ``SAMPLE``), NaN elsewhere."""
-    rows = np.flatnonzero(_sampled(xyz, near))
-    out = np.full((len(xyz), 2), np.nan)
-    if len(rows):
-        sub = _Neighbours(near.rows[rows], near.within[rows], near.radius[rows])
-        out[rows] = np.column_stack([_fits_at(xyz, rows, k, threads, sub) for k in (NOISE_K, NOISE_K_WIDE)])
-    return out
-
-
-def _sampled(xyz: FloatArray, near: _Neighbours) -> np.ndarray:
-    """(N,) bool: about one point in ``SAMPLE``, chosen by the low digits of the distance to
-    its nearest neighbour over the fit radius (all points when that distance is 0). A median
-    needs no more, and a distance does not depend on where the frame's origin is, so a tile
-    picks the same points as the whole cloud."""
-    gap = np.linalg.norm(xyz[near.rows[:, 1]] - xyz, axis=1) if near.rows.shape[1] > 1 else np.zeros(len(xyz))
-    with np.errstate(over="ignore", invalid="ignore"):  # a radius of ~0 (duplicates): all sampled below
-        scaled = np.divide(gap, near.radius, out=np.zeros(len(xyz)), where=near.radius > 0)
-        digits = np.floor(np.minimum(scaled, 2.0**20) * 2.0**24)
-    return (digits % SAMPLE == 0) | (gap == 0) | ~(near.radius > 0)
-
-
-def _fits_at(xyz: FloatArray, rows: IntArray, k: int, threads: int, near: _Neighbours) -> FloatArray:
-    """(R,) robust residual scales of the fits at ``rows`` of ``xyz`` (``near``: their neighbours)."""
-    idx, within = near.rows[:, :k], near.within[:, :k]
-
-    def block(part: slice) -> FloatArray:
-        return _project(xyz, rows[part], idx[part], within[part])[1]
-
-    return np.concatenate(map_blocks(block, len(rows), threads=threads, block=_BLOCK))
+    return np.column_stack([_fits(xyz, k, threads, near)[1] for k in (NOISE_K, NOISE_K_WIDE)])
 
 
 def noise_histogram(scales: FloatArray, labels: np.ndarray | None = None) -> NoiseHistogram:
