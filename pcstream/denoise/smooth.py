@@ -48,6 +48,7 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
 from pcstream.denoise.blocks import map_blocks
+from pcstream.denoise.tpdn import reference_spacing
 
 __all__ = ["smooth", "SmoothResult", "NoiseHistogram", "noise_scales", "noise_histogram", "noise_level",
            "merge_histograms", "K", "ITERATIONS", "reach"]
@@ -128,12 +129,20 @@ def _weighted_fit(monomials: FloatArray, height: FloatArray, w: FloatArray) -> F
     return np.linalg.solve(lhs, rhs[..., None])[..., 0]
 
 
+def _clip_length(vectors: FloatArray, limit: FloatArray | float) -> FloatArray:
+    """(B, 3) ``vectors`` scaled down where longer than ``limit`` ((B,) or one value); no
+    division by the length of a vector short enough to keep (a zero one included)."""
+    length = np.linalg.norm(vectors, axis=1)
+    long = length > limit
+    return vectors * np.where(long, limit / np.where(long, length, 1.0), 1.0)[:, None]
+
+
 def _row_median(values: FloatArray, valid: np.ndarray, count: np.ndarray) -> FloatArray:
     """(B,) median of each row of (B, K) ``values`` over its ``valid`` entries (``count`` of them)."""
     ordered = np.sort(np.where(valid, values, np.inf), axis=1)
     low = np.take_along_axis(ordered, np.maximum(count - 1, 0)[:, None] // 2, axis=1)[:, 0]
     high = np.take_along_axis(ordered, np.maximum(count, 1)[:, None] // 2, axis=1)[:, 0]
-    return 0.5 * (low + np.where(count[:] > 0, high, low))
+    return 0.5 * (low + np.where(count > 0, high, low))
 
 
 def _project(xyz: FloatArray, rows: slice, idx: IntArray, within: np.ndarray) -> tuple[FloatArray, FloatArray]:
@@ -167,10 +176,7 @@ def _project(xyz: FloatArray, rows: slice, idx: IntArray, within: np.ndarray) ->
             weight = w * np.exp(-np.minimum(np.abs(residual) / (WELSCH * scale[:, None]), 30.0) ** 2)
     c0, c1, c2 = coeffs[:, 0], coeffs[:, 1], coeffs[:, 2]
     slope = 1.0 + c1 * c1 + c2 * c2
-    move = (c0 / slope)[:, None] * (normal - c1[:, None] * t1 - c2[:, None] * t2)
-    length = np.linalg.norm(move, axis=1)
-    limit = CAP * scale
-    move *= np.where(length > limit, limit / np.where(length > limit, length, 1.0), 1.0)[:, None]
+    move = _clip_length((c0 / slope)[:, None] * (normal - c1[:, None] * t1 - c2[:, None] * t2), CAP * scale)
     move[count < _LEAST] = 0.0
     return move, scale
 
@@ -203,9 +209,10 @@ def _fits(xyz: FloatArray, k: int, threads: int, near: _Neighbours) -> tuple[Flo
 
 def _radius(xyz: FloatArray, spacing: float | FloatArray | None) -> FloatArray:
     """(N,) fit radius: ``RADIUS`` × the spacing at each point (one value, (N,) values, or
-    None: the cloud's median nearest-neighbour distance)."""
+    None: the cloud's median nearest-neighbour distance over its distinct points, as the
+    engine measures the dataset's)."""
     if spacing is None:
-        spacing = float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1])) if len(xyz) > 1 else 0.0
+        spacing = reference_spacing(xyz)
     spacing = np.broadcast_to(np.asarray(spacing, np.float64), (len(xyz),))
     if not (np.isfinite(spacing).all() and (spacing >= 0).all()):
         raise ValueError("spacing: expected finite values ≥ 0")
@@ -299,7 +306,7 @@ def smooth(xyz: FloatArray, *, noise: NoiseHistogram | float | None = None, labe
     level for every class (coordinate units), or None to measure them on ``xyz``. spacing:
     the dataset's median nearest-neighbour distance (coordinate units), or (N,) the spacing
     expected at each point (a sensor frame's, growing with range), or None: ``xyz``'s own
-    median; no fit uses a point farther than ``RADIUS`` spacings. A class of at most K
+    median over its distinct points; no fit uses a point farther than ``RADIUS`` spacings. A class of at most K
     points is returned unchanged. Deterministic: the same bits whatever ``threads``.
     """
     xyz = as_points("xyz", xyz)
@@ -325,9 +332,6 @@ def smooth(xyz: FloatArray, *, noise: NoiseHistogram | float | None = None, labe
             level = noise_level(noise, label) if isinstance(noise, NoiseHistogram) else float(noise)
         for _ in range(iterations):
             move, scale[rows] = _fits(points, K, threads, near)
-            length = np.linalg.norm(move, axis=1)
-            limit = NOISE_CAP * level
-            move *= np.where(length > limit, limit / np.where(length > limit, length, 1.0), 1.0)[:, None]
-            points = points + move
+            points = points + _clip_length(move, NOISE_CAP * level)
         out[rows] = points
     return SmoothResult(out, np.linalg.norm(out - xyz, axis=1), scale)
