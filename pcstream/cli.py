@@ -386,15 +386,13 @@ def _write_per_point(config: dict[str, Any], distances: Any) -> None:
 
 def _cmd_mesh(config: dict[str, Any]) -> int:
     from pcstream.io import read_coordinates
-    from pcstream.meshio import MESH_SUFFIXES, save_mesh
+    from pcstream.meshio import check_mesh_path, save_mesh
     from pcstream.reconstruct import poisson_mesh
 
-    output = config["output"]
-    if output is None:
+    if config["output"] is None:
         raise InputError("-o/--output is required")
-    if Path(output).suffix.lower() not in MESH_SUFFIXES:
-        raise InputError(f"{output}: unknown mesh extension; known: {', '.join(MESH_SUFFIXES)}")
-    _refuse_bad_output(config, "output", "the mesh")
+    output = check_mesh_path(config["output"])  # before the work, not after it
+    _refuse_bad_output(config, "output", "mesh")
     xyz = read_coordinates(config["input"], drop_nan=config["drop_invalid"])
     result = poisson_mesh(xyz, depth=config["depth"], trim=config["trim"], name=str(config["input"]))
     save_mesh(output, result.mesh)

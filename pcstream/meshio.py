@@ -21,7 +21,8 @@ from pcstream._typing import FloatArray, IntArray, PathLikeStr, as_points
 from pcstream.files import create_temporary
 from pcstream.errors import FormatError, InputError
 
-__all__ = ["Mesh", "Normalized", "MESH_SUFFIXES", "as_mesh", "load_mesh", "save_mesh", "normalize_mesh"]
+__all__ = ["Mesh", "Normalized", "MESH_SUFFIXES", "as_mesh", "load_mesh", "save_mesh", "check_mesh_path",
+           "normalize_mesh"]
 
 MESH_SUFFIXES = (".ply", ".off", ".obj", ".stl")
 
@@ -94,12 +95,18 @@ def load_mesh(path: PathLikeStr) -> Mesh:
         raise FormatError(f"{path}: not a readable {suffix[1:].upper()} mesh: {exc}") from exc
 
 
-def save_mesh(path: PathLikeStr, mesh: Mesh) -> None:
-    """Write ``mesh`` to ``path`` (format from the extension, binary where the format has it)."""
-    mesh = as_mesh("mesh", mesh)
+def check_mesh_path(path: PathLikeStr) -> Path:
+    """``path`` as a Path, or :class:`InputError` when its extension is no mesh format written here."""
     path = Path(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"{path}: unknown mesh extension; known: {', '.join(MESH_SUFFIXES)}")
+    return path
+
+
+def save_mesh(path: PathLikeStr, mesh: Mesh) -> None:
+    """Write ``mesh`` to ``path`` (format from the extension, binary where the format has it)."""
+    mesh = as_mesh("mesh", mesh)
+    path = check_mesh_path(path)
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
                                        o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
     if path.suffix.lower() == ".stl":

@@ -306,8 +306,8 @@ def smooth(xyz: FloatArray, *, noise: NoiseHistogram | float | None = None, labe
     level for every class (coordinate units), or None to measure them on ``xyz``. spacing:
     the dataset's median nearest-neighbour distance (coordinate units), or (N,) the spacing
     expected at each point (a sensor frame's, growing with range), or None: ``xyz``'s own
-    median over its distinct points; no fit uses a point farther than ``RADIUS`` spacings. A class of at most K
-    points is returned unchanged. Deterministic: the same bits whatever ``threads``.
+    median over its distinct points; no fit uses a point farther than ``RADIUS`` spacings.
+    A class of at most K points is returned unchanged. Deterministic: the same bits whatever ``threads``.
     """
     xyz = as_points("xyz", xyz)
     classes = _classes(xyz, labels)
