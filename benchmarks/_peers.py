@@ -14,10 +14,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["available", "write_pcd", "read_pcd", "pcl_mls", "pcl_factor"]
+__all__ = ["available", "write_pcd", "read_pcd", "pcl_mls", "pcl_factor", "median_spacing"]
 
 TUNE = Path(__file__).resolve().parent / "results" / "smooth_tune.json"
 PCL_FACTOR_FALLBACK = 5.0  # the issue's own setting, where smooth_tune.py has not run
+
+
+def median_spacing(xyz: np.ndarray, workers: int = 1) -> float:
+    """The median nearest-neighbour distance of (N, 3) points: what PCL MLS's radius is a multiple of."""
+    from scipy.spatial import cKDTree
+
+    return float(np.median(cKDTree(xyz).query(xyz, k=2, workers=workers)[0][:, 1]))
 
 
 def pcl_factor() -> float:

@@ -46,7 +46,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from _common import RESULTS, save
-from _peers import available, pcl_factor, pcl_mls
+from _peers import available, median_spacing, pcl_factor, pcl_mls
 from pcstream import metrics, synth
 from pcstream.denoise.outliers import sor
 from pcstream.denoise.smooth import smooth
@@ -68,10 +68,6 @@ OUTPUT = 8192
 PAPER_RATIOS = {"PU-Net": {"cd": round(0.0041 / 0.0018, 2), "p2f": round(0.038 / 0.012, 2)}}
 
 
-def spacing(xyz: np.ndarray) -> float:
-    return float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1]))
-
-
 def sharp_edge_points(mesh: Mesh, gt: np.ndarray, *, angle: float = 30.0) -> np.ndarray:
     """(E,) rows of ``gt`` within 2 ground-truth spacings of a mesh edge whose faces meet
     at a dihedral angle above ``angle`` degrees."""
@@ -87,14 +83,15 @@ def sharp_edge_points(mesh: Mesh, gt: np.ndarray, *, angle: float = 30.0) -> np.
     sharp = edges[:-1][pair][np.einsum("ij,ij->i", normal[a], normal[b]) < np.cos(np.radians(angle))]
     if not len(sharp):
         return np.empty(0, np.int64)
-    step = spacing(gt) / 4
+    gap = median_spacing(gt)
+    step = gap / 4
     start, end = v[sharp[:, 0]], v[sharp[:, 1]]
     count = np.maximum(1, np.ceil(np.linalg.norm(end - start, axis=1) / step).astype(int))
     t = np.concatenate([np.linspace(0, 1, c + 1) for c in count])
     seg = np.repeat(np.arange(len(sharp)), count + 1)
     samples = start[seg] + t[:, None] * (end[seg] - start[seg])
     dist, _ = cKDTree(samples).query(gt)
-    return np.flatnonzero(dist <= 2 * spacing(gt))
+    return np.flatnonzero(dist <= 2 * gap)
 
 
 def scores(out: np.ndarray, case: synth.SynthCase, edge_rows: np.ndarray) -> dict[str, float]:
@@ -147,9 +144,9 @@ def methods(xyz: np.ndarray, factor: float, seed: int) -> dict[str, Callable[[],
         "SOR + naive": lambda: naive_interpolate(sor_kept(), OUTPUT, seed=seed),
     }
     if available():
-        rows["PCL MLS"] = lambda: pcl_mls(xyz, factor * spacing(xyz))
+        rows["PCL MLS"] = lambda: pcl_mls(xyz, factor * median_spacing(xyz))
         rows["SOR + PCL MLS + naive"] = lambda: naive_interpolate(
-            pcl_mls(sor_kept(), factor * spacing(sor_kept())), OUTPUT, seed=seed)
+            pcl_mls(sor_kept(), factor * median_spacing(sor_kept())), OUTPUT, seed=seed)
     return rows
 
 

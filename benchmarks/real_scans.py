@@ -33,7 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from _common import save, save_figure, table
-from _peers import available, pcl_factor, pcl_mls
+from _peers import available, median_spacing, pcl_factor, pcl_mls
 from denoise_real import BAND, dominant_plane, rms
 from pcstream import metrics
 from pcstream.denoise.smooth import smooth
@@ -44,10 +44,6 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SCANS = ("table_scene_mug_stereo_textured.pcd", "frame_20121214T142255.814212.pcd")
 LIDAR = ("autzen_trim.laz", "lone-star.laz")
 LIDAR_POINTS = 200_000
-
-
-def spacing(xyz: np.ndarray) -> float:
-    return float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1]))
 
 
 def methods(xyz: np.ndarray, labels: np.ndarray | None, sensor: np.ndarray | None) -> dict[str, Callable[[], Any]]:
@@ -62,7 +58,7 @@ def methods(xyz: np.ndarray, labels: np.ndarray | None, sensor: np.ndarray | Non
 
     rows: dict[str, Callable[[], Any]] = {"input": lambda: (xyz, labels)}
     if available() and labels is None:  # PCL's program drops no class: compared on the scans
-        rows["PCL MLS"] = lambda: (pcl_mls(xyz, pcl_factor() * spacing(xyz)), None)
+        rows["PCL MLS"] = lambda: (pcl_mls(xyz, pcl_factor() * median_spacing(xyz)), None)
     rows["TPDn"] = tpdn
     rows["smooth"] = lambda: (smooth(xyz, labels=labels, threads=2).xyz, labels)
     rows["TPDn + smooth"] = tpdn_smooth

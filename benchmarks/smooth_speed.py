@@ -19,10 +19,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from _common import require_quiet_machine, save, table
-from _peers import available, pcl_factor, write_pcd
+from _peers import available, median_spacing, pcl_factor, write_pcd
 from pcstream.denoise.smooth import smooth
 from pcstream.io import read
 
@@ -45,7 +44,7 @@ def main() -> None:
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
     xyz = cloud(args.points)
-    spacing = float(np.median(cKDTree(xyz).query(xyz, k=2, workers=2)[0][:, 1]))
+    spacing = median_spacing(xyz, workers=2)
     rows = []
     for threads in (1, 2):
         times = []

@@ -29,10 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from _common import save, table
-from _peers import available, pcl_mls
+from _peers import available, median_spacing, pcl_mls
 from pcstream import metrics, synth
 import pcstream.denoise.smooth as smoothing
 from pcstream.meshio import load_mesh
@@ -79,8 +78,7 @@ def _smooth_with(settings: dict[str, float]) -> Any:
 
 def _pcl(factor: float) -> Any:
     def method(xyz: np.ndarray) -> np.ndarray:
-        spacing = float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1]))
-        return pcl_mls(xyz, factor * spacing)
+        return pcl_mls(xyz, factor * median_spacing(xyz))
     return method
 
 
