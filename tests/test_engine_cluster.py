@@ -203,6 +203,7 @@ def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
     assert isinstance(report, dict) and report["tiles"]["tasks"] >= 16
     assert done_at_kill < report["tiles"]["tasks"]  # killed mid-run, with tasks left to do
     assert not psutil.pid_exists(victim) or psutil.Process(victim).status() == psutil.STATUS_ZOMBIE
-    local = run(src, tmp_path / "local.laz", scheduler="sync", **options)
+    # in this test session's process, whose resident memory is the whole session's: room for it
+    local = run(src, tmp_path / "local.laz", scheduler="sync", **{**options, "memory": "8GiB"})
     assert report["output_points"] == local["output_points"] == 110_000
     assert (tmp_path / "remote.laz").read_bytes() == (tmp_path / "local.laz").read_bytes()
