@@ -12,7 +12,7 @@ output = 8 192 points. Methods:
   -sqr_gauss_param, -polynomial_order), so this small numpy MLS stands in;
 - ``punet``: ``pcstream.upsample(xyz, target_count=8192)``, as shipped: voxel seeds, 256-NN
   patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, each pulled
-  to within s/2 of its nearest input, kept inside the hull of that input's 32 nearest in
+  to within s/2 of its nearest input (s its local spacing, capped at 4 median spacings), kept inside the hull of that input's 32 nearest in
   its tangent plane and moved along the normal onto that input's MLS quadric (``refine``,
   the move clipped to s/2);
 - ``punet-raw``: the same without ``refine``: the model's own points;

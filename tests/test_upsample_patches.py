@@ -310,6 +310,28 @@ def test_run_target_count_counts_the_whole_output_after_removals(tmp_path, share
     assert int(np.asarray(after.synthetic, bool).sum()) == 4500 - kept
 
 
+def test_every_generated_point_on_real_lidar_lies_within_two_dataset_spacings_of_an_input(tmp_path, shared):
+    """autzen_trim's isolated returns (walls seen edge-on, wires: six nearest neighbours tens
+    of feet away) used to let refinement place points 12.8 ft from every input, 6.4 ft under
+    the lowest; the bound is REACH·GAP = 2 times the dataset spacing the report gives."""
+    from pcstream.cli import main
+    from pcstream.upsample.surface import GAP, REACH
+
+    laspy = pytest.importorskip("laspy")
+    src, out, report = shared("las", "autzen_trim.laz"), tmp_path / "out.laz", tmp_path / "r.json"
+    assert main(["upsample", str(src), "-o", str(out), "--scheduler", "sync", "--report", str(report), "-q"]) == 0
+    before, after = laspy.read(src), laspy.read(out)
+    spacing = json.loads(report.read_text())["spacing"]
+    inputs = np.column_stack([before.x, before.y, before.z])
+    synthetic = np.asarray(after.synthetic, dtype=bool)
+    new = np.column_stack([after.x, after.y, after.z])[synthetic]
+    assert len(new) == 3 * len(inputs)
+    bound = REACH * GAP * spacing + np.linalg.norm(after.header.scales) / 2  # the output's rounding
+    dist, _ = cKDTree(inputs).query(new)
+    assert dist.max() <= bound
+    assert (new >= inputs.min(axis=0) - bound).all() and (new <= inputs.max(axis=0) + bound).all()
+
+
 def test_shipped_weights_on_a_real_scan_are_deterministic_and_local(shared):
     laspy = pytest.importorskip("laspy")
     las = laspy.read(shared("las", "autzen_trim.laz"))

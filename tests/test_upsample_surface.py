@@ -14,7 +14,7 @@ from scipy.spatial import ConvexHull
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
 from pcstream.upsample import surface
-from pcstream.upsample.surface import BLOCK_BYTES, REACH, _into_hull, mls_fit, project_to_surface
+from pcstream.upsample.surface import BLOCK_BYTES, GAP, REACH, _into_hull, mls_fit, project_to_surface
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -77,6 +77,23 @@ def test_a_point_the_quadric_cannot_bring_back_is_pulled_within_reach():
     out = project_to_surface(xyz, tilted[None], reach=0.25)[0]
     assert np.linalg.norm(out - q) <= 0.5 * rq * (1 + 1e-9) and abs(out[2]) < 1e-9
     assert np.linalg.norm(project_to_surface(xyz, tilted[None])[0] - q) <= REACH * 2 * rq * (1 + 1e-9)
+
+
+def test_points_about_an_isolated_input_stay_within_gap_expected_spacings_of_it():
+    xyz = np.vstack([plane(600, 5), [[0.5, 0.5, 3.0]]])  # a lone return far above the plane
+    lone = len(xyz) - 1
+    assert mls_fit(xyz).radius[lone] > 1.0  # its local spacing: its neighbours are ~3 away
+    new = xyz[lone] + np.random.default_rng(6).normal(scale=0.5, size=(200, 3))
+    new = new[np.argmin(np.linalg.norm(new[:, None] - xyz[None], axis=2), axis=1) == lone]
+    reference = np.median(np.sort(np.linalg.norm(xyz[:, None] - xyz[None], axis=2), axis=1)[:, 1])
+    out = project_to_surface(xyz, new)
+    assert len(new) > 50
+    assert np.linalg.norm(out - xyz[lone], axis=1).max() <= REACH * GAP * reference * (1 + 1e-9)
+    # an expected spacing per input point (a sensor's: angular spacing times range) sets the bound there
+    wide = np.full(len(xyz), reference)
+    wide[lone] = 0.1
+    out = project_to_surface(xyz, new, spacing=wide)
+    assert np.linalg.norm(out - xyz[lone], axis=1).max() <= REACH * GAP * 0.1 * (1 + 1e-9)
 
 
 def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():

@@ -115,23 +115,15 @@ def _classes(attrs: dict[str, np.ndarray]) -> np.ndarray | None:
     return attrs.get("classification")
 
 
-def _local_spacing(xyz: FloatArray, ctx: StageContext) -> float | FloatArray:
-    """The spacing each point may expect: the angular spacing times its range in a sensor
-    frame, else the dataset's."""
-    if ctx.sensor is not None and ctx.angular_spacing is not None:
-        return ctx.angular_spacing * np.linalg.norm(xyz - ctx.sensor, axis=1)
-    return ctx.spacing
-
-
 def _smooth_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> NoiseHistogram:
     labels = _classes(attrs)
     core = np.asarray(ctx.core, dtype=bool)
-    scales = noise_scales(xyz, labels=labels, spacing=_local_spacing(xyz, ctx), threads=ctx.threads)
+    scales = noise_scales(xyz, labels=labels, spacing=ctx.expected_spacing(xyz), threads=ctx.threads)
     return noise_histogram(scales[core], None if labels is None else labels[core])
 
 
 def _smooth_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    return StageResult(moved=smooth(xyz, noise=ctx.stat, labels=_classes(attrs), spacing=_local_spacing(xyz, ctx),
+    return StageResult(moved=smooth(xyz, noise=ctx.stat, labels=_classes(attrs), spacing=ctx.expected_spacing(xyz),
                                     threads=ctx.threads).xyz)
 
 

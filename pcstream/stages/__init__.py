@@ -80,6 +80,13 @@ class StageContext:
     sensor: FloatArray | None = None
     angular_spacing: float | None = None
 
+    def expected_spacing(self, xyz: FloatArray) -> float | FloatArray:
+        """The spacing each of the tile's points (``xyz``: (N, 3)) may expect: the angular
+        spacing times its range in a sensor frame ((N,) float64), else the dataset's."""
+        if self.sensor is not None and self.angular_spacing is not None:
+            return self.angular_spacing * np.linalg.norm(xyz - self.sensor, axis=1)
+        return self.spacing
+
 
 class Partial(NamedTuple, Generic[S]):
     """A partial statistic with per-row arrays the stage's ``run`` can reuse on the same tile.

@@ -155,7 +155,7 @@ def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, 
 def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = None,
              target_count: int | None = None, device: str = "cpu", weights: PathLikeStr | None = None,
              threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet",
-             refine: bool = True) -> FloatArray:
+             refine: bool = True, spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
     target_count defaults to round(ratio·N). region: (N,) bool, the points whose
@@ -166,7 +166,10 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     ``torch.set_num_threads`` (default: leave torch's setting), which on the CPU is the
     number of inference worker threads. device "auto": CUDA when available, else the CPU.
     refine: move the new points along the normal onto the input's local MLS surface
-    (:func:`pcstream.upsample.surface.project_to_surface`); False gives the model's raw points.
+    (:func:`pcstream.upsample.surface.project_to_surface`), each within ``REACH·GAP`` = 2
+    expected spacings of an input point; False gives the model's raw points. spacing: the
+    spacing the inputs may expect (a number, or (N,) per point), default the median
+    nearest-neighbour distance of their distinct points.
     """
     up = get_upsampler(model)
     xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region, up)
@@ -196,17 +199,18 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
             rest = again(grown, max(1.0, ratio * served / (served + len(new))),
                          region=np.concatenate([region, region[nearest]]))
         new = np.concatenate([new, rest])
-    return project_to_surface(xyz, new) if refine else new
+    return project_to_surface(xyz, new, spacing=spacing) if refine else new
 
 
 def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
              weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
-             memory_mb: float = 512.0, model: str = "punet", refine: bool = True) -> FloatArray:
+             memory_mb: float = 512.0, model: str = "punet", refine: bool = True,
+             spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (M, 3) float64: the N inputs, then M − N generated.
 
     M = target_count, or round(ratio·N) for a real ratio ≥ 1 (ratio 1: the input itself).
     See :func:`generate` for the options.
     """
     new = generate(xyz, ratio, target_count=target_count, device=device, weights=weights, threads=threads,
-                   seed=seed, memory_mb=memory_mb, model=model, refine=refine)
+                   seed=seed, memory_mb=memory_mb, model=model, refine=refine, spacing=spacing)
     return np.concatenate([as_points("xyz", xyz), new])

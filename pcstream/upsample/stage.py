@@ -4,8 +4,9 @@ Options (``ctx.options``): ratio (float ≥ 1, default 4), target_count (exact o
 met by the engine: see ``pcstream.engine``; never reaches a tile), weights (path or training
 checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
-"punet"), refine (true: new points moved onto the input's local MLS surface, see
-:func:`pcstream.upsample.generate`; false: the model's raw points). The tile's thread
+"punet"), refine (true: new points moved onto the input's local MLS surface, each within
+two dataset spacings of an input point, see :func:`pcstream.upsample.generate`; false: the
+model's raw points). The tile's thread
 share is the number of inference workers. torch is imported only when a tile actually runs.
 Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
 not core + halo.
@@ -84,7 +85,7 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
         return StageResult(generated=np.empty((0, 3), dtype=np.float64))
     new = generate(xyz, float(o["ratio"]), region=ctx.core, device=str(o["device"]), weights=o["weights"],
                    threads=ctx.threads, seed=int(o["seed"]), memory_mb=float(o["memory_mb"]), model=up.name,
-                   refine=o["refine"])
+                   refine=o["refine"], spacing=ctx.expected_spacing(xyz))
     return StageResult(generated=new)
 
 
@@ -97,6 +98,7 @@ PUNET = Stage(
     thread_bytes=THREAD_BYTES,
     imports=("torch",),
     generates=True,
+    uses_spacing=True,
     options=tuple(DEFAULTS),
     check=_check,
 )

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
 
-__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "BLOCK_BYTES"]
+__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "GAP", "BLOCK_BYTES"]
 
 # New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
 # (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
@@ -40,6 +40,16 @@ REACH = 0.5
 # case's HD moves), 16 worse (1.5691: it stops points filling the holes of random inputs);
 # 32 is the tighter.
 SUPPORT = 32
+# The local spacing s that bounds a new point's distance from its nearest input is at most
+# GAP times the spacing the input may expect there (the dataset's nearest-neighbour median,
+# or the sensor's angular spacing times the range): around a point far from all others
+# (an isolated return, a lone wire point) s is tens of spacings, and REACH·s would let new
+# points stray that far into empty space. 4 lies above 99.9 % of the anchors of uniformly
+# random 2 048-point inputs on the PU-GAN meshes (their s reaches 3.8 times their median
+# nearest-neighbour distance at the 99.9th percentile, 4.9 at most), so it leaves those
+# inputs' holes to be filled; every new point then lies within REACH·GAP = 2 expected
+# spacings of an input point.
+GAP = 4.0
 
 
 class LocalFit(NamedTuple):
@@ -99,10 +109,12 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
 
 
 def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH,
-                       support: int = SUPPORT) -> FloatArray:
+                       support: int = SUPPORT, spacing: float | FloatArray | None = None) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
     same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
-    and r = s/2 p's sampling radius (about its Voronoi cell's): q is pulled toward p to
+    (capped at ``GAP`` times ``spacing``: the spacing a point may expect, a number or (N,)
+    per point of ``xyz``, default the median nearest-neighbour distance of its distinct
+    points) and r = s/2 p's sampling radius (about its Voronoi cell's): q is pulled toward p to
     within r (the model's rare far strays set the Hausdorff distance: 6.6 → 3.6 ×1e-2 on
     camel), moved along p's normal onto p's quadric, the move clipped to r (a quadric
     extrapolated past a sharp edge would otherwise fling points off it), and last pulled
@@ -123,6 +135,11 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         raise ValueError(f"support: expected 0 (no bound) or a number of inputs, got {support}")
     if len(xyz) <= k or len(new) == 0:
         return new.copy()
+    if spacing is None:
+        from pcstream.denoise.tpdn import reference_spacing
+
+        spacing = reference_spacing(xyz)
+    expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (len(xyz),))
     tree = cKDTree(xyz)
     out = np.empty_like(new)
     for start in range(0, len(new), _BLOCK):
@@ -134,7 +151,7 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         fit = mls_fit(xyz, k=k, centres=centres, query=(dist, idx))
         anchor = xyz[nearest]
         rel = block - anchor
-        limit = fit.radius[row]
+        limit = np.minimum(fit.radius[row], 0.5 * GAP * expected[nearest])
         rel = _shorten(rel, limit)
         t1, t2, normal = fit.t1[row], fit.t2[row], fit.normal[row]
         u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
