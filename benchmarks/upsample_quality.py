@@ -1,9 +1,10 @@
-"""PU-Net ×4 quality on the PU-GAN test meshes, against naive and MLS upsampling.
+"""PU-Net ×4 (and ×16) quality on the PU-GAN test meshes, against naive and MLS upsampling.
 
 Protocol (PU-GAN / Grad-PU): each of the 21 meshes in ``../shared/data/meshes/pugan-test``
 normalised to the unit sphere (``synth.normalize_mesh``); ground truth = 8 192 Poisson-disk
 points; input = 2 048 points, Poisson-disk (``poisson``) or uniform random (``random``);
-output = 8 192 points. Methods:
+output = 8 192 points. ``--ratio 16``: ground truth and output 32 768 points (written to
+``upsample_quality_x16.json``; the published rows are ×4 only). Methods:
 
 - ``input``: the 2 048 inputs, not upsampled (reference; CD/HD against the 8 192 GT);
 - ``naive``: :func:`pcstream.upsample.baselines.naive_interpolate` (segments to 6-NN);
@@ -11,10 +12,12 @@ output = 8 192 points. Methods:
   ``pcl_mls_smoothing`` tool (Debian pcl-tools) has no upsampling option (only -radius,
   -sqr_gauss_param, -polynomial_order), so this small numpy MLS stands in;
 - ``punet``: ``pcstream.upsample(xyz, target_count=8192)``, as shipped: voxel seeds, 256-NN
-  patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, each pulled
-  to within s/2 of its nearest input (s its local spacing, capped at 4 median spacings), kept inside the hull of that input's 32 nearest in
-  its tangent plane and moved along the normal onto that input's MLS quadric (``refine``,
-  the move clipped to s/2);
+  patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, relaxed over
+  the inputs' local MLS quadrics into the gaps between them (``spread``), then each pulled
+  to within s/2 of its nearest input (s its local spacing, capped at 4 median spacings),
+  kept inside the hull of that input's 32 nearest in its tangent plane and moved along the
+  normal onto that input's MLS quadric (``refine``, the move clipped to s/2);
+- ``punet-unspread``: the same without ``spread``: the model's tangential placement;
 - ``punet-raw``: the same without ``refine``: the model's own points;
 - ``punet-pugan``: the same weights through PU-GAN's own test pipeline (``pc_prediction``):
   3N/256 = 24 FPS seeds, 256-NN patches, all 24 × 1 024 outputs pooled, FPS down to 8 192.
@@ -41,6 +44,7 @@ Target: ``punet`` beats ``naive`` on CD, HD and NND-CV on every mesh (both input
     python benchmarks/upsample_quality.py                       # all meshes, both modes
     python benchmarks/upsample_quality.py --weights runs/train_punet/checkpoint.pt --quick
     python benchmarks/upsample_quality.py --meshes camel,star --modes poisson --out /tmp/q.json
+    python benchmarks/upsample_quality.py --ratio 16 --methods input,naive,mls,punet
 """
 from __future__ import annotations
 
@@ -64,7 +68,7 @@ from pcstream.upsample.patches import make_patches
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "pugan-test"
 RESULTS = ROOT / "benchmarks" / "results" / "upsample_quality.json"
-N_INPUT, N_GT = 2048, 8192
+N_INPUT = 2048
 QUICK_MESHES = ("camel", "chair", "fandisk", "duck", "star")
 PUBLISHED = {"PU-Net": {"cd_pub": 0.520, "hd_pub": 3.952, "p2f_pub": 4.633},
              "PU-GAN": {"cd_pub": 0.242, "hd_pub": 3.020, "p2f_pub": 1.973}}
@@ -97,6 +101,8 @@ def methods(weights: Path, threads: int, seed: int) -> dict[str, Method]:
             "naive": lambda xyz, count: naive_interpolate(xyz, count, seed=seed),
             "mls": lambda xyz, count: mls_upsample(xyz, count, seed=seed),
             "punet": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads, seed=seed),
+            "punet-unspread": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
+                                                          seed=seed, spread=False),
             "punet-raw": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
                                                      seed=seed, refine=False),
             "punet-pugan": lambda xyz, count: pugan_pipeline(xyz, net, count)}
@@ -112,26 +118,26 @@ def score(out: np.ndarray, gt: np.ndarray, mesh: synth.Mesh, mesh_scale: float) 
             "hd_pub": float(fwd.max() ** 2 + bwd.max() ** 2), "p2f_pub": p2f.mean * mesh_scale}
 
 
-def evaluate(path: Path, modes: list[str], fns: dict[str, Method], seed: int) -> list[dict[str, Any]]:
+def evaluate(path: Path, modes: list[str], fns: dict[str, Method], seed: int, n_gt: int) -> list[dict[str, Any]]:
     normalized = synth.normalize_mesh(synth.load_mesh(path))
     mesh = normalized.mesh
-    gt = synth.poisson_disk(mesh, N_GT, seed=seed)
+    gt = synth.poisson_disk(mesh, n_gt, seed=seed)
     rows = []
     for mode in modes:
         xyz = synth.sample_input(mesh, N_INPUT, method=mode, seed=seed + 1)
         for name, fn in fns.items():
             tic = time.perf_counter()
-            out = fn(xyz, N_GT)
+            out = fn(xyz, n_gt)
             seconds = time.perf_counter() - tic
-            if name != "input" and out.shape != (N_GT, 3):
-                raise RuntimeError(f"{name}: {out.shape} points, expected ({N_GT}, 3)")
+            if name != "input" and out.shape != (n_gt, 3):
+                raise RuntimeError(f"{name}: {out.shape} points, expected ({n_gt}, 3)")
             rows.append({"mesh": path.stem, "mode": mode, "method": name, "seconds": seconds,
                          **score(out, gt, mesh, normalized.scale)})
     return rows
 
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Means per (mode, method), the target check and the gaps to the published rows."""
+def summarise(rows: list[dict[str, Any]], *, published: bool = True) -> dict[str, Any]:
+    """Means per (mode, method), the target check and (``published``: ×4) the gaps to the published rows."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         groups[row["mode"], row["method"]].append(row)
@@ -146,23 +152,33 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
                               "losses": [m for m in meshes if not by[m, "punet"][key] < by[m, "naive"][key]]}
                         for key in TARGET_KEYS}
     gaps = {f"{mode}/{name} vs {paper}": {key: means[f"{mode}/{name}"][key] / ref * 1e3 for key, ref in values.items()}
-            for paper, values in PUBLISHED.items() for mode in ("poisson",) if f"{mode}/punet" in means
-            for name in ("punet", "punet-raw", "punet-pugan")}
+            for paper, values in PUBLISHED.items() for mode in ("poisson",) if published
+            for name in ("punet", "punet-unspread", "punet-raw", "punet-pugan") if f"{mode}/{name}" in means}
     return {"means": means, "target_punet_beats_naive": target, "ratio_to_published": gaps}
 
 
-def print_tables(summary: dict[str, Any]) -> None:
+def print_tables(summary: dict[str, Any], *, published: bool = True) -> None:
     head = ["mode/method"] + [f"{c} ×{SCALE[c]:g}" for c in COLUMNS]
     print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for name, row in summary["means"].items():
         print("| " + " | ".join([name] + [f"{row[c] * SCALE[c]:.3f}" for c in COLUMNS]) + " |")
-    for paper, values in PUBLISHED.items():
+    for paper, values in PUBLISHED.items() if published else ():
         print(f"| {paper} (published, poisson) | " + " | ".join(
             f"{values[c]:.3f}" if c in values else "" for c in COLUMNS) + " |")
     for mode, checks in summary["target_punet_beats_naive"].items():
         print(mode, "punet beats naive:", ", ".join(f"{k} {v['wins']}/{v['meshes']}" for k, v in checks.items()))
     for name, ratios in summary["ratio_to_published"].items():
         print(name, ", ".join(f"{k} ×{v:.2f}" for k, v in ratios.items()))
+
+
+def print_nnd_cv(rows: list[dict[str, Any]]) -> None:
+    """NND-CV per mesh, a column per mode/method."""
+    columns = sorted({(r["mode"], r["method"]) for r in rows if r["method"] != "input"})
+    by = {(r["mesh"], r["mode"], r["method"]): r["nnd_cv"] for r in rows}
+    print("\nNND-CV per mesh\n| mesh | " + " | ".join(f"{m}/{n}" for m, n in columns) + " |\n|"
+          + "---|" * (len(columns) + 1))
+    for mesh in sorted({r["mesh"] for r in rows}):
+        print(f"| {mesh} | " + " | ".join(f"{by[mesh, m, n]:.3f}" for m, n in columns) + " |")
 
 
 def main() -> None:
@@ -173,26 +189,33 @@ def main() -> None:
     parser.add_argument("--modes", default="poisson,random")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--ratio", type=int, default=4, help="output points per input point (4 or 16)")
+    parser.add_argument("--methods", default="", help="comma-separated methods (default: all)")
+    parser.add_argument("--out", type=Path, default=None, help=f"default {RESULTS.name}, or *_x16.json at ratio 16")
     args = parser.parse_args()
+    out_path = args.out or (RESULTS if args.ratio == 4 else RESULTS.with_name(f"{RESULTS.stem}_x{args.ratio}.json"))
+    n_gt = N_INPUT * args.ratio
     torch.set_num_threads(args.threads)
     weights = args.weights or default_weights()
     stems = args.meshes.split(",") if args.meshes else list(QUICK_MESHES) if args.quick else None
     paths = sorted(MESHES.glob("*.off")) if stems is None else [MESHES / f"{s}.off" for s in stems]
     fns = methods(weights, args.threads, args.seed)
-    rows = [row for path in paths for row in evaluate(path, args.modes.split(","), fns, args.seed)]
-    summary = summarise(rows)
-    print_tables(summary)
+    if args.methods:
+        fns = {name: fns[name] for name in args.methods.split(",")}
+    rows = [row for path in paths for row in evaluate(path, args.modes.split(","), fns, args.seed, n_gt)]
+    summary = summarise(rows, published=args.ratio == 4)
+    print_tables(summary, published=args.ratio == 4)
+    print_nnd_cv(rows)
     card = weights.with_suffix(".json")
     saved = torch.load(weights, map_location="cpu", weights_only=True)
     meta = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "weights": str(weights),
             "weights_card": json.loads(card.read_text()) if card.exists() else None,
             "checkpoint": {k: saved[k] for k in ("step", "wall_s") if k in saved} if "model" in saved else None,
             "seed": args.seed,
-            "n_input": N_INPUT, "n_gt": N_GT, "units": "unit-sphere frame; *_pub: published forms (see docstring)"}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1))
-    print(f"written {args.out}")
+            "n_input": N_INPUT, "n_gt": n_gt, "ratio": args.ratio, "units": "unit-sphere frame; *_pub: published forms (see docstring)"}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1))
+    print(f"written {out_path}")
 
 
 if __name__ == "__main__":

@@ -176,6 +176,7 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
     (dict(stages=("punet",), stage_options={"punet": {"ratio": 0.5}}), "punet.ratio: expected a real number ≥ 1"),
     (dict(stages=("punet",), stage_options={"punet": {"ratio": float("nan")}}), "punet.ratio"),
     (dict(stages=("punet",), stage_options={"punet": {"refine": "maybe"}}), "punet.refine: expected true or false"),
+    (dict(stages=("punet",), stage_options={"punet": {"spread": 1}}), "punet.spread: expected true or false"),
     (dict(stages=("punet",), stage_options={"punet": {"seed": "abc"}}), "punet.seed"),
     (dict(stages=("punet",), stage_options={"punet": {"device": "tpu"}}), "punet.device"),
     (dict(stages=("punet",), stage_options={"punet": {"memory_mb": 0}}), "punet.memory_mb"),

@@ -183,7 +183,9 @@ def test_generated_density_matches_the_input_density(cloud, replicate):
     keys, inverse = np.unique(cells, axis=0, return_inverse=True)
     inputs = np.bincount(inverse.reshape(-1), minlength=len(keys))
     lookup = {tuple(k): i for i, k in enumerate(keys)}
-    made = np.bincount([lookup[tuple(c)] for c in np.floor(new / 0.25).astype(np.int64)], minlength=len(keys))
+    # a spread point may cross into a cell the surface only grazes, which holds no input
+    made = np.bincount([lookup.get(tuple(c), len(keys)) for c in np.floor(new / 0.25).astype(np.int64)],
+                       minlength=len(keys) + 1)[:-1]
     busy = inputs >= 30
     ratio = made[busy] / (3.0 * inputs[busy])
     assert 0.7 < ratio.min() and ratio.max() < 1.3  # a region covered twice would read ≈ 2

@@ -102,7 +102,7 @@ def test_core_box_gets_the_same_points_with_region(ratio, counting):
     assert ca.min() > 0 and np.all(cb[ca > 0] > 0)  # no holes
     da, db = grid_counts(a, core, 0.1), grid_counts(b, core, 0.1)
     # the same density everywhere in the box, up to the random thinning (a cell made twice: +da)
-    assert np.all(np.abs(db - da) <= 4 * np.sqrt(2 * da)) and da.min() > 40
+    assert np.all(np.abs(db - da) <= 4 * np.sqrt(2 * da)) and da.min() > 30  # cells full enough to compare
     assert len(part) < 0.6 * len(full)  # the halo, beyond the cells serving the core, is not made
 
 

@@ -1,4 +1,5 @@
-"""Projection of new points onto the input's local MLS surface (PU-Net's ``refine`` step)."""
+"""Spreading and projection of new points over the input's local MLS surface (PU-Net's
+``spread`` and ``refine`` steps)."""
 from __future__ import annotations
 
 import tracemalloc
@@ -9,12 +10,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, cKDTree
 
 from pcstream import metrics, synth
 from pcstream.upsample import upsample
 from pcstream.upsample import surface
-from pcstream.upsample.surface import BLOCK_BYTES, GAP, REACH, _into_hull, mls_fit, project_to_surface
+from pcstream.upsample.surface import BLOCK_BYTES, GAP, REACH, _into_hull, mls_fit, project_to_surface, spread
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 
@@ -227,3 +228,89 @@ def test_refined_punet_points_lie_closer_to_the_mesh():
     assert metrics.p2f(refined[2048:], mesh).mean < 0.5 * metrics.p2f(raw[2048:], mesh).mean
     gt = synth.poisson_disk(mesh, 8192, seed=0)
     assert metrics.cd(refined, gt) < metrics.cd(raw, gt)
+
+
+
+def bunched_about(xyz: np.ndarray, per_point: int, seed: int) -> np.ndarray:
+    """``per_point`` new points within a tenth of the spacing of each point of ``xyz``: the
+    model's bunching about its inputs, exaggerated."""
+    spacing = np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1])
+    rng = np.random.default_rng(seed)
+    return np.repeat(xyz, per_point, axis=0) + rng.normal(scale=0.1 * spacing, size=(per_point * len(xyz), 3))
+
+
+def nnd_cv_of(xyz: np.ndarray, new: np.ndarray) -> float:
+    return metrics.nnd_cv(np.concatenate([xyz, new]))
+
+
+def even_sphere(n: int, seed: int) -> np.ndarray:
+    """n points of a Fibonacci lattice on the unit sphere (NND-CV ≈ 0.1), randomly rotated."""
+    z = 1 - (2 * np.arange(n) + 1) / n
+    angle = np.pi * (3 - np.sqrt(5)) * np.arange(n)
+    points = np.column_stack([np.sqrt(1 - z * z) * np.cos(angle), np.sqrt(1 - z * z) * np.sin(angle), z])
+    rotation, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return points @ rotation
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 10_000))
+def test_spread_evens_out_points_bunched_on_a_sphere_and_keeps_them_on_it(seed):
+    xyz = even_sphere(1500, seed)
+    new = bunched_about(xyz, 3, seed + 1)
+    spread_out = spread(xyz, new)
+    assert spread_out.shape == new.shape
+    assert nnd_cv_of(xyz, spread_out) < 0.5 * nnd_cv_of(xyz, project_to_surface(xyz, new))
+    assert np.abs(np.linalg.norm(spread_out, axis=1) - 1).max() < 1e-3  # on the quadrics of a unit sphere
+    spacing = np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1])
+    assert cKDTree(xyz).query(spread_out)[0].max() < spacing  # into the gaps, not off into space
+
+
+def test_spread_leaves_an_even_lattice_as_it_is():
+    # inputs on a triangular lattice of spacing a, new points at its edges' midpoints: the
+    # triangular lattice of spacing a/2, ×4 the inputs; each point's 6 neighbours push alike
+    a = 0.05
+    i, j = (g.ravel() for g in np.meshgrid(np.arange(-30, 31), np.arange(-30, 31)))
+    fine = np.column_stack([(i + 0.5 * j) * a / 2, j * np.sqrt(3) / 2 * a / 2, np.zeros(len(i))])
+    coarse = (i % 2 == 0) & (j % 2 == 0)
+    xyz, new = fine[coarse], fine[~coarse]
+    inner = np.linalg.norm(new[:, :2], axis=1) < 0.3  # the rim is pushed inwards, and that travels
+    moved = np.linalg.norm(spread(xyz, new) - new, axis=1)
+    assert moved[inner].max() < 1e-9 * a
+
+
+def test_spread_is_deterministic_and_leaves_the_inputs_alone():
+    xyz = even_sphere(800, 3)
+    before = xyz.copy()
+    new = bunched_about(xyz, 2, 4)
+    a = spread(xyz, new, workers=2)
+    assert a.tobytes() == spread(xyz, new, workers=1).tobytes()
+    np.testing.assert_array_equal(xyz, before)
+
+
+def test_spread_of_twins_and_duplicated_inputs_stays_finite_without_a_warning():
+    xyz = np.repeat(plane(60, 8), 5, axis=0)
+    new = np.repeat(xyz[::5], 4, axis=0)  # each new point four times, on an input repeated five times
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = spread(xyz, new)
+    assert np.isfinite(out).all() and np.abs(out[:, 2]).max() < 1e-9
+
+
+def test_spread_with_no_steps_too_few_inputs_or_no_new_points_changes_nothing():
+    xyz, new = sphere(500, 1), bunched_about(sphere(500, 1), 1, 2)
+    np.testing.assert_array_equal(spread(xyz, new, steps=0), new)
+    np.testing.assert_array_equal(spread(sphere(10), new[:3]), new[:3])
+    assert spread(xyz, np.empty((0, 3))).shape == (0, 3)
+
+
+@pytest.mark.skipif(not MESHES.is_dir(), reason="../shared/data/meshes/pugan-test not present")
+@pytest.mark.parametrize("method", ["poisson", "random"])
+def test_spread_punet_points_are_more_even_and_nearer_the_ground_truth(method):
+    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "fandisk.off")).mesh
+    xyz = synth.sample_input(mesh, 2048, method=method, seed=1)
+    even = upsample(xyz, target_count=8192, threads=2)
+    bunched = upsample(xyz, target_count=8192, threads=2, spread=False)
+    np.testing.assert_array_equal(even[:2048], xyz)
+    gt = synth.poisson_disk(mesh, 8192, seed=0)
+    assert metrics.nnd_cv(even) < 0.8 * metrics.nnd_cv(bunched)
+    assert metrics.cd(even, gt) < metrics.cd(bunched, gt) and metrics.hd(even, gt) < metrics.hd(bunched, gt)

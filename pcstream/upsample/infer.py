@@ -155,7 +155,7 @@ def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, 
 def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = None,
              target_count: int | None = None, device: str = "cpu", weights: PathLikeStr | None = None,
              threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet",
-             refine: bool = True, spacing: float | FloatArray | None = None) -> FloatArray:
+             refine: bool = True, spread: bool = True, spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
     target_count defaults to round(ratio·N). region: (N,) bool, the points whose
@@ -167,9 +167,11 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     number of inference worker threads. device "auto": CUDA when available, else the CPU.
     refine: move the new points along the normal onto the input's local MLS surface
     (:func:`pcstream.upsample.surface.project_to_surface`), each within ``REACH·GAP`` = 2
-    expected spacings of an input point; False gives the model's raw points. spacing: the
-    spacing the inputs may expect (a number, or (N,) per point), default the median
-    nearest-neighbour distance of their distinct points.
+    expected spacings of an input point; False gives the model's raw points. spread (with
+    refine): first relax the new points over that surface into the gaps between the inputs
+    (:func:`pcstream.upsample.surface.spread`); False keeps the model's tangential placement.
+    spacing: the spacing the inputs may expect (a number, or (N,) per point), default the
+    median nearest-neighbour distance of their distinct points.
     """
     up = get_upsampler(model)
     xyz, total, region = _check(xyz, ratio, target_count, threads, memory_mb, region, up)
@@ -188,10 +190,11 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     # fewer outputs than (ratio - 1) per served point when a cell outgrows its patch (e.g. a
     # cloud of one repeated point: one seed, one 256-point patch): the next pass tops up
     new = pick(merged, min(want, (up.ratio - 1) * served, len(merged.own) + len(merged.spare)), seed=seed)
+    del merged  # all the model's outputs: their memory goes before the next pass or the refinement
     if len(new) < want:
         grown = np.concatenate([xyz, new])
         again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model,
-                        refine=False)
+                        refine=False, spread=False)
         if region is None:
             rest = again(grown, target_count=total)
         else:  # a new point is in the region when its nearest input point is
@@ -199,12 +202,14 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
             rest = again(grown, max(1.0, ratio * served / (served + len(new))),
                          region=np.concatenate([region, region[nearest]]))
         new = np.concatenate([new, rest])
-    return project_to_surface(xyz, new, spacing=spacing) if refine else new
+    if not refine:
+        return new
+    return project_to_surface(xyz, new, spacing=spacing, spread=spread, workers=torch.get_num_threads())
 
 
 def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
              weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
-             memory_mb: float = 512.0, model: str = "punet", refine: bool = True,
+             memory_mb: float = 512.0, model: str = "punet", refine: bool = True, spread: bool = True,
              spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (M, 3) float64: the N inputs, then M − N generated.
 
@@ -212,5 +217,5 @@ def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = 
     See :func:`generate` for the options.
     """
     new = generate(xyz, ratio, target_count=target_count, device=device, weights=weights, threads=threads,
-                   seed=seed, memory_mb=memory_mb, model=model, refine=refine, spacing=spacing)
+                   seed=seed, memory_mb=memory_mb, model=model, refine=refine, spread=spread, spacing=spacing)
     return np.concatenate([as_points("xyz", xyz), new])

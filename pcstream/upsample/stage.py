@@ -6,7 +6,8 @@ checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (act
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
 "punet"), refine (true: new points moved onto the input's local MLS surface, each within
 two dataset spacings of an input point, see :func:`pcstream.upsample.generate`; false: the
-model's raw points). The tile's thread
+model's raw points), spread (true: with refine, the new points are first relaxed over that
+surface into the gaps between the inputs; false: the model's placement). The tile's thread
 share is the number of inference workers. torch is imported only when a tile actually runs.
 Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
 not core + halo.
@@ -39,13 +40,16 @@ log = logging.getLogger(__name__)
 DEVICES = ("auto", "cpu", "cuda")
 # The stage's options and their defaults (target_count: met by the engine, never read here).
 DEFAULTS: dict[str, Any] = {"ratio": 4.0, "target_count": None, "weights": None, "device": "cpu", "memory_mb": 512.0,
-                            "seed": 0, "model": "punet", "refine": True}
+                            "seed": 0, "model": "punet", "refine": True,
+                            "spread": True}
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
-# coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB, rounded up. The model's
-# activations are bounded separately by memory_mb.
-BYTES_PER_POINT = 1024.0
+# coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB; then spreading the 3 new
+# points over the surface (each one's anchor frame and quadric, neighbour rows, the tree
+# of inputs and new points, the fits of the inputs): ≈ 0.95 kB (peak RSS of 100 000 points
+# ×4: 567 → 676 MiB, 1.1 kB a point). Rounded up. The model's activations are bounded separately by memory_mb.
+BYTES_PER_POINT = 2048.0
 # Each compute thread runs one inference batch at a time, whatever the tile: its activations
 # (~33 MB), or after inference the projection onto the MLS surface (refine) in ~29 MB blocks.
 THREAD_BYTES = float(max(BATCH_PATCHES * get_upsampler("punet").patch_size * BYTES_PER_PATCH_POINT, BLOCK_BYTES))
@@ -59,6 +63,7 @@ def _check(options: Mapping[str, Any]) -> None:
     if target is not None and "ratio" in options:
         raise InputError("punet: give ratio or target_count, not both")
     require(isinstance(o["refine"], bool), "punet", "refine", "true or false", o["refine"])
+    require(isinstance(o["spread"], bool), "punet", "spread", "true or false", o["spread"])
     require(is_whole(o["seed"]), "punet", "seed", "a whole number", o["seed"])
     device = o["device"]
     require(device in DEVICES or (isinstance(device, str) and device.startswith("cuda:")), "punet", "device",
@@ -85,7 +90,7 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
         return StageResult(generated=np.empty((0, 3), dtype=np.float64))
     new = generate(xyz, float(o["ratio"]), region=ctx.core, device=str(o["device"]), weights=o["weights"],
                    threads=ctx.threads, seed=int(o["seed"]), memory_mb=float(o["memory_mb"]), model=up.name,
-                   refine=o["refine"], spacing=ctx.expected_spacing(xyz))
+                   refine=o["refine"], spread=o["spread"], spacing=ctx.expected_spacing(xyz))
     return StageResult(generated=new)
 
 

@@ -1,10 +1,14 @@
-"""Local MLS quadric surfaces of a point cloud: the fit, and projection of new points onto it.
+"""Local MLS quadric surfaces of a point cloud: the fit, spreading new points over it, and
+projecting them onto it.
 
-The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`) and the
-projection is the last step of :func:`pcstream.upsample.generate`: PU-Net's regressed
+The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`); spreading
+and projection are the last steps of :func:`pcstream.upsample.generate`. PU-Net's regressed
 points scatter about the surface (mean point-to-surface distance ≈ 5 × the naive
 baseline's on the PU-GAN test meshes), and moving each onto the quadric of its nearest
-input point removes most of that scatter while keeping the model's spread over the surface.
+input point removes most of that scatter. They also bunch around the input points (the
+nearest-neighbour spacing's coefficient of variation is ≈ 0.45 where a Poisson-disk
+sample has 0.08): :func:`spread` first relaxes them over the surface, away from their
+nearest neighbours, into the gaps between the inputs.
 Letters: N reference points, M new points, K neighbours.
 """
 from __future__ import annotations
@@ -14,9 +18,10 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pcstream._typing import FloatArray, as_points
+from pcstream._typing import BoolArray, FloatArray, as_points
 
-__all__ = ["LocalFit", "mls_fit", "project_to_surface", "height", "REACH", "SUPPORT", "GAP", "BLOCK_BYTES"]
+__all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "REACH", "SUPPORT", "GAP",
+           "SPREAD_STEPS", "BLOCK_BYTES"]
 
 # New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
 # (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
@@ -50,6 +55,17 @@ SUPPORT = 32
 # inputs' holes to be filled; every new point then lies within REACH·GAP = 2 expected
 # spacings of an input point.
 GAP = 4.0
+# Relaxation steps of spread(), the neighbours each step looks at, how often the neighbour
+# lists are searched again, the push and the step length. On camel, fandisk, star, chair and
+# duck (Poisson inputs, ×4; NND-CV of the output 0.45 unspread): 6 steps of 1.5 give 0.20,
+# 10 of 1.0 0.19, 15 0.19: converged; one search for all steps stalls at 0.48 (the lists go
+# stale as points move past each other), a search every 3 steps matches one every step.
+# A push from neighbours nearer than 1.4 × the mean leaves 0.22, 1.2 0.19.
+SPREAD_STEPS = 6
+_SPREAD_K = 6
+_SPREAD_SEARCH_EVERY = 3
+_SPREAD_PUSH = 1.2
+_SPREAD_STEP = 1.5
 
 
 class LocalFit(NamedTuple):
@@ -108,8 +124,74 @@ def mls_fit(xyz: FloatArray, *, k: int = 16, centres: np.ndarray | None = None,
     return LocalFit(t1, t2, normal, coeffs, 0.5 * spacing)
 
 
+def spread(xyz: FloatArray, new: FloatArray, *, k: int = 16, steps: int = SPREAD_STEPS,
+           workers: int = 1) -> FloatArray:
+    """new: (M, 3) float64 near the surface of ``xyz`` ((N, 3), the same units) → (M, 3)
+    float64 spread evenly over it; the points of ``xyz`` stay where they are.
+
+    Each new point q keeps to the quadric (fitted over k neighbours) of the input point
+    nearest to it at the start, its anchor p: it starts pulled to within p's sampling radius
+    and onto the quadric, and each of ``steps`` steps moves it away from those of its 6
+    nearest points (inputs and new ones) that are nearer than 1.2 × their mean distance, by
+    1.5 × the mean of those shortfalls along their directions, then back to within p's
+    sampling radius and onto the quadric (a quadric extrapolated further, past a sharp edge
+    or a thin wall, leaves the surface). Points bunched around an input move into the gaps;
+    evenly spaced ones stay. :func:`project_to_surface` (``spread=True``) then re-anchors each point to its
+    nearest input and bounds its distance. Deterministic; ``workers`` threads search
+    neighbours.
+    """
+    xyz, new = as_points("xyz", xyz), as_points("new", new)
+    if len(xyz) <= k or len(new) == 0 or steps == 0:
+        return new.copy()
+    return _spread(xyz, new, cKDTree(xyz), k=k, steps=steps, workers=workers)[0]
+
+
+def _spread(xyz: FloatArray, new: FloatArray, tree: cKDTree, *, k: int, steps: int,
+            workers: int) -> tuple[FloatArray, BoolArray, LocalFit]:
+    """:func:`spread`, and the fits it made: (N,) bool, the rows of ``xyz`` fitted, and their
+    :class:`LocalFit` in (N, …) arrays (the other rows undefined)."""
+    _, anchor = tree.query(new, workers=workers)
+    fitted = np.zeros(len(xyz), dtype=bool)
+    n = len(xyz)
+    store = LocalFit(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 6)), np.empty(n))
+    centres = np.unique(anchor)
+    for start in range(0, len(centres), _BLOCK):  # one block's fits at a time: their temporaries are large
+        rows = centres[start:start + _BLOCK]
+        for kept, made in zip(store, mls_fit(xyz, k=k, centres=rows, tree=tree)):
+            kept[rows] = made
+    fitted[centres] = True
+    origin = xyz[anchor]
+    t1, t2, normal, radius = store.t1[anchor], store.t2[anchor], store.normal[anchor], store.radius[anchor]
+    c = store.coeffs[anchor].T.copy()  # (6, M): each coefficient contiguous
+
+    def onto_quadric(rel: FloatArray) -> FloatArray:
+        u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
+        h = c[0] + u * (c[1] + c[3] * u + c[4] * v) + v * (c[2] + c[5] * v)  # height(), without its (M, 6) design
+        return origin + u[:, None] * t1 + v[:, None] * t2 + h[:, None] * normal
+
+    points = onto_quadric(_shorten(new - origin, radius))
+    for step in range(steps):
+        everything = np.concatenate([xyz, points])
+        if step % _SPREAD_SEARCH_EVERY == 0:
+            # an unbalanced tree builds in ~half the time and answers as fast for these queries
+            _, near = cKDTree(everything, balanced_tree=False, compact_nodes=False).query(
+                points, k=_SPREAD_K + 1, workers=workers)
+            near = near[:, 1:]  # itself first (a duplicate's twin may come first: both are pushed alike)
+        move = np.empty_like(points)
+        for start in range(0, len(points), _BLOCK):  # (block, K, 3) temporaries, whatever M
+            rows = slice(start, start + _BLOCK)
+            away = points[rows, None] - everything[near[rows]]
+            dist = np.sqrt(np.einsum("nkd,nkd->nk", away, away))
+            short = np.maximum(0.0, _SPREAD_PUSH * dist.mean(axis=1, keepdims=True) - dist)
+            push = np.divide(short, dist, out=np.zeros_like(dist), where=dist > 0)  # a twin pushes nothing
+            move[rows] = np.einsum("nk,nkd->nd", push, away)
+        points = onto_quadric(_shorten(points + _SPREAD_STEP / _SPREAD_K * move - origin, radius))
+    return points, fitted, store
+
+
 def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH,
-                       support: int = SUPPORT, spacing: float | FloatArray | None = None) -> FloatArray:
+                       support: int = SUPPORT, spacing: float | FloatArray | None = None, spread: bool = False,
+                       workers: int = 1) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
     same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
     (capped at ``GAP`` times ``spacing``: the spacing a point may expect, a number or (N,)
@@ -128,7 +210,9 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     instead put every such point of a rim vertex p onto p itself). A hull of twice the fit's
     k spans the holes of randomly sampled inputs, where a point moving into the hole fills
     it usefully.
-    Otherwise the tangential position is the model's. Returned unchanged when N ≤ k.
+    Otherwise the tangential position is the model's. With ``spread``, the new points are
+    first spread over the surface (:func:`spread`, its fits reused here; ``workers`` threads
+    search its neighbours). Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if support < 0:
@@ -141,6 +225,9 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         spacing = reference_spacing(xyz)
     expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (len(xyz),))
     tree = cKDTree(xyz)
+    fitted = np.zeros(len(xyz), dtype=bool)
+    if spread:
+        new, fitted, store = _spread(xyz, new, tree, k=k, steps=SPREAD_STEPS, workers=workers)
     out = np.empty_like(new)
     for start in range(0, len(new), _BLOCK):
         block = new[start:start + _BLOCK]
@@ -148,7 +235,14 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         centres, row = np.unique(nearest, return_inverse=True)
         at = xyz[centres]
         dist, idx = tree.query(at, k=min(max(k, support), len(xyz) - 1) + 1)  # fit and hull
-        fit = mls_fit(xyz, k=k, centres=centres, query=(dist, idx))
+        missing = ~fitted[centres]
+        if missing.all():
+            fit = mls_fit(xyz, k=k, centres=centres, query=(dist, idx))
+        else:
+            fit = LocalFit(*(kept[centres] for kept in store))
+            for kept, made in zip(fit, mls_fit(xyz, k=k, centres=centres[missing],
+                                               query=(dist[missing], idx[missing]))):
+                kept[missing] = made
         anchor = xyz[nearest]
         rel = block - anchor
         limit = np.minimum(fit.radius[row], 0.5 * GAP * expected[nearest])
