@@ -15,9 +15,11 @@ output = 8 192 points. ``--ratio 16``: ground truth and output 32 768 points (wr
   patches, Voronoi merge, the 2 048 inputs kept plus 6 144 generated points, relaxed over
   the inputs' local MLS quadrics into the gaps between them (``spread``), then each pulled
   to within s/2 of its nearest input (s its local spacing, capped at 4 median spacings),
-  kept inside the hull of that input's 32 nearest in its tangent plane and moved along the
-  normal onto that input's MLS quadric (``refine``, the move clipped to s/2);
-- ``punet-unspread``: the same without ``spread``: the model's tangential placement;
+  kept inside the hull of that input's 32 nearest in its tangent plane, moved along the
+  normal onto that input's MLS quadric (``refine``, the move clipped to s/2) and last
+  settled onto a quadric fitted about the point itself (the move clipped to s/20);
+- ``punet-unspread``: the same without ``spread`` (and its settling): the model's
+  tangential placement;
 - ``punet-raw``: the same without ``refine``: the model's own points;
 - ``punet-pugan``: the same weights through PU-GAN's own test pipeline (``pc_prediction``):
   3N/256 = 24 FPS seeds, 256-NN patches, all 24 × 1 024 outputs pooled, FPS down to 8 192.

@@ -27,6 +27,7 @@ from typing import Any
 from pcstream import __version__
 from pcstream.cli_engine import add_engine_options, run_options_from
 from pcstream.errors import InputError, Interrupted, PcstreamError, describe_os_error
+from pcstream.files import in_uninterruptible
 
 __all__ = ["main"]
 
@@ -433,10 +434,11 @@ def _stop(signum: int, frame: Any) -> None:
 
 
 def _unsafe_to_interrupt() -> bool:
-    """Whether scipy's cKDTree is running queries in threads of its own (``workers > 1``): it
-    joins them from this thread, and an exception raised in that join frees the arrays they
-    are still writing into (a segmentation fault)."""
-    return any(getattr(getattr(t, "_target", None), "__module__", None) == "scipy.spatial._ckdtree"
+    """Whether this thread is in a :func:`pcstream.files.uninterruptible` section (taking or
+    releasing a lock), or scipy's cKDTree is running queries in threads of its own
+    (``workers > 1``): it joins them from this thread, and an exception raised in that join
+    frees the arrays they are still writing into (a segmentation fault)."""
+    return in_uninterruptible() or any(getattr(getattr(t, "_target", None), "__module__", None) == "scipy.spatial._ckdtree"
                for t in threading.enumerate())
 
 

@@ -30,7 +30,26 @@ from pcstream.errors import InputError, ProcessingError, describe_os_error
 
 __all__ = ["create_temporary", "replacing", "temporaries", "Lock", "same_file", "refuse_input", "check_output_file",
            "check_parent",
-           "TEMP_SUFFIX", "LOCK_SUFFIX"]
+           "TEMP_SUFFIX", "LOCK_SUFFIX", "uninterruptible", "in_uninterruptible"]
+
+_uninterruptible = [0]  # how many uninterruptible sections the main thread is in
+
+
+@contextmanager
+def uninterruptible() -> Iterator[None]:
+    """A section a stop signal must not cut in two (a lock file made but not yet held, held
+    but not yet recorded): the CLI defers a signal that arrives inside it until it ends."""
+    _uninterruptible[0] += 1
+    try:
+        yield
+    finally:
+        _uninterruptible[0] -= 1
+
+
+def in_uninterruptible() -> bool:
+    """Whether the main thread is inside :func:`uninterruptible`."""
+    return _uninterruptible[0] > 0
+
 
 log = logging.getLogger("pcstream")
 
@@ -147,6 +166,10 @@ class Lock:
         self._fd: int | None = None
 
     def acquire(self) -> "Lock":
+        with uninterruptible():  # a stop between making the file and holding it would leave it behind
+            return self._acquire()
+
+    def _acquire(self) -> "Lock":
         while self._fd is None:
             fd, created = self._open()
             try:
@@ -213,11 +236,12 @@ class Lock:
     def release(self) -> None:
         if self._fd is None:
             return
-        try:
-            self.path.unlink(missing_ok=True)
-        finally:
-            os.close(self._fd)
-            self._fd = None
+        with uninterruptible():
+            try:
+                self.path.unlink(missing_ok=True)
+            finally:
+                os.close(self._fd)
+                self._fd = None
 
     def __enter__(self) -> "Lock":
         return self.acquire()

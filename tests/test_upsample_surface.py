@@ -55,14 +55,14 @@ def test_far_strays_are_pulled_into_their_nearest_points_cell():
 
 
 @settings(max_examples=15, deadline=None)
-@given(st.integers(0, 10_000), st.floats(0.2, 0.8), st.floats(0.0, 3.0))
-def test_no_projected_point_ends_beyond_reach_of_its_nearest_input(seed, reach, spread):
+@given(st.integers(0, 10_000), st.floats(0.2, 0.8), st.floats(0.0, 3.0), st.booleans())
+def test_no_projected_point_ends_beyond_reach_of_its_nearest_input(seed, reach, spread, settle):
     rng = np.random.default_rng(seed)
     xyz = np.vstack([plane(300, seed), plane(300, seed + 1) + [0.0, 0.0, 0.02]])  # a thin wall: two faces
     fit = mls_fit(xyz)
     new = xyz[rng.integers(600, size=400)] + rng.normal(scale=spread * fit.radius.mean(), size=(400, 3))
     nearest = np.argmin(np.linalg.norm(new[:, None] - xyz[None], axis=2), axis=1)
-    out = project_to_surface(xyz, new, reach=reach)
+    out = project_to_surface(xyz, new, reach=reach, settle=settle)
     assert (np.linalg.norm(out - xyz[nearest], axis=1) <= reach * 2 * fit.radius[nearest] * (1 + 1e-9)).all()
 
 
@@ -95,6 +95,9 @@ def test_points_about_an_isolated_input_stay_within_gap_expected_spacings_of_it(
     wide[lone] = 0.1
     out = project_to_surface(xyz, new, spacing=wide)
     assert np.linalg.norm(out - xyz[lone], axis=1).max() <= REACH * GAP * 0.1 * (1 + 1e-9)
+    # spread and settled (the default of upsample): within the bound of whichever input is nearest
+    out = project_to_surface(xyz, new, spread=True)
+    assert cKDTree(xyz).query(out)[0].max() <= REACH * GAP * reference * (1 + 1e-9)
 
 
 def test_support_brings_back_what_left_the_rim_and_keeps_what_stays_within():
@@ -186,13 +189,14 @@ def test_the_exact_hull_search_gives_the_same_points_in_any_row_chunks(monkeypat
     np.testing.assert_array_equal(project_to_surface(xyz, new), whole)
 
 
-def test_a_projection_block_stays_within_block_bytes_when_every_offset_leaves_its_hull():
+@pytest.mark.parametrize("settle", [False, True])
+def test_a_projection_block_stays_within_block_bytes_when_every_offset_leaves_its_hull(settle):
     xyz = thin_curve(20_000, 0)
     rng = np.random.default_rng(0)
     new = xyz[rng.integers(len(xyz), size=surface._BLOCK)] + rng.normal(scale=2e-3, size=(surface._BLOCK, 3))
     tracemalloc.start()
     try:
-        project_to_surface(xyz, new)
+        project_to_surface(xyz, new, settle=settle)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -314,3 +318,25 @@ def test_spread_punet_points_are_more_even_and_nearer_the_ground_truth(method):
     gt = synth.poisson_disk(mesh, 8192, seed=0)
     assert metrics.nnd_cv(even) < 0.8 * metrics.nnd_cv(bunched)
     assert metrics.cd(even, gt) < metrics.cd(bunched, gt) and metrics.hd(even, gt) < metrics.hd(bunched, gt)
+
+
+def test_settling_keeps_points_on_a_plane_and_on_a_sphere():
+    xyz = plane(600, 9)
+    new = xyz[:200] + np.column_stack([np.random.default_rng(9).uniform(-0.01, 0.01, (200, 2)), np.zeros(200)])
+    assert np.abs(project_to_surface(xyz, new, settle=True)[:, 2]).max() < 1e-9
+    ball = even_sphere(2000, 10)
+    near_ball = bunched_about(ball, 1, 11)
+    settled = project_to_surface(ball, near_ball, settle=True)
+    assert np.abs(np.linalg.norm(settled, axis=1) - 1).max() < 1e-4
+
+
+@pytest.mark.skipif(not MESHES.is_dir(), reason="../shared/data/meshes/pugan-test not present")
+def test_settled_spread_points_lie_closer_to_the_mesh():
+    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "chair.off")).mesh  # thin parts: the far side must not pull
+    xyz = synth.sample_input(mesh, 2048, method="poisson", seed=1)
+    raw = upsample(xyz, target_count=8192, threads=2, refine=False)[2048:]
+    spread_only = project_to_surface(xyz, raw, spread=True, settle=False)
+    settled = project_to_surface(xyz, raw, spread=True)
+    assert metrics.p2f(settled, mesh).mean < 0.9 * metrics.p2f(spread_only, mesh).mean
+    gt = synth.poisson_disk(mesh, 8192, seed=0)
+    assert metrics.cd(np.concatenate([xyz, settled]), gt) <= metrics.cd(np.concatenate([xyz, spread_only]), gt)

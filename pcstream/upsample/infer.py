@@ -169,7 +169,8 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     (:func:`pcstream.upsample.surface.project_to_surface`), each within ``REACH·GAP`` = 2
     expected spacings of an input point; False gives the model's raw points. spread (with
     refine): first relax the new points over that surface into the gaps between the inputs
-    (:func:`pcstream.upsample.surface.spread`); False keeps the model's tangential placement.
+    (:func:`pcstream.upsample.surface.spread`) and last settle each onto a quadric fitted
+    about itself; False keeps the model's tangential placement and the anchors' quadrics.
     spacing: the spacing the inputs may expect (a number, or (N,) per point), default the
     median nearest-neighbour distance of their distinct points.
     """

@@ -7,7 +7,8 @@ the inference batches in flight, default 512), seed (0), model (a registered ups
 "punet"), refine (true: new points moved onto the input's local MLS surface, each within
 two dataset spacings of an input point, see :func:`pcstream.upsample.generate`; false: the
 model's raw points), spread (true: with refine, the new points are first relaxed over that
-surface into the gaps between the inputs; false: the model's placement). The tile's thread
+surface into the gaps between the inputs, and last settled onto quadrics fitted about
+each; false: the model's placement on its anchor's quadric). The tile's thread
 share is the number of inference workers. torch is imported only when a tile actually runs.
 Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
 not core + halo.
@@ -48,7 +49,7 @@ HALO_SPACINGS = 16.0
 # coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB; then spreading the 3 new
 # points over the surface (each one's anchor frame and quadric, neighbour rows, the tree
 # of inputs and new points, the fits of the inputs): ≈ 0.95 kB (peak RSS of 100 000 points
-# ×4: 567 → 676 MiB, 1.1 kB a point). Rounded up. The model's activations are bounded separately by memory_mb.
+# ×4: 610 → 674 MiB). Rounded up. The model's activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 2048.0
 # Each compute thread runs one inference batch at a time, whatever the tile: its activations
 # (~33 MB), or after inference the projection onto the MLS surface (refine) in ~29 MB blocks.

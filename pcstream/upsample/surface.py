@@ -13,12 +13,16 @@ Letters: N reference points, M new points, K neighbours.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import BoolArray, FloatArray, as_points
+
+T = TypeVar("T")
 
 __all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "REACH", "SUPPORT", "GAP",
            "SPREAD_STEPS", "BLOCK_BYTES"]
@@ -66,6 +70,19 @@ _SPREAD_K = 6
 _SPREAD_SEARCH_EVERY = 3
 _SPREAD_PUSH = 1.2
 _SPREAD_STEP = 1.5
+# The last settling move of project_to_surface: a quadric fitted about the new point itself
+# (k-NN, Gaussian weights of width _SETTLE_WIDTH·s), each neighbour weighted down by its
+# distance from the anchor's quadric (Gaussian, _SETTLE_RESIDUAL·s: the far side of a thin
+# wall, the other face at a sharp edge), the move clipped to _SETTLE_CLIP·s. An anchor's
+# quadric extrapolated to the middle between inputs, where spread puts points, is its least
+# accurate part. On camel, fandisk, star, chair, duck, elk and m32 (Poisson inputs, ×4)
+# it lowered P2F from 1.20 to 1.03 ×1e-3 (widths 1.0–1.25 alike; a residual width of 0.05
+# weighs too few neighbours, 0.2 or none lets chair's far walls pull). The clip trades P2F
+# for HD: 0.1 gave P2F 0.97 but moved one point off m32's surface (HD 2.66 → 3.23 ×1e-2,
+# naive's 2.97), 0.05 moves it to 2.88.
+_SETTLE_WIDTH = 1.0
+_SETTLE_RESIDUAL = 0.1
+_SETTLE_CLIP = 0.05
 
 
 class LocalFit(NamedTuple):
@@ -155,10 +172,13 @@ def _spread(xyz: FloatArray, new: FloatArray, tree: cKDTree, *, k: int, steps: i
     n = len(xyz)
     store = LocalFit(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 6)), np.empty(n))
     centres = np.unique(anchor)
-    for start in range(0, len(centres), _BLOCK):  # one block's fits at a time: their temporaries are large
+
+    def fit_block(start: int) -> None:  # one block's fits at a time: their temporaries are large
         rows = centres[start:start + _BLOCK]
         for kept, made in zip(store, mls_fit(xyz, k=k, centres=rows, tree=tree)):
             kept[rows] = made
+
+    _in_blocks(fit_block, len(centres), workers)
     fitted[centres] = True
     origin = xyz[anchor]
     t1, t2, normal, radius = store.t1[anchor], store.t2[anchor], store.normal[anchor], store.radius[anchor]
@@ -178,20 +198,23 @@ def _spread(xyz: FloatArray, new: FloatArray, tree: cKDTree, *, k: int, steps: i
                 points, k=_SPREAD_K + 1, workers=workers)
             near = near[:, 1:]  # itself first (a duplicate's twin may come first: both are pushed alike)
         move = np.empty_like(points)
-        for start in range(0, len(points), _BLOCK):  # (block, K, 3) temporaries, whatever M
-            rows = slice(start, start + _BLOCK)
-            away = points[rows, None] - everything[near[rows]]
+
+        def push_block(start: int) -> None:  # (block, K, 3) temporaries, whatever M
+            block = slice(start, start + _BLOCK)
+            away = points[block, None] - everything[near[block]]
             dist = np.sqrt(np.einsum("nkd,nkd->nk", away, away))
             short = np.maximum(0.0, _SPREAD_PUSH * dist.mean(axis=1, keepdims=True) - dist)
             push = np.divide(short, dist, out=np.zeros_like(dist), where=dist > 0)  # a twin pushes nothing
-            move[rows] = np.einsum("nk,nkd->nd", push, away)
+            move[block] = np.einsum("nk,nkd->nd", push, away)
+
+        _in_blocks(push_block, len(points), workers)
         points = onto_quadric(_shorten(points + _SPREAD_STEP / _SPREAD_K * move - origin, radius))
     return points, fitted, store
 
 
 def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: float = REACH,
                        support: int = SUPPORT, spacing: float | FloatArray | None = None, spread: bool = False,
-                       workers: int = 1) -> FloatArray:
+                       settle: bool | None = None, workers: int = 1) -> FloatArray:
     """new: (M, 3) float64 → (M, 3) float64 on the local MLS surface of ``xyz`` ((N, 3), the
     same units). Each new point q, with p its nearest point of ``xyz``, s p's local spacing
     (capped at ``GAP`` times ``spacing``: the spacing a point may expect, a number or (N,)
@@ -212,7 +235,11 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     it usefully.
     Otherwise the tangential position is the model's. With ``spread``, the new points are
     first spread over the surface (:func:`spread`, its fits reused here; ``workers`` threads
-    search its neighbours). Returned unchanged when N ≤ k.
+    search its neighbours). With ``settle`` (default: as ``spread``), each projected point
+    last moves along the normal onto a quadric fitted about itself, its neighbours weighted
+    by their distance from it and from p's quadric, the move clipped to s/20 (p's
+    quadric is least accurate midway between inputs, where spread puts points), and is held
+    within ``reach``·s of p. Returned unchanged when N ≤ k.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if support < 0:
@@ -224,12 +251,13 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
 
         spacing = reference_spacing(xyz)
     expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (len(xyz),))
+    settle = spread if settle is None else settle
     tree = cKDTree(xyz)
     fitted = np.zeros(len(xyz), dtype=bool)
     if spread:
         new, fitted, store = _spread(xyz, new, tree, k=k, steps=SPREAD_STEPS, workers=workers)
-    out = np.empty_like(new)
-    for start in range(0, len(new), _BLOCK):
+
+    def project_block(start: int) -> FloatArray:
         block = new[start:start + _BLOCK]
         _, nearest = tree.query(block)
         centres, row = np.unique(nearest, return_inverse=True)
@@ -256,9 +284,53 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
             rel += (inside_u - u)[:, None] * t1 + (inside_v - v)[:, None] * t2
             u, v = inside_u, inside_v
         move = height(fit, row, u, v) - np.einsum("nd,nd->n", rel, normal)
-        moved = rel + np.clip(move, -limit, limit)[:, None] * normal
-        out[start:start + _BLOCK] = anchor + _shorten(moved, 2 * reach * limit)
-    return out
+        moved = _shorten(rel + np.clip(move, -limit, limit)[:, None] * normal, 2 * reach * limit)
+        if settle:  # in quarter blocks: the projection's own arrays are still held
+            for part in range(0, len(block), _BLOCK // 4):
+                rows = slice(part, part + _BLOCK // 4)
+                settled = _settle(xyz, tree, anchor[rows] + moved[rows], fit, row[rows], nearest[rows], k)
+                moved[rows] = _shorten(settled - anchor[rows], 2 * reach * limit[rows])
+        return anchor + moved
+
+    return np.concatenate(_in_blocks(project_block, len(new), workers))
+
+
+def _in_blocks(fn: Callable[[int], T], count: int, workers: int) -> list[T]:
+    """``fn(start)`` for the starts of ``count`` rows in ``_BLOCK``-row blocks, in order, on
+    ``workers`` threads (the blocks are independent; numpy and the k-d trees release the GIL)."""
+    starts = range(0, count, _BLOCK)
+    if workers > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            return list(pool.map(fn, starts))
+    return [fn(start) for start in starts]
+
+
+def _settle(xyz: FloatArray, tree: cKDTree, points: FloatArray, fit: LocalFit, row: np.ndarray,
+            nearest: np.ndarray, k: int) -> FloatArray:
+    """(M, 3) ``points`` on the quadrics of their anchors (``xyz[nearest]``, fits ``fit[row]``)
+    moved along the normal onto a quadric fitted about each point itself (see _SETTLE_WIDTH)."""
+    s = 2 * fit.radius[row]
+    dist, idx = tree.query(points, k=k)
+    rel = xyz[idx] - points[:, None]
+    from_anchor = xyz[idx] - xyz[nearest][:, None]
+    au = np.einsum("nkd,nd->nk", from_anchor, fit.t1[row])
+    av = np.einsum("nkd,nd->nk", from_anchor, fit.t2[row])
+    c = fit.coeffs[row].T[..., None]  # (6, M, 1)
+    residual = np.einsum("nkd,nd->nk", from_anchor, fit.normal[row]) - (
+        c[0] + au * (c[1] + c[3] * au + c[4] * av) + av * (c[2] + c[5] * av))  # height(), per neighbour
+    tiny = np.finfo(np.float64).tiny
+    width = np.maximum(s, tiny)[:, None]
+    w = np.exp(-np.minimum(dist / (_SETTLE_WIDTH * width), 30.0) ** 2
+               - np.minimum(np.abs(residual) / (_SETTLE_RESIDUAL * width), 30.0) ** 2)
+    w = np.maximum(w, tiny)  # all neighbours weighted 0 (a degenerate patch): the plain mean
+    t1, t2, normal = fit.t1[row], fit.t2[row], fit.normal[row]  # the anchor's frame, half a spacing away
+    a = _design(np.einsum("nkd,nd->nk", rel, t1), np.einsum("nkd,nd->nk", rel, t2))
+    weighted = (a * w[..., None]).transpose(0, 2, 1)  # (M, 6, K): batched products, not a 3-operand einsum
+    lhs = weighted @ a
+    lhs += 1e-12 * np.trace(lhs, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+    rhs = weighted @ np.einsum("nkd,nd->nk", rel, normal)[..., None]
+    lift = np.linalg.solve(lhs, rhs)[:, 0, 0]  # the quadric's height at the point itself
+    return points + np.clip(lift, -_SETTLE_CLIP * s, _SETTLE_CLIP * s)[:, None] * normal
 
 
 def _into_hull(a_u: FloatArray, a_v: FloatArray, u: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:

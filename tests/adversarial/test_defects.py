@@ -347,3 +347,34 @@ def test_las_to_las_says_when_it_recounts_the_returns(adversarial: ModuleType, t
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["convert", str(adversarial.DATA / "las" / "epsg_4326.las"), "-o", str(tmp_path / "o.las")]) == 0
     assert "point counts by return [5380] differ from its records' [0]" in capsys.readouterr().err
+
+
+def test_a_stop_signal_while_a_lock_is_taken_waits_until_it_is_held_and_then_frees_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # SIGTERM landing between making the lock file and holding it left the file behind
+    import pcstream.cli as cli
+    from pcstream.errors import Interrupted
+
+    target = tmp_path / "out.laz"
+    claim = Lock._claim
+
+    def signalled_claim(self: Lock) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler runs now, inside the section
+        assert self.path.exists()
+        claim(self)
+
+    monkeypatch.setattr(Lock, "_claim", signalled_claim)
+    monkeypatch.setattr(cli, "_received", [])
+    monkeypatch.setattr(cli, "_deferred", [])
+    previous = signal.signal(signal.SIGTERM, cli._stop)
+    held = []
+    try:
+        with pytest.raises(Interrupted):
+            with Lock(target) as lock:
+                held.append(lock.path.exists())
+                for _ in range(500):  # the deferred signal arrives here, once the lock is held
+                    time.sleep(0.01)
+                held.append("not stopped")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert held == [True] and list(tmp_path.iterdir()) == []
