@@ -61,10 +61,12 @@ SUPPORT = 32
 GAP = 4.0
 # Relaxation steps of spread(), the neighbours each step looks at, how often the neighbour
 # lists are searched again, the push and the step length. On camel, fandisk, star, chair and
-# duck (Poisson inputs, ×4; NND-CV of the output 0.45 unspread): 6 steps of 1.5 give 0.20,
-# 10 of 1.0 0.19, 15 0.19: converged; one search for all steps stalls at 0.48 (the lists go
-# stale as points move past each other), a search every 3 steps matches one every step.
-# A push from neighbours nearer than 1.4 × the mean leaves 0.22, 1.2 0.19.
+# duck (Poisson inputs, ×4; NND-CV of the output 0.45 unspread), before each step kept
+# points within their anchor's radius: 6 steps of 1.5 gave 0.20, 10 of 1.0 0.19, 15 0.19:
+# converged; one search for all steps stalls at 0.48 (the lists go stale as points move past
+# each other), a search every 3 steps matches one every step; a push from neighbours nearer
+# than 1.4 × the mean leaves 0.22, 1.2 0.19. The radius bound then gave 0.18 (and kept a
+# point on m32 from leaving a rim: HD 3.40 → 2.66 ×1e-2).
 SPREAD_STEPS = 6
 _SPREAD_K = 6
 _SPREAD_SEARCH_EVERY = 3
@@ -153,9 +155,9 @@ def spread(xyz: FloatArray, new: FloatArray, *, k: int = 16, steps: int = SPREAD
     1.5 × the mean of those shortfalls along their directions, then back to within p's
     sampling radius and onto the quadric (a quadric extrapolated further, past a sharp edge
     or a thin wall, leaves the surface). Points bunched around an input move into the gaps;
-    evenly spaced ones stay. :func:`project_to_surface` (``spread=True``) then re-anchors each point to its
-    nearest input and bounds its distance. Deterministic; ``workers`` threads search
-    neighbours.
+    evenly spaced ones stay. :func:`project_to_surface` (``spread=True``) then re-anchors
+    each point to its nearest input and bounds its distance. Deterministic; ``workers``
+    threads share the work.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if len(xyz) <= k or len(new) == 0 or steps == 0:
