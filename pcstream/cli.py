@@ -438,8 +438,9 @@ def _unsafe_to_interrupt() -> bool:
     releasing a lock), or scipy's cKDTree is running queries in threads of its own
     (``workers > 1``): it joins them from this thread, and an exception raised in that join
     frees the arrays they are still writing into (a segmentation fault)."""
-    return in_uninterruptible() or any(getattr(getattr(t, "_target", None), "__module__", None) == "scipy.spatial._ckdtree"
-               for t in threading.enumerate())
+    return in_uninterruptible() or any(
+        getattr(getattr(t, "_target", None), "__module__", None) == "scipy.spatial._ckdtree"
+        for t in threading.enumerate())
 
 
 def _redeliver(signum: int) -> None:

@@ -195,7 +195,7 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     if len(new) < want:
         grown = np.concatenate([xyz, new])
         again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model,
-                        refine=False, spread=False)
+                        refine=False)
         if region is None:
             rest = again(grown, target_count=total)
         else:  # a new point is in the region when its nearest input point is

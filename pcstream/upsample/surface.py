@@ -103,6 +103,12 @@ def _design(u: FloatArray, v: FloatArray) -> FloatArray:
     return np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
 
 
+def _height_of(c: FloatArray, u: FloatArray, v: FloatArray) -> FloatArray:
+    """The quadric height at tangent coordinates ``u, v`` for coefficients ``c``: (6, …), each
+    broadcast against ``u``: :func:`height` without its (M, 6) design, for the hot loops."""
+    return c[0] + u * (c[1] + c[3] * u + c[4] * v) + v * (c[2] + c[5] * v)
+
+
 def height(fit: LocalFit, rows: np.ndarray, u: FloatArray, v: FloatArray) -> FloatArray:
     """(M,) quadric height h(u, v) of fits ``rows`` ((M,) int) at tangent coordinates (M,) u, v."""
     return np.einsum("ni,ni->n", _design(u, v), fit.coeffs[rows])
@@ -188,8 +194,7 @@ def _spread(xyz: FloatArray, new: FloatArray, tree: cKDTree, *, k: int, steps: i
 
     def onto_quadric(rel: FloatArray) -> FloatArray:
         u, v = np.einsum("nd,nd->n", rel, t1), np.einsum("nd,nd->n", rel, t2)
-        h = c[0] + u * (c[1] + c[3] * u + c[4] * v) + v * (c[2] + c[5] * v)  # height(), without its (M, 6) design
-        return origin + u[:, None] * t1 + v[:, None] * t2 + h[:, None] * normal
+        return origin + u[:, None] * t1 + v[:, None] * t2 + _height_of(c, u, v)[:, None] * normal
 
     points = onto_quadric(_shorten(new - origin, radius))
     for step in range(steps):
@@ -317,9 +322,8 @@ def _settle(xyz: FloatArray, tree: cKDTree, points: FloatArray, fit: LocalFit, r
     from_anchor = xyz[idx] - xyz[nearest][:, None]
     au = np.einsum("nkd,nd->nk", from_anchor, fit.t1[row])
     av = np.einsum("nkd,nd->nk", from_anchor, fit.t2[row])
-    c = fit.coeffs[row].T[..., None]  # (6, M, 1)
-    residual = np.einsum("nkd,nd->nk", from_anchor, fit.normal[row]) - (
-        c[0] + au * (c[1] + c[3] * au + c[4] * av) + av * (c[2] + c[5] * av))  # height(), per neighbour
+    quadric = _height_of(fit.coeffs[row].T[..., None], au, av)  # the anchor's, under each neighbour
+    residual = np.einsum("nkd,nd->nk", from_anchor, fit.normal[row]) - quadric
     tiny = np.finfo(np.float64).tiny
     width = np.maximum(s, tiny)[:, None]
     w = np.exp(-np.minimum(dist / (_SETTLE_WIDTH * width), 30.0) ** 2
