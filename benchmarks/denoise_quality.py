@@ -50,9 +50,9 @@ from typing import Any, TypeVar
 import numpy as np
 
 from pcstream import metrics, synth
-from pcstream.denoise import tpdn as tpdn_module
-from pcstream.denoise.outliers import radius_outlier, sor
-from pcstream.denoise.tpdn import denoise, reference_spacing
+from pcstream.denoising import tpdn as tpdn_module
+from pcstream.denoising.outliers import radius_outlier, sor
+from pcstream.denoising.tpdn import denoise, reference_spacing
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "pugan-test"

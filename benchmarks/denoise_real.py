@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 
 from _common import save_figure
-from pcstream.denoise import tpdn as tpdn_module
-from pcstream.denoise.explain import write_explanation
-from pcstream.denoise.normals import knn
-from pcstream.denoise.outliers import sor
-from pcstream.denoise.tpdn import denoise
+from pcstream.denoising import tpdn as tpdn_module
+from pcstream.denoising.explain import write_explanation
+from pcstream.denoising.normals import knn
+from pcstream.denoising.outliers import sor
+from pcstream.denoising.tpdn import denoise
 from pcstream.io import read
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

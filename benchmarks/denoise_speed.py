@@ -26,9 +26,9 @@ import numpy as np
 from _common import require_quiet_machine, save
 
 from pcstream import synth
-from pcstream.denoise.normals import knn, spatial_order
-from pcstream.denoise.threshold import fit_thresholds
-from pcstream.denoise.tpdn import analyse, analysis_histograms, denoise
+from pcstream.denoising.normals import knn, spatial_order
+from pcstream.denoising.threshold import fit_thresholds
+from pcstream.denoising.tpdn import analyse, analysis_histograms, denoise
 
 MESH = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test" / "camel.off"
 
@@ -69,7 +69,7 @@ def time_fit(xyz: np.ndarray, threads: int, runs: int = 21) -> tuple[float, list
     (angle, size) fits fell back to mode + 2 MAD (no inflection point)."""
     stat = analysis_histograms(analyse(xyz, threads=threads))
     seconds = []
-    threshold_log = logging.getLogger("pcstream.denoise.threshold")
+    threshold_log = logging.getLogger("pcstream.denoising.threshold")
     level = threshold_log.level
     threshold_log.setLevel(logging.ERROR)  # a fallback warns on every run
     try:

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pcstream.denoise.normals import knn
-from pcstream.denoise.triangulate import corner_cosines, count_edge_uses, triangulate
+from pcstream.denoising.normals import knn
+from pcstream.denoising.triangulate import corner_cosines, count_edge_uses, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"

@@ -48,13 +48,13 @@ from scipy.spatial import cKDTree
 from _common import RESULTS, save
 from _peers import available, median_spacing, pcl_factor, pcl_mls
 from pcstream import metrics, synth
-from pcstream.denoise.outliers import sor
-from pcstream.denoise.smooth import smooth
-from pcstream.denoise.tpdn import denoise
+from pcstream.denoising.outliers import sor
+from pcstream.denoising.smooth import smooth
+from pcstream.denoising.tpdn import denoise
 from pcstream.meshio import Mesh, load_mesh
 from pcstream.reconstruct import poisson_mesh
-from pcstream.upsample import upsample
-from pcstream.upsample.baselines import naive_interpolate
+from pcstream.upsampling import upsample
+from pcstream.upsampling.baselines import naive_interpolate
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "pugan-test"

@@ -36,8 +36,8 @@ from _common import save, save_figure, table
 from _peers import available, median_spacing, pcl_factor, pcl_mls
 from denoise_real import BAND, dominant_plane, rms
 from pcstream import metrics
-from pcstream.denoise.smooth import smooth
-from pcstream.denoise.tpdn import denoise
+from pcstream.denoising.smooth import smooth
+from pcstream.denoising.tpdn import denoise
 from pcstream.io import read
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -22,7 +22,7 @@ import numpy as np
 
 from _common import require_quiet_machine, save, table
 from _peers import available, median_spacing, pcl_factor, write_pcd
-from pcstream.denoise.smooth import smooth
+from pcstream.denoising.smooth import smooth
 from pcstream.io import read
 
 LAS = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "autzen_trim.laz"

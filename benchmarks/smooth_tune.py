@@ -33,7 +33,7 @@ import numpy as np
 from _common import save, table
 from _peers import available, median_spacing, pcl_mls
 from pcstream import metrics, synth
-import pcstream.denoise.smooth as smoothing
+import pcstream.denoising.smooth as smoothing
 from pcstream.meshio import load_mesh
 from pcstream.parts import procedural_parts
 

@@ -7,8 +7,8 @@ output = 8 192 points. ``--ratio 16``: ground truth and output 32 768 points (wr
 ``upsample_quality_x16.json``; the published rows are ×4 only). Methods:
 
 - ``input``: the 2 048 inputs, not upsampled (reference; CD/HD against the 8 192 GT);
-- ``naive``: :func:`pcstream.upsample.baselines.naive_interpolate` (segments to 6-NN);
-- ``mls``: :func:`pcstream.upsample.baselines.mls_upsample` (16-NN quadrics). PCL's
+- ``naive``: :func:`pcstream.upsampling.baselines.naive_interpolate` (segments to 6-NN);
+- ``mls``: :func:`pcstream.upsampling.baselines.mls_upsample` (16-NN quadrics). PCL's
   ``pcl_mls_smoothing`` tool (Debian pcl-tools) has no upsampling option (only -radius,
   -sqr_gauss_param, -polynomial_order), so this small numpy MLS stands in;
 - ``punet``: ``pcstream.upsample(xyz, target_count=8192)``, as shipped: voxel seeds, 256-NN
@@ -62,10 +62,10 @@ import numpy as np
 import torch
 
 from pcstream import metrics, synth
-from pcstream.upsample import upsample
-from pcstream.upsample.baselines import mls_upsample, naive_interpolate
-from pcstream.upsample.infer import default_weights, load_model
-from pcstream.upsample.patches import make_patches
+from pcstream.upsampling import upsample
+from pcstream.upsampling.baselines import mls_upsample, naive_interpolate
+from pcstream.upsampling.infer import default_weights, load_model
+from pcstream.upsampling.patches import make_patches
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "data" / "meshes" / "pugan-test"

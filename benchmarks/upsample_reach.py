@@ -34,9 +34,9 @@ from _common import save, table
 
 from pcstream import metrics, synth
 from pcstream.parts import procedural_parts
-from pcstream.upsample.baselines import naive_interpolate
-from pcstream.upsample.infer import generate
-from pcstream.upsample.surface import REACH, SUPPORT, project_to_surface
+from pcstream.upsampling.baselines import naive_interpolate
+from pcstream.upsampling.infer import generate
+from pcstream.upsampling.surface import REACH, SUPPORT, project_to_surface
 
 MISC = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "misc"
 REACHES = (0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6, 0.75)  # 0.75: no pull (the clipped moves stay under 0.71 s)

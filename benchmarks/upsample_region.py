@@ -46,7 +46,7 @@ def cropped(points: int, where: Path) -> tuple[Path, np.ndarray]:
 
 
 def bench_generate(xyz: np.ndarray, core: float, repeats: int) -> dict[str, float]:
-    from pcstream.upsample import generate
+    from pcstream.upsampling import generate
 
     centre = (xyz[:, :2].min(0) + xyz[:, :2].max(0)) / 2
     cheb = np.abs(xyz[:, :2] - centre).max(1)

@@ -2,7 +2,7 @@
 
 Cloud: ``--points`` (100 000) uniform random samples of the camel mesh in the unit sphere
 (only the point count and the seed density, ≈ 3N/256 patches of 256 points, set the work).
-Timed: ``pcstream.upsample.generate(xyz, 4.0, threads=--threads)`` end to end (seeds,
+Timed: ``pcstream.upsampling.generate(xyz, 4.0, threads=--threads)`` end to end (seeds,
 patches, inference, merge, thinning), each run in a fresh process after a warm-up call that
 loads the model; reported as the median and the best over ``--repeats``, with the peak RSS.
 ``--compare-with DIR`` times another pcstream package tree (e.g. the last commit's:
@@ -48,9 +48,9 @@ from _common import require_quiet_machine, run_measured, save, table
 from torch.utils.flop_counter import FlopCounterMode
 
 from pcstream import synth
-from pcstream.upsample import infer, model
-from pcstream.upsample.infer import load_model
-from pcstream.upsample.patches import SEEDS_PER_POINT, make_patches, voxel_seeds
+from pcstream.upsampling import infer, model
+from pcstream.upsampling.infer import load_model
+from pcstream.upsampling.patches import SEEDS_PER_POINT, make_patches, voxel_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test" / "camel.off"
@@ -126,7 +126,7 @@ if {tree!r}:
     sys.path.insert(0, {tree!r})
 import numpy as np, torch
 import pcstream
-from pcstream.upsample.infer import generate
+from pcstream.upsampling.infer import generate
 torch.set_num_threads({threads})
 xyz = np.load({cloud!r})
 generate(xyz[:5000], 4.0, threads={threads})  # load the model, warm the allocator

@@ -9,7 +9,7 @@ import argparse
 import numpy as np
 
 import pcstream
-from pcstream.denoise.outliers import sor
+from pcstream.denoising.outliers import sor
 from pcstream.evaluation import format_table
 from pcstream.meshio import load_mesh
 from pcstream.metrics import inlier_retention, outlier_recall

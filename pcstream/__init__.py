@@ -18,9 +18,9 @@ __version__ = "0.1.0"
 # name → "module:attribute" (or a callable package), imported on first access
 _LAZY = {
     "run": "pcstream.engine:run",
-    "denoise": "pcstream.denoise",
-    "smooth": "pcstream.denoise.smooth:smooth",
-    "upsample": "pcstream.upsample",
+    "denoise": "pcstream.denoising",
+    "smooth": "pcstream.denoising.smooth:smooth",
+    "upsample": "pcstream.upsampling",
     "evaluate": "pcstream.evaluation:evaluate",
 }
 

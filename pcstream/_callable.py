@@ -1,6 +1,6 @@
 """``pcstream.denoise(xyz)`` and ``pcstream.upsample(xyz)`` although both are also packages.
 
-Importing ``pcstream.denoise.tpdn`` binds the *package* ``pcstream.denoise`` on ``pcstream``,
+Importing ``pcstream.denoising.tpdn`` binds the *package* ``pcstream.denoising`` on ``pcstream``,
 which would shadow a function of the same name; so the package itself is made callable.
 """
 from __future__ import annotations

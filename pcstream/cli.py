@@ -403,7 +403,7 @@ def _cmd_mesh(config: dict[str, Any]) -> int:
 
 
 def _cmd_train(config: dict[str, Any]) -> int:
-    from pcstream.upsample.train import train_main
+    from pcstream.upsampling.train import train_main
 
     train_main(config["config"], export_only=config["export"])
     return 0

@@ -27,7 +27,7 @@ def test_denoise_and_upsample_are_callable_before_and_after_submodule_imports() 
     rng = np.random.default_rng(0)
     plane = np.column_stack([rng.random((2000, 2)), rng.normal(0, 1e-3, 2000)])
     first = pcstream.denoise(plane)
-    importlib.import_module("pcstream.denoise.tpdn")  # binds the package on pcstream; it must stay callable
+    importlib.import_module("pcstream.denoising.tpdn")  # binds the package on pcstream; it must stay callable
 
     assert np.array_equal(pcstream.denoise(plane).keep, first.keep)
     assert first.keep.shape == (2000,) and first.keep.mean() > 0.95

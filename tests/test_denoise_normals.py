@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pcstream.denoise.normals import (NORMAL_K, Neighbours, estimate_normals, knn, normal_terms, normals_from_offsets,
+from pcstream.denoising.normals import (NORMAL_K, Neighbours, estimate_normals, knn, normal_terms, normals_from_offsets,
                                       offsets, spatial_order, tangent_basis)
 
 
@@ -166,7 +166,7 @@ def test_normal_terms_match_a_loop_and_are_zero_on_padding():
 
 
 def test_threaded_blocks_give_the_same_normals(monkeypatch):
-    import pcstream.denoise.normals as module
+    import pcstream.denoising.normals as module
 
     rel = np.random.default_rng(10).normal(size=(1000, 16, 3)) * [1.0, 1.0, 0.05]
     valid = np.ones((1000, 16), dtype=bool)

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcstream.denoise.outliers import radius_outlier, sor, sor_means
-from pcstream.denoise.stage import RADIUS, SOR
+from pcstream.denoising.outliers import radius_outlier, sor, sor_means
+from pcstream.denoising.stage import RADIUS, SOR
 from pcstream.stages import StageContext
 
 o3d = pytest.importorskip("open3d")

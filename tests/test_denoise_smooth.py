@@ -12,9 +12,9 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from pcstream import metrics, synth
-from pcstream.denoise.smooth import (ITERATIONS, K, NOISE_CAP, merge_histograms, noise_histogram, noise_level, noise_scales, reach,
+from pcstream.denoising.smooth import (ITERATIONS, K, NOISE_CAP, merge_histograms, noise_histogram, noise_level, noise_scales, reach,
                                      smooth)
-from pcstream.denoise.stage import SMOOTH
+from pcstream.denoising.stage import SMOOTH
 from pcstream.engine import run
 from pcstream.parts import procedural_parts
 from pcstream.stages import StageContext, get_stage

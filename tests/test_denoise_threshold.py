@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcstream.denoise.features import PointFeatures
-from pcstream.denoise.threshold import (DEGREES, EDGES, MIN_BINS, Histograms, fit_threshold, fit_thresholds,
+from pcstream.denoising.features import PointFeatures
+from pcstream.denoising.threshold import (DEGREES, EDGES, MIN_BINS, Histograms, fit_threshold, fit_thresholds,
                                         histograms, merge_histograms)
 
 
@@ -74,7 +74,7 @@ def test_aic_and_degree_choice_match_a_loop():
 
 def test_no_inflection_falls_back_and_logs(caplog):
     x = np.random.default_rng(2).exponential(1.0, 100_000)  # convex decay: f'' > 0 past the mode
-    with caplog.at_level(logging.WARNING, logger="pcstream.denoise.threshold"):
+    with caplog.at_level(logging.WARNING, logger="pcstream.denoising.threshold"):
         fit = fit_threshold(fine(x), EDGES["size"], name="size")
     assert fit.fallback and "no inflection point past the size mode" in caplog.text
     median = np.median(x)

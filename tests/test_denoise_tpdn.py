@@ -10,15 +10,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pcstream.denoise import radius_outlier, sor
-from pcstream.denoise.explain import write_explanation
-from pcstream.denoise.normals import estimate_normals, knn
-from pcstream.denoise.stage import TPDN
-from pcstream.denoise.threshold import merge_histograms
-from pcstream.denoise import tpdn as tpdn_module
-from pcstream.denoise.tpdn import (MIN_POINTS, Evidence, analyse, denoise, noise_probability, reference_spacing,
+from pcstream.denoising import radius_outlier, sor
+from pcstream.denoising.explain import write_explanation
+from pcstream.denoising.normals import estimate_normals, knn
+from pcstream.denoising.stage import TPDN
+from pcstream.denoising.threshold import merge_histograms
+from pcstream.denoising import tpdn as tpdn_module
+from pcstream.denoising.tpdn import (MIN_POINTS, Evidence, analyse, denoise, noise_probability, reference_spacing,
                                   soft_centre, tpdn_partial)
-from pcstream.denoise.triangulate import triangulate
+from pcstream.denoising.triangulate import triangulate
 from pcstream.stages import Partial, StageContext, get_stage
 
 
@@ -51,7 +51,7 @@ def test_removes_outliers_keeps_the_surface_and_an_exact_subset(noisy_sheet):
 
 @pytest.mark.parametrize("n", [0, 1, 5, MIN_POINTS - 1])
 def test_fewer_points_than_a_neighbourhood_keep_all(n, caplog):
-    with caplog.at_level(logging.WARNING, logger="pcstream.denoise.tpdn"):
+    with caplog.at_level(logging.WARNING, logger="pcstream.denoising.tpdn"):
         res = denoise(np.random.default_rng(0).random((n, 3)))
     assert res.keep.all() and res.keep.shape == (n,) and res.thresholds is None
     assert (n == 0) or "every point kept" in caplog.text
@@ -150,7 +150,7 @@ def test_carried_evidence_gives_the_same_decisions_without_the_analysis(noisy_sh
     def no_analysis(*args, **kwargs):
         raise AssertionError("analysed again despite the carry")
 
-    monkeypatch.setattr("pcstream.denoise.tpdn.analyse", no_analysis)
+    monkeypatch.setattr("pcstream.denoising.tpdn.analyse", no_analysis)
     carried = TPDN.run(noisy_sheet, {}, StageContext(core=core, spacing=ctx.spacing, stat=stat, carry=partial.carry))
     assert np.array_equal(carried.keep, fresh.keep) and np.array_equal(carried.scores, fresh.scores)
     assert (~fresh.keep).sum() > 50
@@ -227,7 +227,7 @@ def test_quality_on_the_synthetic_protocol(shared):
 
 
 def test_feature_aggregates_match_loops(noisy_sheet):
-    from pcstream.denoise.features import per_point_median, point_features, triangle_features
+    from pcstream.denoising.features import per_point_median, point_features, triangle_features
 
     xyz = noisy_sheet[:400]
     nb = knn(xyz, k=16)
@@ -282,8 +282,8 @@ def test_stage_passes_the_degree_option(noisy_sheet):
 
 
 def test_coverage_is_one_inside_a_half_on_an_edge_a_quarter_at_a_corner():
-    from pcstream.denoise.features import coverage
-    from pcstream.denoise.triangulate import corner_cosines
+    from pcstream.denoising.features import coverage
+    from pcstream.denoising.triangulate import corner_cosines
 
     g = np.stack(np.meshgrid(np.arange(3.0), np.arange(3.0), indexing="ij"), axis=-1).reshape(-1, 2)
     xyz = np.column_stack([g, np.zeros(9)])  # point 3 * x + y; each unit square split by its diagonal

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.spatial import Delaunay
 
-from pcstream.denoise.normals import NORMAL_K, estimate_normals, knn, tangent_basis
-from pcstream.denoise.edges import edge_groups, manifold, sort_rows, unique_rows
-from pcstream.denoise.triangulate import count_edge_uses, edge_adjacency, local_fans, triangulate
+from pcstream.denoising.normals import NORMAL_K, estimate_normals, knn, tangent_basis
+from pcstream.denoising.edges import edge_groups, manifold, sort_rows, unique_rows
+from pcstream.denoising.triangulate import count_edge_uses, edge_adjacency, local_fans, triangulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -214,7 +214,7 @@ def test_fans_do_not_depend_on_point_order():
 
 
 def test_threads_and_batches_do_not_change_the_triangulation(monkeypatch):
-    import pcstream.denoise.triangulate as module
+    import pcstream.denoising.triangulate as module
 
     xyz = bumpy_surface(3000, 12)
     nb = knn(xyz, k=NORMAL_K)

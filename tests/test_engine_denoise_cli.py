@@ -90,19 +90,19 @@ def test_explain_needs_the_global_scope(tmp_path: Path) -> None:
 
 def test_the_final_pass_reuses_the_partial_pass_analysis_and_changes_nothing(
         tmp_path: Path, strip: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import pcstream.denoise.stage
-    import pcstream.denoise.tpdn
+    import pcstream.denoising.stage
+    import pcstream.denoising.tpdn
     import pcstream.engine.tasks
 
     calls: list[int] = []
-    analyse = pcstream.denoise.tpdn.analyse
+    analyse = pcstream.denoising.tpdn.analyse
 
     def counted(xyz: np.ndarray, **kwargs: object) -> object:
         calls.append(len(xyz))
         return analyse(xyz, **kwargs)
 
-    monkeypatch.setattr(pcstream.denoise.stage, "analyse", counted)  # the partial pass
-    monkeypatch.setattr(pcstream.denoise.tpdn, "analyse", counted)  # denoise, in the final pass
+    monkeypatch.setattr(pcstream.denoising.stage, "analyse", counted)  # the partial pass
+    monkeypatch.setattr(pcstream.denoising.tpdn, "analyse", counted)  # denoise, in the final pass
 
     def tpdn_run(name: str) -> tuple[dict, laspy.LasData, np.ndarray]:
         store = tmp_path / f"{name}.tiles"

@@ -27,9 +27,9 @@ from pcstream.engine.tasks import vm_rss
 from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
 from pcstream.testing import replicate
-from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
-from pcstream.upsample.registry import get_upsampler
-from pcstream.upsample.surface import BLOCK_BYTES
+from pcstream.upsampling.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
+from pcstream.upsampling.registry import get_upsampler
+from pcstream.upsampling.surface import BLOCK_BYTES
 
 # each run in a fresh interpreter: VmHWM counts from the process start, so pytest's own memory stays out
 RUN = """

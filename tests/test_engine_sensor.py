@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from pcstream.cli import main
-from pcstream.denoise.tpdn import denoise, reference_spacing
+from pcstream.denoising.tpdn import denoise, reference_spacing
 from pcstream.engine import RunOptions, run
 from pcstream.engine.plan import make_plan, survey
 from pcstream.engine.sensor import parse_sensor_origin, range_reach, resolve_sensor

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from pcstream.denoise.tpdn import denoise, reference_spacing
+from pcstream.denoising.tpdn import denoise, reference_spacing
 from pcstream.engine import run
 from pcstream.engine.spacing import nearest_distances
 from pcstream.testing import crop

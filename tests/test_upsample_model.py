@@ -7,9 +7,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcstream.upsample.model import NSAMPLE, PUNet
-from pcstream.upsample.ops import ball_members, farthest_point_sample, group, knn, three_nn_interpolate
-from pcstream.upsample.registry import build_model, get_upsampler
+from pcstream.upsampling.model import NSAMPLE, PUNet
+from pcstream.upsampling.ops import ball_members, farthest_point_sample, group, knn, three_nn_interpolate
+from pcstream.upsampling.registry import build_model, get_upsampler
 from pcstream.errors import InputError
 
 

@@ -21,11 +21,11 @@ from torch import nn
 
 from pcstream.errors import InputError
 from pcstream.stages import StageContext, get_stage
-from pcstream.upsample import generate, upsample
-from pcstream.upsample.infer import BATCH_PATCHES, batch_size, default_weights, load_model
-from pcstream.upsample.ops import farthest_point_sample, gather_points, group
-from pcstream.upsample.patches import Merged, _voxel_groups, make_patches, merge, pick, voxel_seeds, voxel_seeds_at
-from pcstream.upsample.registry import Upsampler, build_model, register
+from pcstream.upsampling import generate, upsample
+from pcstream.upsampling.infer import BATCH_PATCHES, batch_size, default_weights, load_model
+from pcstream.upsampling.ops import farthest_point_sample, gather_points, group
+from pcstream.upsampling.patches import Merged, _voxel_groups, make_patches, merge, pick, voxel_seeds, voxel_seeds_at
+from pcstream.upsampling.registry import Upsampler, build_model, register
 
 
 class Replicate(nn.Module):
@@ -254,7 +254,7 @@ def test_a_cloud_of_one_repeated_point_is_upsampled_in_several_passes():
 def test_a_tile_too_small_to_upsample_passes_through_with_a_warning(model, n, replicate, caplog):
     options = {"ratio": 4.0, **(replicate if model == "replicate-test" else {})}
     ctx = StageContext(core=np.ones(n, dtype=bool), spacing=0.1, options=options)
-    with caplog.at_level(logging.WARNING, logger="pcstream.upsample.stage"):
+    with caplog.at_level(logging.WARNING, logger="pcstream.upsampling.stage"):
         result = get_stage("punet").run(sphere(n, 10), {}, ctx)
     assert result.generated.shape == (0, 3) and result.keep is None
     assert f"a tile of {n} points" in caplog.text and "no points generated" in caplog.text
@@ -317,7 +317,7 @@ def test_every_generated_point_on_real_lidar_lies_within_two_dataset_spacings_of
     of feet away) used to let refinement place points 12.8 ft from every input, 6.4 ft under
     the lowest; the bound is REACH·GAP = 2 times the dataset spacing the report gives."""
     from pcstream.cli import main
-    from pcstream.upsample.surface import GAP, REACH
+    from pcstream.upsampling.surface import GAP, REACH
 
     laspy = pytest.importorskip("laspy")
     src, out, report = shared("las", "autzen_trim.laz"), tmp_path / "out.laz", tmp_path / "r.json"

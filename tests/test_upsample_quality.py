@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pcstream.upsample.baselines import mls_upsample, naive_interpolate
-from pcstream.upsample.surface import mls_fit
+from pcstream.upsampling.baselines import mls_upsample, naive_interpolate
+from pcstream.upsampling.surface import mls_fit
 
 
 def sphere(n: int, seed: int = 0) -> np.ndarray:

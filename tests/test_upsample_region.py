@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from pcstream.stages import StageContext, get_stage
-from pcstream.upsample import generate
-from pcstream.upsample.patches import region_cells
-from pcstream.upsample.registry import Upsampler, register
+from pcstream.upsampling import generate
+from pcstream.upsampling.patches import region_cells
+from pcstream.upsampling.registry import Upsampler, register
 
 
 class Counting(torch.nn.Module):
@@ -159,7 +159,7 @@ def test_the_stage_upsamples_only_around_the_core(counting):
 
 def test_shipped_weights_make_the_same_core_on_a_real_scan(shared):
     laspy = pytest.importorskip("laspy")
-    from pcstream.upsample.infer import default_weights
+    from pcstream.upsampling.infer import default_weights
 
     try:
         default_weights()

@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from scipy.spatial import ConvexHull, cKDTree
 
 from pcstream import metrics, synth
-from pcstream.upsample import upsample
-from pcstream.upsample import surface
-from pcstream.upsample.surface import BLOCK_BYTES, GAP, REACH, _into_hull, mls_fit, project_to_surface, spread
+from pcstream.upsampling import upsample
+from pcstream.upsampling import surface
+from pcstream.upsampling.surface import BLOCK_BYTES, GAP, REACH, _into_hull, mls_fit, project_to_surface, spread
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "pugan-test"
 

@@ -13,11 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from pcstream.upsample.data import cut_patches, random_rotations, sample_batch
-from pcstream.upsample.losses import chamfer, emd, repulsion
-from pcstream.upsample.model import PUNet
+from pcstream.upsampling.data import cut_patches, random_rotations, sample_batch
+from pcstream.upsampling.losses import chamfer, emd, repulsion
+from pcstream.upsampling.model import PUNet
 from pcstream.errors import InputError
-from pcstream.upsample.train import learning_rate, load_config, train, train_main
+from pcstream.upsampling.train import learning_rate, load_config, train, train_main
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -3,7 +3,7 @@
 Stages with spatial neighbourhoods get ``ctx.spacing``; TPDn normalises its patch-size
 feature by it, so tiled decisions equal untiled ones only when every tile gets the untiled
 value: the median, over the distinct points (those a stage may judge), of the distance to
-the nearest other distinct point (``pcstream.denoise.tpdn.reference_spacing``).
+the nearest other distinct point (``pcstream.denoising.tpdn.reference_spacing``).
 
 Computed out of core in one pass over the tasks plus a client-side selection: each task
 finds its core's distinct points' nearest-neighbour distances (the halo holds their
@@ -24,7 +24,7 @@ import numpy as np
 import zarr
 from scipy.spatial import cKDTree
 
-from pcstream.denoise.tpdn import spacing_over_range
+from pcstream.denoising.tpdn import spacing_over_range
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.schedule import Executor
 from pcstream.engine.tasks import TaskConfig, eligible, load_task

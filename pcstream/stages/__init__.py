@@ -170,11 +170,11 @@ IDENTITY = Stage(
 # name → "module:attribute" of its Stage declaration (imported only when asked for).
 STAGE_MODULES: dict[str, str] = {
     "none": "pcstream.stages:IDENTITY",
-    "tpdn": "pcstream.denoise.stage:TPDN",
-    "sor": "pcstream.denoise.stage:SOR",
-    "radius": "pcstream.denoise.stage:RADIUS",
-    "smooth": "pcstream.denoise.stage:SMOOTH",
-    "punet": "pcstream.upsample.stage:PUNET",
+    "tpdn": "pcstream.denoising.stage:TPDN",
+    "sor": "pcstream.denoising.stage:SOR",
+    "radius": "pcstream.denoising.stage:RADIUS",
+    "smooth": "pcstream.denoising.stage:SMOOTH",
+    "punet": "pcstream.upsampling.stage:PUNET",
 }
 
 

@@ -81,9 +81,9 @@ def test_a_store_to_rebuild_with_strangers_in_it_is_refused_and_kept(adversarial
 # 2. no code from data: every loader refuses a payload
 
 def test_no_checkpoint_loader_runs_a_crafted_payload(adversarial: ModuleType, tmp_path: Path) -> None:
-    from pcstream.upsample.checkpoint import load_checkpoint
-    from pcstream.upsample.export import export
-    from pcstream.upsample.infer import load_model
+    from pcstream.upsampling.checkpoint import load_checkpoint
+    from pcstream.upsampling.export import export
+    from pcstream.upsampling.infer import load_model
 
     crafted = adversarial.kinds()  # the sweep's crafted checkpoint
     kind = next(k for k in crafted if k.name == "weights: a pickle that runs code")
@@ -97,7 +97,7 @@ def test_no_checkpoint_loader_runs_a_crafted_payload(adversarial: ModuleType, tm
 
 def test_training_refuses_a_crafted_checkpoint_before_building_its_data(adversarial: ModuleType,
                                                                          tmp_path: Path) -> None:
-    from pcstream.upsample.train import load_config, train
+    from pcstream.upsampling.train import load_config, train
 
     kind = next(k for k in adversarial.kinds() if k.name == "weights: a pickle that runs code")
     _, _ = adversarial.prepare(tmp_path, kind)
@@ -123,7 +123,7 @@ def test_cached_training_patches_and_tile_results_are_read_without_pickles(adver
     import hashlib
 
     from pcstream.tiling.store import TileStore, read_result
-    from pcstream.upsample.data import load_or_build
+    from pcstream.upsampling.data import load_or_build
 
     payload = adversarial._Payload(str(tmp_path / adversarial.PAYLOAD_MARK))
     data = {"seed": 0}

@@ -48,11 +48,11 @@ import numpy as np
 from scipy.special import expit
 
 from pcstream._typing import BoolArray, FloatArray, IntArray, as_points, count_nonfinite
-from pcstream.denoise.features import UMBRELLA, PointFeatures, in_surface, point_features, triangle_features
-from pcstream.denoise.normals import NORMAL_K, knn, normal_terms, normals_from_offsets, offsets, spatial_order
-from pcstream.denoise.threshold import (EDGES, Histograms, ThresholdFit, Thresholds, check_degree, fit_thresholds,
+from pcstream.denoising.features import UMBRELLA, PointFeatures, in_surface, point_features, triangle_features
+from pcstream.denoising.normals import NORMAL_K, knn, normal_terms, normals_from_offsets, offsets, spatial_order
+from pcstream.denoising.threshold import (EDGES, Histograms, ThresholdFit, Thresholds, check_degree, fit_thresholds,
                                        histograms)
-from pcstream.denoise.triangulate import Triangulation, triangulate
+from pcstream.denoising.triangulate import Triangulation, triangulate
 
 __all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "SOFT_CENTRE_SPREADS", "analyse", "reference_spacing",
            "spacing_over_range", "tpdn_partial", "analysis_histograms", "denoise", "noise_probability", "soft_centre"]

@@ -15,7 +15,7 @@ with rho ≈ 0.22 / s² for random sampling, so r_6 ≈ 2.4 s, r_16 ≈ 4.8 s, r
   (tests/test_denoise_tpdn.py).
 * smooth: each iteration fits a point to those of its K = 48 nearest points within 10 s
   (r_48 ≈ 8.3 s), as they were after the previous one: 20 s for two
-  (:func:`pcstream.denoise.smooth.reach`). The noise levels are a global statistic
+  (:func:`pcstream.denoising.smooth.reach`). The noise levels are a global statistic
   (histograms of the core points' scales per class, merged exactly by adding counts).
 * SOR: the k-NN of a core point, k ≤ 50: r_50 ≈ 8.5 s → 10 s; the cloud mean and std come
   from a global statistic (count, sum, sum of squares of the core points' mean distances),
@@ -43,12 +43,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from pcstream._typing import FloatArray, is_number, is_whole
-from pcstream.denoise.outliers import radius_outlier, sor_means
-from pcstream.denoise.explain import write_explanation
-from pcstream.denoise.smooth import NoiseHistogram, merge_histograms as merge_noise, noise_histogram, noise_scales
-from pcstream.denoise.smooth import reach, smooth
-from pcstream.denoise.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
-from pcstream.denoise.tpdn import Evidence, analyse, analysis_histograms, denoise
+from pcstream.denoising.outliers import radius_outlier, sor_means
+from pcstream.denoising.explain import write_explanation
+from pcstream.denoising.smooth import NoiseHistogram, merge_histograms as merge_noise, noise_histogram, noise_scales
+from pcstream.denoising.smooth import reach, smooth
+from pcstream.denoising.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
+from pcstream.denoising.tpdn import Evidence, analyse, analysis_histograms, denoise
 from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, require
 
 __all__ = ["TPDN", "SMOOTH", "SOR", "RADIUS", "SorStat"]

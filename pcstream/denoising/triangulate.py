@@ -37,10 +37,10 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray, as_points
-from pcstream.denoise.blocks import map_blocks
-from pcstream.denoise.edges import (count_edge_uses, edge_adjacency, edge_groups, manifold, pairs, sort_rows,
+from pcstream.denoising.blocks import map_blocks
+from pcstream.denoising.edges import (count_edge_uses, edge_adjacency, edge_groups, manifold, pairs, sort_rows,
                                     unique_rows)
-from pcstream.denoise.normals import NORMAL_K, Neighbours, NormalTerms, build_tree, knn, tangent_basis
+from pcstream.denoising.normals import NORMAL_K, Neighbours, NormalTerms, build_tree, knn, tangent_basis
 
 __all__ = ["Triangulation", "triangulate", "local_fans", "corner_cosines", "edge_adjacency", "count_edge_uses"]
 

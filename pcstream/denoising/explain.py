@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from pcstream._typing import PathLikeStr
-from pcstream.denoise.threshold import DEGREES, ThresholdFit, Thresholds
-from pcstream.denoise.tpdn import soft_centre
+from pcstream.denoising.threshold import DEGREES, ThresholdFit, Thresholds
+from pcstream.denoising.tpdn import soft_centre
 
 __all__ = ["fit_to_dict", "thresholds_to_dict", "write_explanation"]
 

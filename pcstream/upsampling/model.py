@@ -26,7 +26,7 @@ from typing import cast
 import torch
 from torch import nn
 
-from pcstream.upsample.ops import ball_members, farthest_point_sample, gather_points, three_nn_interpolate
+from pcstream.upsampling.ops import ball_members, farthest_point_sample, gather_points, three_nn_interpolate
 
 __all__ = ["PUNet", "SA_RADII", "SA_WIDTHS", "NSAMPLE"]
 

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
-from pcstream.denoise.features import PointFeatures
+from pcstream.denoising.features import PointFeatures
 
 __all__ = ["EDGES", "DEGREES", "MIN_BINS", "MIN_SAMPLES", "Histograms", "ThresholdFit", "Thresholds", "histograms",
            "merge_histograms", "fit_threshold", "fit_thresholds", "check_degree"]

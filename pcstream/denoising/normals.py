@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
-from pcstream.denoise.blocks import map_blocks
+from pcstream.denoising.blocks import map_blocks
 
 __all__ = ["Neighbours", "Normals", "NormalTerms", "NORMAL_K", "knn", "spatial_order", "offsets", "estimate_normals",
            "normals_from_offsets", "normal_terms", "tangent_basis", "build_tree"]

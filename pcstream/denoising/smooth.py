@@ -47,8 +47,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, IntArray, as_points
-from pcstream.denoise.blocks import map_blocks
-from pcstream.denoise.tpdn import reference_spacing
+from pcstream.denoising.blocks import map_blocks
+from pcstream.denoising.tpdn import reference_spacing
 
 __all__ = ["smooth", "SmoothResult", "NoiseHistogram", "noise_scales", "noise_histogram", "noise_level",
            "merge_histograms", "K", "ITERATIONS", "reach"]

@@ -1,4 +1,4 @@
-"""Train PU-Net ×4 on CPU, resumably: ``python -m pcstream.upsample.train --config FILE``.
+"""Train PU-Net ×4 on CPU, resumably: ``python -m pcstream.upsampling.train --config FILE``.
 
 The run lives in ``[train] out_dir`` (under runs/, gitignored): ``checkpoint.pt`` (model,
 optimiser, step, wall time, RNG states; written atomically every ``checkpoint_minutes``
@@ -33,11 +33,11 @@ import torch
 from pcstream._typing import is_number, is_whole
 from pcstream.errors import InputError
 from pcstream.files import replacing
-from pcstream.upsample.checkpoint import load_checkpoint
-from pcstream.upsample.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
-from pcstream.upsample.export import export, git_commit, plot_curve
-from pcstream.upsample.losses import chamfer, emd, repulsion
-from pcstream.upsample.registry import build_model
+from pcstream.upsampling.checkpoint import load_checkpoint
+from pcstream.upsampling.data import INPUT_SIZE, PatchSet, load_or_build, sample_batch
+from pcstream.upsampling.export import export, git_commit, plot_curve
+from pcstream.upsampling.losses import chamfer, emd, repulsion
+from pcstream.upsampling.registry import build_model
 
 __all__ = ["train_main", "train", "load_config", "validation_cd", "learning_rate"]
 
@@ -265,7 +265,7 @@ def train_main(config_path: str, *, resume: bool = True, export_only: bool = Fal
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pcstream.upsample.train", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m pcstream.upsampling.train", description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="training config TOML (e.g. configs/train_punet.toml)")
     parser.add_argument("--no-resume", dest="resume", action="store_false", help="start over, ignoring a checkpoint")
     parser.add_argument("--export", dest="export_only", action="store_true",

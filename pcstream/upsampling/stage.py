@@ -5,7 +5,7 @@ met by the engine: see ``pcstream.engine``; never reaches a tile), weights (path
 checkpoint, default the shipped ``punet_x4.pt``), device ("cpu"), memory_mb (activations of
 the inference batches in flight, default 512), seed (0), model (a registered upsampler name,
 "punet"), refine (true: new points moved onto the input's local MLS surface, each within
-two dataset spacings of an input point, see :func:`pcstream.upsample.generate`; false: the
+two dataset spacings of an input point, see :func:`pcstream.upsampling.generate`; false: the
 model's raw points), spread (true: with refine, the new points are first relaxed over that
 surface into the gaps between the inputs, and last settled onto quadrics fitted about
 each; false: the model's placement on its anchor's quadric). The tile's thread
@@ -31,9 +31,9 @@ import numpy as np
 from pcstream._typing import FloatArray, is_number, is_whole
 from pcstream.errors import InputError
 from pcstream.stages import Stage, StageContext, StageResult, require
-from pcstream.upsample.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
-from pcstream.upsample.registry import get_upsampler
-from pcstream.upsample.surface import BLOCK_BYTES
+from pcstream.upsampling.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
+from pcstream.upsampling.registry import get_upsampler
+from pcstream.upsampling.surface import BLOCK_BYTES
 
 __all__ = ["PUNET", "HALO_SPACINGS", "BYTES_PER_POINT", "THREAD_BYTES"]
 
@@ -75,13 +75,13 @@ def _check(options: Mapping[str, Any]) -> None:
     require(weights is None or Path(str(weights)).is_file(), "punet", "weights", "a state dict file", weights)
     get_upsampler(str(o["model"]))  # InputError naming the registered ones
     if weights is not None:  # a bad file is refused here, before any tile is made (loads torch)
-        from pcstream.upsample.infer import load_model
+        from pcstream.upsampling.infer import load_model
 
         load_model(str(weights), name=str(o["model"]))
 
 
 def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    from pcstream.upsample.infer import generate
+    from pcstream.upsampling.infer import generate
 
     o = {**DEFAULTS, **ctx.options}
     up = get_upsampler(str(o["model"]))

@@ -1,8 +1,8 @@
 """Local MLS quadric surfaces of a point cloud: the fit, spreading new points over it, and
 projecting them onto it.
 
-The fit is the MLS baseline's (:func:`pcstream.upsample.baselines.mls_upsample`); spreading
-and projection are the last steps of :func:`pcstream.upsample.generate`. PU-Net's regressed
+The fit is the MLS baseline's (:func:`pcstream.upsampling.baselines.mls_upsample`); spreading
+and projection are the last steps of :func:`pcstream.upsampling.generate`. PU-Net's regressed
 points scatter about the surface (mean point-to-surface distance ≈ 5 × the naive
 baseline's on the PU-GAN test meshes), and moving each onto the quadric of its nearest
 input point removes most of that scatter. They also bunch around the input points (the
@@ -254,7 +254,7 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
     if len(xyz) <= k or len(new) == 0:
         return new.copy()
     if spacing is None:
-        from pcstream.denoise.tpdn import reference_spacing
+        from pcstream.denoising.tpdn import reference_spacing
 
         spacing = reference_spacing(xyz)
     expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (len(xyz),))

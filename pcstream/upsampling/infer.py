@@ -25,10 +25,10 @@ from scipy.spatial import cKDTree
 
 from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
-from pcstream.upsample.checkpoint import load_state_dict
-from pcstream.upsample.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
-from pcstream.upsample.registry import Upsampler, build_model, get_upsampler
-from pcstream.upsample.surface import project_to_surface
+from pcstream.upsampling.checkpoint import load_state_dict
+from pcstream.upsampling.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
+from pcstream.upsampling.registry import Upsampler, build_model, get_upsampler
+from pcstream.upsampling.surface import project_to_surface
 
 if TYPE_CHECKING:
     from torch import nn
@@ -55,10 +55,10 @@ BATCH_PATCHES = 8
 def default_weights(name: str = "punet") -> Path:
     """The shipped weights file of upsampler ``name`` (inside the installed package)."""
     file = get_upsampler(name).weights
-    path = Path(str(resources.files("pcstream.upsample") / "weights" / str(file))) if file else None
+    path = Path(str(resources.files("pcstream.upsampling") / "weights" / str(file))) if file else None
     if path is None or not path.exists():
         raise ProcessingError(f"punet: no shipped weights for {name!r} ({path}); train them with "
-                              "python -m pcstream.upsample.train --config configs/train_punet.toml")
+                              "python -m pcstream.upsampling.train --config configs/train_punet.toml")
     return path
 
 
@@ -166,10 +166,10 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     ``torch.set_num_threads`` (default: leave torch's setting), which on the CPU is the
     number of inference worker threads. device "auto": CUDA when available, else the CPU.
     refine: move the new points along the normal onto the input's local MLS surface
-    (:func:`pcstream.upsample.surface.project_to_surface`), each within ``REACH·GAP`` = 2
+    (:func:`pcstream.upsampling.surface.project_to_surface`), each within ``REACH·GAP`` = 2
     expected spacings of an input point; False gives the model's raw points. spread (with
     refine): first relax the new points over that surface into the gaps between the inputs
-    (:func:`pcstream.upsample.surface.spread`) and last settle each onto a quadric fitted
+    (:func:`pcstream.upsampling.surface.spread`) and last settle each onto a quadric fitted
     about itself; False keeps the model's tangential placement and the anchors' quadrics.
     spacing: the spacing the inputs may expect (a number, or (N,) per point), default the
     median nearest-neighbour distance of their distinct points.

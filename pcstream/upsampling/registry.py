@@ -18,7 +18,7 @@ __all__ = ["Upsampler", "register", "get_upsampler", "build_model", "upsampler_n
 
 
 class Upsampler(NamedTuple):
-    """build(ratio) → module; weights: file name in pcstream/upsample/weights (or None);
+    """build(ratio) → module; weights: file name in pcstream/upsampling/weights (or None);
     min_points: the fewest input points the model can upsample (its smallest patch)."""
 
     name: str
@@ -55,7 +55,7 @@ def build_model(name: str, *, ratio: int | None = None) -> "nn.Module":
 
 
 def _punet(ratio: int) -> "nn.Module":
-    from pcstream.upsample.model import PUNet
+    from pcstream.upsampling.model import PUNet
 
     return PUNet(ratio)
 

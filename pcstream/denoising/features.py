@@ -41,9 +41,9 @@ from typing import NamedTuple
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray
-from pcstream.denoise.blocks import map_blocks
-from pcstream.denoise.normals import Neighbours, NormalTerms, normal_terms, offsets
-from pcstream.denoise.triangulate import corner_cosines
+from pcstream.denoising.blocks import map_blocks
+from pcstream.denoising.normals import Neighbours, NormalTerms, normal_terms, offsets
+from pcstream.denoising.triangulate import corner_cosines
 
 __all__ = ["UMBRELLA", "TriangleFeatures", "PointFeatures", "triangle_features", "point_features",
            "per_point_median", "coverage", "in_surface"]

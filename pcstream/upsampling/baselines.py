@@ -1,7 +1,7 @@
 """Model-free upsampling baselines: naive segment interpolation and MLS surface sampling.
 
 Both take ``xyz: (N, 3) float64`` (any units) and return ``(count, 3) float64``: the N
-inputs unchanged, then ``count − N`` new points, like :func:`pcstream.upsample.upsample`.
+inputs unchanged, then ``count − N`` new points, like :func:`pcstream.upsampling.upsample`.
 New point j is made from input ``j mod N`` (round-robin, so every input spawns the same
 number ±1). Seeded, deterministic. They are the reference rows of
 ``benchmarks/upsample_quality.py``.
@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import FloatArray, as_points
-from pcstream.upsample.surface import height, mls_fit
+from pcstream.upsampling.surface import height, mls_fit
 
 __all__ = ["naive_interpolate", "mls_upsample"]
 

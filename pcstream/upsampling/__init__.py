@@ -4,9 +4,9 @@ Importing this package does not import torch; the model loads on first use.
 """
 from __future__ import annotations
 
-from pcstream.upsample.infer import generate, upsample
+from pcstream.upsampling.infer import generate, upsample
 from pcstream._callable import make_package_callable
-from pcstream.upsample.registry import Upsampler, get_upsampler, register
+from pcstream.upsampling.registry import Upsampler, get_upsampler, register
 
 make_package_callable(__name__, upsample)
 

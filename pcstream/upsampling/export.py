@@ -14,7 +14,7 @@ import torch
 
 from pcstream.errors import InputError
 from pcstream.files import replacing
-from pcstream.upsample.checkpoint import load_checkpoint
+from pcstream.upsampling.checkpoint import load_checkpoint
 
 __all__ = ["export", "plot_curve", "read_log", "git_commit"]
 
@@ -88,7 +88,7 @@ def export(checkpoint: Path, weights_dir: Path, *, log_csv: Path, name: str = "p
     val = [(int(r["step"]), float(r["val_cd"])) for r in rows if not math.isnan(float(r["val_cd"]))]
     cfg: dict[str, Any] = state["config"]
     card = {
-        "model": "PU-Net x4 (Yu et al. 2018), pcstream.upsample.model.PUNet",
+        "model": "PU-Net x4 (Yu et al. 2018), pcstream.upsampling.model.PUNet",
         "parameters": sum(v.numel() for v in weights.values()),
         "steps": state["step"], "wall_s": round(state["wall_s"], 1),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),

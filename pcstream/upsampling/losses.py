@@ -13,7 +13,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-from pcstream.upsample.ops import gather_points, knn
+from pcstream.upsampling.ops import gather_points, knn
 
 __all__ = ["chamfer", "emd", "repulsion", "emd_assignment", "REPULSION_RADIUS", "REPULSION_H", "REPULSION_K"]
 
