@@ -73,7 +73,7 @@ def _write_options(parser: _Parser) -> None:
     parser.option("--las-version", choices=["1.2", "1.3", "1.4"], help="upgrade LAS output to this version")
 
 
-def _build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     top = argparse.ArgumentParser(prog="pcstream", description=__doc__.splitlines()[0])
     top.add_argument("--version", action="version", version=f"pcstream {__version__}")
     sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -472,7 +472,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for signum in _STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:  # nohup's and a background job's choice stands
             signal.signal(signum, _stop)
-    top, parsers = _build_parser()
+    top, parsers = build_parser()
     args = vars(top.parse_args(argv))
     command = args.pop("command")
     defaults = parsers[command].option_defaults
