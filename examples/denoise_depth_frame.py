@@ -14,6 +14,7 @@ import argparse
 import numpy as np
 
 import pcstream
+from pcstream.denoising import denoise
 
 
 def main() -> None:
@@ -25,8 +26,8 @@ def main() -> None:
     sensor = np.asarray(header.meta["viewpoint"][:3], dtype=np.float64)
     ranges = np.linalg.norm(points.xyz - sensor, axis=1)
     quartile = np.searchsorted(np.quantile(ranges, [0.25, 0.5, 0.75]), ranges)
-    per_range = pcstream.denoise(points.xyz, sensor=sensor, threads=2)
-    one_spacing = pcstream.denoise(points.xyz, threads=2)
+    per_range = denoise(points.xyz, sensor=sensor, threads=2)  # the keep mask and scores
+    one_spacing = denoise(points.xyz, threads=2)
     print(f"{args.frame}: {len(points.xyz):,} finite points, sensor at {sensor.tolist()}")
     print(f"{'range quartile':>16} {'median range (m)':>17} {'removed per range':>18} {'one spacing':>12}")
     for q in range(4):

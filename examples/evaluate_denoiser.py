@@ -9,7 +9,7 @@ import argparse
 import numpy as np
 
 import pcstream
-from pcstream.denoising.outliers import sor
+from pcstream.denoising import denoise, sor
 from pcstream.evaluation import format_table
 from pcstream.meshio import load_mesh
 from pcstream.metrics import inlier_retention, outlier_recall
@@ -25,7 +25,7 @@ def main() -> None:
                      input_method="random", seed=args.seed)
     for name, keep in (("noisy input", np.ones(len(case.input_points), bool)),
                        ("SOR 20/2.0", sor(case.input_points, k=20, std_ratio=2.0)),
-                       ("TPDn", pcstream.denoise(case.input_points).keep)):
+                       ("TPDn", denoise(case.input_points).keep)):
         removed = ~keep
         print(f"\n== {name}: removed {removed.mean():.1%}, far-outlier recall "
               f"{outlier_recall(removed, case.is_far_outlier):.3f}, "

@@ -207,3 +207,69 @@ def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
     local = run(src, tmp_path / "local.laz", scheduler="sync", **{**options, "memory": "8GiB"})
     assert report["output_points"] == local["output_points"] == 110_000
     assert (tmp_path / "remote.laz").read_bytes() == (tmp_path / "local.laz").read_bytes()
+
+
+@pytest.fixture
+def threaded_client() -> Iterator[object]:
+    """A distributed.Client on an in-process LocalCluster of two one-thread workers."""
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster, set_as_default=False) as client:
+        yield client
+
+
+def _scheduler_transitions(client: object) -> int:
+    return int(client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.transition_log)))  # type: ignore[attr-defined]
+
+
+def test_run_on_a_users_client_matches_sync_and_leaves_it_open(tmp_path: Path, shared, threaded_client) -> None:
+    import pcstream
+
+    src = shared("las", "autzen_trim.laz")
+    before = _scheduler_transitions(threaded_client)
+    pcstream.run(src, tmp_path / "client.laz", client=threaded_client, memory="1GiB", **COMMON)
+    assert _scheduler_transitions(threaded_client) > before  # the tiles ran there
+    assert threaded_client.status == "running"  # type: ignore[attr-defined]
+    assert (tmp_path / "client.laz").read_bytes() == _sync_output(src, tmp_path / "sync.laz")
+
+
+def test_run_uses_the_current_default_client(tmp_path: Path, shared, threaded_client) -> None:
+    import pcstream
+
+    src = shared("las", "autzen_trim.laz")
+    threaded_client.as_current()  # type: ignore[attr-defined]
+    from distributed import Client
+
+    with Client(threaded_client.scheduler.address, set_as_default=True) as default:  # type: ignore[attr-defined]
+        before = _scheduler_transitions(default)
+        pcstream.run(src, tmp_path / "default.laz", memory="1GiB", **COMMON)
+        assert _scheduler_transitions(default) > before
+
+
+def test_run_inside_a_dask_task_runs_in_that_task(tmp_path: Path, shared, threaded_client) -> None:
+    import pcstream
+
+    src = shared("las", "autzen_trim.laz")
+
+    def job(dst: str) -> int:
+        return int(pcstream.run(src, dst, memory="1GiB", **COMMON)["output_points"])
+
+    written = threaded_client.submit(job, str(tmp_path / "task.laz")).result(timeout=300)  # type: ignore[attr-defined]
+    assert written > 0
+    assert (tmp_path / "task.laz").read_bytes() == _sync_output(src, tmp_path / "sync.laz")
+
+
+def test_a_closed_client_is_refused_before_any_work(tmp_path: Path, shared) -> None:
+    from distributed import Client, LocalCluster
+
+    import pcstream
+
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster:
+        client = Client(cluster, set_as_default=False)
+        client.close()
+    with pytest.raises(InputError, match="client: the distributed.Client is closed"):
+        pcstream.run(shared("las", "simple.las"), tmp_path / "out.las", client=client)
+    with pytest.raises(InputError, match="client: expected a distributed.Client, got str"):
+        pcstream.run(shared("las", "simple.las"), tmp_path / "out.las", client="tcp://127.0.0.1:1")
+    assert list(tmp_path.iterdir()) == []

@@ -5,12 +5,10 @@ Stage declarations live in :mod:`pcstream.denoising.stage` (imported by the engi
 """
 from __future__ import annotations
 
-from pcstream._callable import make_package_callable
 from pcstream.denoising.outliers import radius_outlier, sor
 from pcstream.denoising.threshold import Histograms, ThresholdFit, Thresholds
 from pcstream.denoising.tpdn import DenoiseResult, denoise, tpdn_partial
 
-make_package_callable(__name__, denoise)
 
 __all__ = ["denoise", "tpdn_partial", "DenoiseResult", "Histograms", "Thresholds", "ThresholdFit", "sor",
            "radius_outlier"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -23,11 +23,12 @@ from pcstream.engine.plan import MIB, Plan, Survey, make_plan, survey
 from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
 from pcstream.engine.spacing import dataset_spacing
-from pcstream.engine.schedule import Executor, executor, remote_shape
+from pcstream.engine.schedule import Executor, executor, remote_shape, user_client
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm
 from pcstream.engine.targets import check_targets
 from pcstream.errors import InputError, ProcessingError, describe_os_error, is_disk_full
+from pcstream.extras import require
 from pcstream.files import Lock
 from pcstream.io.base import WriteOptions
 from pcstream.io.formats import format_of
@@ -165,37 +166,46 @@ def _done(cfg: TaskConfig, task: Any) -> bool:
     return read_marker(Path(cfg.store), task.tile, task.part) is not None
 
 
-def run(src: str | os.PathLike[str] | list[str | os.PathLike[str]], dst: str | os.PathLike[str], *,
-        options: RunOptions | None = None, **overrides: Any) -> dict[str, Any]:
+def run(src: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], dst: str | os.PathLike[str], *,
+        client: Any = None, options: RunOptions | None = None, **overrides: Any) -> dict[str, Any]:
     """Process ``src`` (one file or several forming one dataset) into ``dst``; the report.
 
     ``options`` (default :class:`RunOptions()`) with ``overrides`` applied by name.
+    ``client``: a ``distributed.Client`` to run the tasks on (left open); by default, with
+    scheduler 'local', the process's current default client when it has one, and this
+    process (scheduler 'sync') when called inside a Dask task.
     """
     opts = (options or RunOptions()).with_overrides(**overrides)
+    client, opts = user_client(client, opts, explicit="scheduler" in overrides)
     paths = [str(src)] if isinstance(src, (str, os.PathLike)) else [str(p) for p in src]
     if not paths:
         raise InputError("src: expected at least one input file")
     dst = Path(dst)
     stages = [get_stage(name) for name in opts.stages]
+    for stage in stages:
+        for module in stage.imports:
+            require(module, f"the {stage.name} stage")
     store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
     check_targets(opts, dst, store, paths)
     if opts.dry_run:
-        plan = _plan(paths, stages, opts, dst, store)[0]
+        plan = _plan(paths, stages, opts, dst, store, client)[0]
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
     with Lock(dst, "output"), Lock(store, "tile store"):  # one run at a time on each
-        return _run(paths, stages, opts, dst, store)
+        return _run(paths, stages, opts, dst, store, client)
 
 
 def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
-          store: Path) -> tuple[Plan, Survey]:
-    cluster = remote_shape(opts.scheduler, store) if opts.scheduler.startswith("tcp://") else None
+          store: Path, client: Any = None) -> tuple[Plan, Survey]:
+    remote = client is not None or opts.scheduler.startswith("tcp://")
+    cluster = remote_shape(opts.scheduler, store, client) if remote else None
     sv = survey(paths, drop_invalid=opts.drop_invalid)
     _check_request(sv, stages, opts, dst)
     return make_plan(sv, stages, opts, cluster=cluster), sv
 
 
-def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path) -> dict[str, Any]:
+def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path,
+         client: Any = None) -> dict[str, Any]:
     reset_peak()  # the report's client peak is this run's, not the caller's history
     clock = {"start": time.perf_counter()}
     client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
@@ -203,7 +213,7 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
     def phase_done(name: str) -> None:
         clock[name], client_peak[name] = time.perf_counter(), vm_hwm()
 
-    plan, sv = _plan(paths, stages, opts, dst, store)
+    plan, sv = _plan(paths, stages, opts, dst, store, client)
     stage_options, target, whole = _exact_count(opts, plan)
     if plan.advice:
         log.warning("%s", plan.advice)
@@ -219,7 +229,7 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
                          scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole)
         # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
         with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
-                      memory_limit=plan.memory_limit, retries=opts.retries, store=store) as ex:
+                      memory_limit=plan.memory_limit, retries=opts.retries, store=store, client=client) as ex:
             infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
             peaks = ex.peaks()
         phase_done("processing")

@@ -17,6 +17,7 @@ import _thread
 import logging
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -28,6 +29,8 @@ from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, ProcessingError
 from pcstream.engine.plan import MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm, vm_rss
+
+log = logging.getLogger("pcstream")
 
 __all__ = ["Executor", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
 
@@ -159,8 +162,39 @@ def _connect(address: str) -> Any:
         raise InputError(f"scheduler: cannot reach {address} within {CONNECT_TIMEOUT_S} s ({exc})") from exc
 
 
-def remote_shape(address: str, store: Path) -> tuple[int, int]:
-    """(workers, threads per worker) of the cluster at ``address``, after checking it can run us."""
+def user_client(client: Any, opts: Any, *, explicit: bool) -> tuple[Any, Any]:
+    """The client a run uses and its options: ``client`` itself (refused when closed), else,
+    for scheduler 'local' not chosen ``explicit``-ly, the process's default client, or
+    scheduler 'sync' inside a Dask task (a worker must not start a cluster of its own)."""
+    if client is not None:
+        if not hasattr(client, "scheduler_info") or not hasattr(client, "status"):
+            raise InputError(f"client: expected a distributed.Client, got {type(client).__name__}")
+        if client.status != "running":
+            raise InputError(f"client: the distributed.Client is {client.status}, not running")
+        return client, opts
+    if opts.scheduler != "local" or explicit or "distributed" not in sys.modules:
+        return None, opts  # without distributed imported there is no default client
+    import distributed
+
+    try:
+        distributed.get_worker()
+    except ValueError:
+        pass
+    else:
+        log.info("running inside a Dask task: the tiles run in this task's process (scheduler 'sync')")
+        return None, opts.with_overrides(scheduler="sync")
+    try:
+        default = distributed.default_client()
+    except ValueError:
+        return None, opts
+    return (default, opts) if default.status == "running" else (None, opts)
+
+
+def remote_shape(address: str, store: Path, client: Any = None) -> tuple[int, int]:
+    """(workers, threads per worker) of the cluster at ``address`` (or of ``client``'s, left
+    open), after checking it can run us."""
+    if client is not None:
+        return _check_remote(client, str(client.scheduler.address), store)
     client = _connect(address)
     try:
         return _check_remote(client, address, store)
@@ -223,12 +257,17 @@ def _workers_deaf_to_ctrl_c() -> Iterator[None]:
 
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
-             store: Path) -> Iterator[Executor]:
-    """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT).
+             store: Path, client: Any = None) -> Iterator[Executor]:
+    """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT),
+    or on the caller's ``client``, which stays open.
 
     Leaving the block (also by KeyboardInterrupt) closes the client and stops every worker
     process this call started.
     """
+    if client is not None:
+        _check_remote(client, str(client.scheduler.address), store)
+        yield Executor(client, retries)
+        return
     if scheduler == "sync":
         yield Executor(memory_limit=memory_limit)
         return

@@ -5,9 +5,7 @@ Importing this package does not import torch; the model loads on first use.
 from __future__ import annotations
 
 from pcstream.upsampling.infer import generate, upsample
-from pcstream._callable import make_package_callable
 from pcstream.upsampling.registry import Upsampler, get_upsampler, register
 
-make_package_callable(__name__, upsample)
 
 __all__ = ["upsample", "generate", "Upsampler", "get_upsampler", "register"]

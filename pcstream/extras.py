@@ -1,0 +1,33 @@
+"""Optional dependencies: which ``pip install 'pcstream[EXTRA]'`` brings which module.
+
+``pip install pcstream`` gives I/O, tiling, the engine, TPDn and smoothing; the heavy parts
+come with extras, and a feature that needs a missing one says which to install.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+from pcstream.errors import InputError
+
+__all__ = ["EXTRAS", "MissingExtra", "require"]
+
+# extra → (module it provides, what needs it)
+EXTRAS: dict[str, tuple[str, str]] = {
+    "upsample": ("torch", "PU-Net upsampling (the punet stage, pcstream upsample, pcstream train)"),
+    "eval": ("open3d", "meshes: point-to-face distances, synthetic scans, pcstream mesh"),
+    "parquet": ("pyarrow", "Parquet input and output"),
+    "plots": ("matplotlib", "pictures: --explain plots, training curves"),
+}
+
+
+class MissingExtra(InputError):
+    """A feature whose optional dependency is not installed (exit code 2 from the CLI)."""
+
+
+def require(module: str, what: str) -> None:
+    """:class:`MissingExtra` naming the extra to install unless ``module`` (one of
+    :data:`EXTRAS`' modules) is importable; ``what``: the feature that needs it."""
+    if importlib.util.find_spec(module) is None:
+        extra = next(name for name, (provides, _) in EXTRAS.items() if provides == module)
+        raise MissingExtra(f"{what} needs {module}, which is not installed: pip install 'pcstream[{extra}]' "
+                           "(or 'pcstream[all]')")
