@@ -9,19 +9,26 @@ VIEWPOINT is the sensor (organised, or written by pcstream from such a cloud: a 
 frame loses its grid, so the writer keeps the fact in a ``# pcstream_sensor_frame``
 comment). NaN points (an organised cloud's empty pixels) are kept;
 ``open_reader(path, drop_nan=True)`` leaves them out (any format). Binary data is read
-``chunk × record`` bytes at a time; binary_compressed is one LZF block of column-major data
+``chunk × record`` bytes at a time (zero bytes after them, fewer than 4 096, are PCL's
+padding and ignored); binary_compressed is one LZF block of column-major data
 and is decompressed whole (its sizes are checked against the file before allocating).
 
-The writer writes DATA binary: x/y/z as F 8 (F 4 with ``float32``), uint8 colours packed into
-``rgb`` F 4 (``rgba`` U 4 with alpha) as PCL does, uint16 colours as U 2 fields, others by
-dtype (bool → U 1, float16 → F 4); WIDTH / HEIGHT / POINTS are patched in when it closes.
-Open3D's legacy reader (0.20) ignores F 8 coordinates: write with ``float32`` for Open3D.
+The writer writes DATA binary: x/y/z as F 8, or F 4 with ``float32`` or when the source's own
+coordinates are float32 (``like.xyz_dtype``; not with ``offset_auto`` or a source shifted by a
+``pcstream_origin``): exact at the source's precision, as PCL writes them; uint8 colours packed
+into ``rgb`` F 4 (``rgba`` U 4 with alpha) as PCL does, uint16 colours as U 2 fields, others
+by dtype (bool → U 1, float16 → F 4); WIDTH / HEIGHT / POINTS are patched in when it closes; ``pcstream_*`` comments longer than
+:data:`pcstream.io.text.COMMENT_WIDTH` are split over repeated lines. Open3D's legacy reader
+(0.20) reads F 8 coordinates as zeros (it unpacks only F 4): write ``float32`` for it, with
+``offset_auto`` where float32 cannot hold the coordinates (Open3D then sees them relative to
+the ``# pcstream_origin`` comment).
 """
 from __future__ import annotations
 
 import os
 import struct
 from collections.abc import Iterator
+from dataclasses import replace
 from typing import BinaryIO
 
 import lzf
@@ -31,7 +38,7 @@ from pcstream.errors import FormatError, InputError
 from pcstream.io import base
 from pcstream.io.points import CloudHeader, PointChunk
 from pcstream.io.precision import PatchingWriter, XyzEncoder, decode_text, encode_text, format_origin, parse_origin, xyz_records
-from pcstream.io.text import count_data_lines, iter_rows
+from pcstream.io.text import count_data_lines, iter_rows, join_comment, split_comment
 
 __all__ = ["Reader", "Writer", "frame_origin"]
 
@@ -42,6 +49,7 @@ _DATA = ("ascii", "binary", "binary_compressed")
 _KEYS = ("VERSION", "FIELDS", "COLUMNS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _PACKED = (("rgba", ("red", "green", "blue", "alpha")), ("rgb", ("red", "green", "blue")))
 _WIDTH = 20
+_PCL_PAGE = 4096  # PCL pads DATA binary with zeros up to less than this many bytes
 _LZF_MAX_RATIO = 90  # one 3-byte LZF back reference expands to at most 264 bytes
 
 
@@ -81,14 +89,14 @@ class Reader(base.Reader):
 
     def _read_header(self, f: BinaryIO) -> tuple[dict[str, list[str]], dict[str, str], int]:
         keys: dict[str, list[str]] = {}
-        comments: dict[str, str] = {}
+        pieces: dict[str, list[str]] = {}
         for number, raw in enumerate(f, start=1):
             words = raw.decode("latin-1").split()
             if not words:
                 continue
             if words[0].startswith("#"):
                 if len(words) >= 2 and words[0] == "#" and words[1].startswith("pcstream_"):
-                    comments[words[1]] = " ".join(words[2:])
+                    pieces.setdefault(words[1], []).append(" ".join(words[2:]))
                 continue
             key = words[0].upper()
             if key not in _KEYS:
@@ -96,7 +104,7 @@ class Reader(base.Reader):
                 raise self.fail(f"{problem}: {raw[:60].decode('latin-1').strip()!r}")
             keys["FIELDS" if key == "COLUMNS" else key] = words[1:]
             if key == "DATA":
-                return keys, comments, number + 1
+                return keys, {key: join_comment(key, lines) for key, lines in pieces.items()}, number + 1
         raise self.fail("bad header: no DATA line")
 
     def _layout(self, keys: dict[str, list[str]]) -> None:
@@ -170,7 +178,7 @@ class Reader(base.Reader):
         if self.data == "binary" and needed > available:
             raise self.fail(f"truncated: header declares {self._points} points ({needed} bytes) "
                             f"but only {available} bytes follow the header")
-        if self.data == "binary" and available - needed >= self._record.itemsize:
+        if self.data == "binary" and available - needed >= self._record.itemsize and not self._page_padding(needed):
             raise self._short_count(f"{available - needed:,} bytes more follow its data, room for "
                                     f"{(available - needed) // self._record.itemsize:,} more points")
         if self.data == "binary_compressed" and self._points:
@@ -187,6 +195,16 @@ class Reader(base.Reader):
                 raise self.fail(f"truncated: compressed block of {compressed} bytes cannot hold {needed} bytes "
                                 f"({available - 8} bytes follow the header)")
             self._compressed = compressed
+
+    def _page_padding(self, needed: int) -> bool:
+        """True when the bytes after the ``needed`` bytes of DATA binary are fewer than a page and
+        all zero: PCL (1.13) writes binary PCD through a memory map and leaves that padding."""
+        extra = self.path.stat().st_size - self._offset - needed
+        if extra >= _PCL_PAGE:
+            return False
+        with open(self.path, "rb") as f:
+            f.seek(self._offset + needed)
+            return not any(f.read(extra))
 
     def _short_count(self, more: str) -> FormatError:
         return self.fail(f"the header declares {self._points:,} points (WIDTH x HEIGHT), but {more}: its counts "
@@ -298,6 +316,8 @@ class Writer(PatchingWriter):
 
     def __init__(self, path: str | os.PathLike[str], like: CloudHeader,
                  options: base.WriteOptions = base.WriteOptions()) -> None:
+        if np.dtype(like.xyz_dtype) == np.float32 and not options.offset_auto and "pcstream_origin" not in like.meta:
+            options = replace(options, float32=True)  # exact: the source's own coordinates are float32
         super().__init__(path, like, options)
         dims = {k: np.dtype(v) for k, v in like.dims.items()}
         packing: tuple[str | None, tuple[str, ...]] = next(
@@ -330,8 +350,9 @@ class Writer(PatchingWriter):
         """The header, with blank WIDTH / HEIGHT / POINTS (and origin) fields whose offsets it records."""
         like = self.like
         lines = ["# .PCD v0.7 - Point Cloud Data file format"]
-        lines += [f"# pcstream_las {like.meta['pcstream_las']}"] if "pcstream_las" in like.meta else []
-        lines += [f"# pcstream_crs {encode_text(like.crs_wkt)}"] if like.crs_wkt else []
+        values = [("pcstream_las", like.meta["pcstream_las"])] if "pcstream_las" in like.meta else []
+        values += [("pcstream_crs", encode_text(like.crs_wkt))] if like.crs_wkt else []
+        lines += [f"# {key} {piece}" for key, value in values for piece in split_comment(value)]
         lines += ["# pcstream_sensor_frame (one sensor image: VIEWPOINT is the sensor)"] \
             if like.meta.get("sensor_frame") is True else []
         head = bytearray("".join(line + "\n" for line in lines).encode("ascii"))

@@ -15,6 +15,9 @@ chunk keeps mapped until then). A ``comment pcstream_dims`` line (written by
 Writing: binary little endian, x/y/z as double (float with ``float32``), each attribute as a
 property of its dtype (bool → uchar, 64-bit integers → double, refused beyond 2**53,
 float16 → float), the vertex count patched into a fixed-width field when the writer closes.
+Header comments longer than :data:`pcstream.io.text.COMMENT_WIDTH` are split over repeated
+lines, joined again when read: Open3D's PLY readers (RPly) abort the process on a header line
+of 1 024 characters or more (a LAS source's ``pcstream_las`` is longer).
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ from pcstream.io.points import CloudHeader, Columns, Deferred, PointChunk
 from pcstream.io.precision import (PatchingWriter, XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin,
                                    xyz_records)
-from pcstream.io.text import count_data_lines, iter_rows
+from pcstream.io.text import count_data_lines, iter_rows, join_comment, split_comment
 
 __all__ = ["Reader", "Writer", "PLY_TYPES", "Cast", "Grouped"]
 
@@ -81,7 +84,7 @@ class Reader(base.Reader):
     def _parse_header(self, f: BinaryIO) -> tuple[str, list[Element], dict[str, str]]:
         if f.readline(8).rstrip(b"\r\n") != b"ply":
             raise self.fail("not a PLY file (bad magic, expected 'ply')")
-        fmt, comments = None, {}
+        fmt, pieces = None, {}
         elements: list[tuple[str, int, list[tuple[str, str]] | None]] = []
         for number, raw in enumerate(f, start=2):
             words = raw.decode("latin-1").split()
@@ -92,7 +95,7 @@ class Reader(base.Reader):
                 break
             if words[0] == "comment":
                 if len(words) >= 2 and words[1].startswith("pcstream_"):
-                    comments[words[1]] = " ".join(words[2:])
+                    pieces.setdefault(words[1], []).append(" ".join(words[2:]))
             elif words[0] == "format" and len(words) == 3 and words[1] in _ENDIAN and fmt is None:
                 fmt = words[1]
             elif words[0] == "element" and len(words) == 3 and words[2].isascii() and words[2].isdigit():
@@ -109,6 +112,7 @@ class Reader(base.Reader):
             raise self.fail("bad header: no end_header line")
         if fmt is None:
             raise self.fail("bad header: no valid 'format' line")
+        comments = {key: join_comment(key, lines) for key, lines in pieces.items()}
         return fmt, [self._element(fmt, *e) for e in elements], comments
 
     def _element(self, fmt: str, name: str, count: int, props: list[tuple[str, str]] | None) -> Element:
@@ -261,9 +265,10 @@ class Writer(PatchingWriter):
         types = ["float" if options.float32 else "double"] * 3 + [str(_stored_type(dt)) for _, dt in columns]
         self._dtype = np.dtype([(c, np.dtype(PLY_TYPES[t]).newbyteorder("<")) for c, t in zip(names, types)])
         head = bytearray(b"ply\nformat binary_little_endian 1.0\ncomment written by pcstream\n")
-        lines = [f"comment pcstream_las {like.meta['pcstream_las']}"] if "pcstream_las" in like.meta else []
-        lines += [f"comment pcstream_crs {encode_text(like.crs_wkt)}"] if like.crs_wkt else []
-        lines += [f"comment pcstream_dims {describe_dims(like.dims)}"] if like.dims else []
+        values = [("pcstream_las", like.meta["pcstream_las"])] if "pcstream_las" in like.meta else []
+        values += [("pcstream_crs", encode_text(like.crs_wkt))] if like.crs_wkt else []
+        values += [("pcstream_dims", describe_dims(like.dims))] if like.dims else []
+        lines = [f"comment {key} {piece}" for key, value in values for piece in split_comment(value)]
         head += "".join(line + "\n" for line in lines).encode("ascii")
         self._origin_at = None
         if options.offset_auto:

@@ -6,7 +6,9 @@ A file is optional ``#`` comment lines, an optional line of column names (``x y 
 ``f3``, ``f4`` … as float64; named columns are float64 unless a ``# pcstream_dims`` line (which
 the writer always emits) declares their dtypes and groups ``name_0 … name_{k-1}`` columns
 back into ``(N, k)`` attributes. ``# pcstream_las``, ``# pcstream_crs`` (base64 WKT) and
-``# pcstream_origin`` comment lines carry the LAS header, the CRS and an ``offset_auto`` origin.
+``# pcstream_origin`` comment lines carry the LAS header, the CRS and an ``offset_auto`` origin;
+a value longer than :data:`COMMENT_WIDTH` is split over repeated lines (:func:`split_comment`:
+Open3D's xyz reader reads nothing from a file with a line over 1 022 characters).
 
 The writer prints x/y/z with the decimals ``like.scale`` and ``like.offset`` need (e.g. scale
 0.01 → 2), else the shortest repr that reads back exactly; integers as integers; float32
@@ -28,11 +30,41 @@ from pcstream.io.points import CloudHeader, PointChunk
 from pcstream.io.precision import (PatchingWriter, XyzEncoder, attribute_layout, decode_text, describe_dims,
                                    encode_text, flat_columns, format_origin, group_columns, parse_dims, parse_origin)
 
-__all__ = ["Reader", "Writer", "count_data_lines", "iter_rows", "xyz_decimals"]
+__all__ = ["Reader", "Writer", "COMMENT_WIDTH", "count_data_lines", "iter_rows", "join_comment", "split_comment",
+           "xyz_decimals"]
+
+COMMENT_WIDTH = 160  # characters of a pcstream_* value per PLY / PCD header line (see split_comment)
 
 _BLOCK = 1 << 23
 _WHITESPACE = np.zeros(256, dtype=bool)
 _WHITESPACE[[9, 10, 11, 12, 13, 32]] = True
+
+
+def split_comment(value: str, width: int = COMMENT_WIDTH) -> list[str]:
+    """``value`` in pieces of at most ``width`` characters, one per repeated ``pcstream_*``
+    header comment line: at spaces when it has them (``pcstream_dims``), else anywhere (a
+    base64 token). Open3D's PLY reader (RPly) aborts the process on a header line of 1 024
+    characters or more, and its PCD reader reads header lines in 1 023-character pieces, each
+    taken for a new line; its xyz reader gives up on the whole file at a line over 1 022
+    characters. :func:`join_comment` puts the value back together."""
+    if len(value) <= width:
+        return [value]
+    if " " not in value:
+        return [value[i:i + width] for i in range(0, len(value), width)]
+    pieces, line = [], ""
+    for token in value.split():
+        if line and len(line) + 1 + len(token) > width:
+            pieces.append(line)
+            line = token
+        else:
+            line = f"{line} {token}" if line else token
+    return pieces + [line]
+
+
+def join_comment(key: str, pieces: list[str]) -> str:
+    """The value :func:`split_comment` split into ``pieces`` (the lines of comment ``key``, in
+    file order): ``pcstream_dims`` pieces joined by a space, others (base64) directly."""
+    return (" " if key == "pcstream_dims" else "").join(pieces)
 
 
 def _data_lines(buf: np.ndarray, ends: np.ndarray) -> int:
@@ -177,22 +209,25 @@ class Reader(base.Reader):
     def _prelude(self) -> tuple[dict[str, str], list[str] | None, str | None, int]:
         """The ``pcstream_*`` comments, names from a ``# x y z …`` comment, the first other line
         and its size in bytes."""
-        comments: dict[str, str] = {}
+        pieces: dict[str, list[str]] = {}
         names = None
         self._offset, self._first_line = 0, 1
+
+        def joined() -> dict[str, str]:
+            return {key: join_comment(key, lines) for key, lines in pieces.items()}
         with open(self.path, "rb") as f:
             for raw in f:
                 line = raw.decode("utf-8", errors="replace")
                 if line.strip() and not line.startswith("#"):
-                    return comments, names, line, len(raw)
+                    return joined(), names, line, len(raw)
                 key, _, value = line.lstrip("#").strip().partition(" ")
                 if key in ("pcstream_las", "pcstream_crs", "pcstream_dims", "pcstream_origin"):
-                    comments[key] = value.strip()
+                    pieces.setdefault(key, []).append(value.strip())
                 elif [_axis(c) for c in _tokens(line.lstrip("#"), _sniff(line))[:3]] == ["x", "y", "z"]:
                     names = _tokens(line.lstrip("#"), _sniff(line))
                 self._offset += len(raw)
                 self._first_line += 1
-        return comments, names, None, 0
+        return joined(), names, None, 0
 
     def _chunks(self, n: int) -> Iterator[PointChunk]:
         origin = self.header.meta.get("pcstream_origin")
@@ -245,9 +280,10 @@ class Writer(PatchingWriter):
         if like.scale is not None:
             offset = like.offset if like.offset is not None else np.zeros(3)
             self._decimals = [xyz_decimals(float(s), float(o)) for s, o in zip(like.scale, offset)]
-        lines = [f"# pcstream_las {like.meta['pcstream_las']}"] if "pcstream_las" in like.meta else []
-        lines += [f"# pcstream_crs {encode_text(like.crs_wkt)}"] if like.crs_wkt else []
-        lines += [f"# pcstream_dims {describe_dims(like.dims)}"] if like.dims else []
+        values = [("pcstream_las", like.meta["pcstream_las"])] if "pcstream_las" in like.meta else []
+        values += [("pcstream_crs", encode_text(like.crs_wkt))] if like.crs_wkt else []
+        values += [("pcstream_dims", describe_dims(like.dims))] if like.dims else []
+        lines = [f"# {key} {piece}" for key, value in values for piece in split_comment(value)]
         head = bytearray("".join(line + "\n" for line in lines).encode("utf-8"))
         self._origin_at = None
         if options.offset_auto:
