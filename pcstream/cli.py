@@ -74,7 +74,11 @@ def _write_options(parser: _Parser) -> None:
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
-    top = argparse.ArgumentParser(prog="pcstream", description=__doc__.splitlines()[0])
+    top = argparse.ArgumentParser(
+        prog="pcstream", description="Clean, dense point clouds from large, noisy scans (LAS/LAZ, PLY, PCD, ...), "
+                                     "out of core: TPDn denoising, smoothing and PU-Net upsampling.",
+        epilog="'pcstream COMMAND --help' for a command's options. Exit codes: 0 success, 2 bad input or usage, "
+               "1 a failure while processing, 130 interrupted.")
     top.add_argument("--version", action="version", version=f"pcstream {__version__}")
     sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
     parsers: dict[str, _Parser] = {}
@@ -85,8 +89,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     _common(info, output=False)
     parsers["info"] = info
 
-    convert = sub.add_parser("convert", help="convert files between formats, streamed")
-    convert.add_argument("inputs", nargs="+", help="input file(s), globs or directories")
+    convert = sub.add_parser("convert", help="convert files between formats, streamed",
+                             description="convert IN OUT (or IN -o OUT) converts one file, its format chosen by "
+                                         "OUT's extension; convert IN... --format laz -o DIR converts many.")
+    convert.add_argument("inputs", nargs="+", metavar="IN [OUT]",
+                         help="input file(s), globs or directories; without -o, the last is the output "
+                              "(which must not exist yet)")
     convert.option("--format", help="output format for batch conversion into a directory (e.g. laz)")
     convert.option("--memory", default="2GiB", help="memory budget for a batch (default 2GiB)")
     convert.option("--overwrite", action="store_true", default=False, help="redo outputs already done")
@@ -144,6 +152,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
                 help="leave out points with NaN/inf coordinates instead of refusing")
     _common(mesh)
     parsers["mesh"] = mesh
+
+    stages = sub.add_parser("stages", help="list the stages 'run' can chain, with their options, units and defaults")
+    stages.option("--json", action="store_true", default=False, help="print one JSON object")
+    _common(stages, output=False)
+    parsers["stages"] = stages
 
     train = sub.add_parser("train", help="train the PU-Net upsampler (resumable; see configs/train_punet.toml)")
     train.add_argument("--config", required=True, help="training configuration (TOML)")
@@ -273,10 +286,22 @@ def _write_options_from(config: dict[str, Any]) -> Any:
                         drop_invalid=config["drop_invalid"], las_version=config["las_version"])
 
 
+def _positional_output(config: dict[str, Any]) -> None:
+    """``convert IN OUT``: without ``-o`` the last input names the output, which must not
+    exist (so that a forgotten ``-o`` in ``convert a.las b.las`` never replaces ``b.las``)."""
+    if config["output"] is not None:
+        return
+    if len(config["inputs"]) < 2:
+        raise InputError("convert: name the output: convert IN OUT, or -o OUT")
+    *config["inputs"], output = config["inputs"]
+    if os.path.lexists(output) and not (Path(output).is_dir() and config["format"] is not None):
+        raise InputError(f"{output}: exists; convert IN OUT never replaces a file: name it with -o to replace it")
+    config["output"] = output
+
+
 def _cmd_convert(config: dict[str, Any]) -> int:
+    _positional_output(config)
     output = config["output"]
-    if output is None:
-        raise InputError("convert: -o/--output is required")
     options = _write_options_from(config)
     if config["format"] is None and len(config["inputs"]) == 1 and not Path(config["inputs"][0]).is_dir():
         from pcstream.convert import convert
@@ -402,15 +427,40 @@ def _cmd_mesh(config: dict[str, Any]) -> int:
     return 0
 
 
+def _cmd_stages(config: dict[str, Any]) -> int:
+    from pcstream.stages import get_stage, stage_names
+
+    declared = [get_stage(name) for name in stage_names()]
+    if config["json"]:
+        print(json.dumps({s.name: {"summary": s.summary, "options": {k: o._asdict() for k, o in s.options.items()},
+                                   "aliases": dict(s.aliases)} for s in declared}, indent=1))
+        return 0
+    for stage in declared:
+        print(f"{stage.name}\n  {stage.summary}")
+        if not stage.options:
+            print("  (no options)")
+        for key, option in stage.options.items():
+            default = "unset" if option.default is None else json.dumps(option.default)
+            aliases = [a for a, k in stage.aliases.items() if k == key]
+            print(f"  {stage.name}.{key} (default {default}{', alias ' + ', '.join(aliases) if aliases else ''})"
+                  f"\n      {option.help}")
+    print("\nset one with --stage-option STAGE.KEY=VALUE, or in TOML as [run.stage_options.STAGE]")
+    return 0
+
+
 def _cmd_train(config: dict[str, Any]) -> int:
+    from pcstream.extras import require
+
+    require("torch", "pcstream train")
     from pcstream.upsampling.train import train_main
 
     train_main(config["config"], export_only=config["export"])
     return 0
 
 
-HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "mesh": _cmd_mesh, "train": _cmd_train, "info": _cmd_info, "convert": _cmd_convert, "run": _cmd_run,
-                                "denoise": _cmd_denoise, "upsample": _cmd_upsample}
+HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "mesh": _cmd_mesh, "train": _cmd_train, "info": _cmd_info,
+                                "convert": _cmd_convert, "run": _cmd_run, "denoise": _cmd_denoise,
+                                "upsample": _cmd_upsample, "stages": _cmd_stages}
 
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)

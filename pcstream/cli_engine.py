@@ -38,14 +38,22 @@ def _default(field: Field[Any]) -> Any:
 def _argparse_kwargs(field: Field[Any], hint: Any) -> dict[str, Any]:
     """How argparse reads the field of type ``hint`` (its annotation, resolved)."""
     help_text = field.metadata["help"]
+    if field.metadata.get("choices"):
+        return {"choices": field.metadata["choices"], "help": help_text}
     kinds = [a for a in get_args(hint) if a is not type(None)] if get_origin(hint) in (Union, UnionType) else [hint]
     kind, origin = kinds[0], get_origin(kinds[0])
     if kind is bool:
         return {"action": "store_true", "help": help_text}
+    if field.name == "stages":
+        from pcstream.stages import stage_names
+
+        help_text += f"; comma-separated, of: {', '.join(stage_names())} (see 'pcstream stages')"
+        return {"type": _comma(str), "help": help_text}
     if origin is tuple:
         return {"type": _comma(get_args(kind)[0]), "help": help_text + " (comma-separated)"}
     if origin is Mapping or kind is Mapping:
-        return {"action": "append", "metavar": "STAGE.KEY=VALUE", "help": help_text}
+        return {"action": "append", "metavar": "STAGE.KEY=VALUE",
+                "help": help_text + "; repeatable; 'pcstream stages' lists each stage's options, units and defaults"}
     if kinds in ([int], [float]):
         return {"type": kind, "help": help_text}
     return {"help": help_text}

@@ -12,14 +12,23 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
-import open3d as o3d
 
 from pcstream._typing import FloatArray, IntArray, PathLikeStr, as_points
 from pcstream.files import create_temporary
 from pcstream.errors import FormatError, InputError
+from pcstream.extras import require
+
+
+def _o3d() -> Any:
+    """open3d, or :class:`~pcstream.extras.MissingExtra` naming the extra that brings it."""
+    require("open3d", "reading and writing meshes")
+    import open3d
+
+    return open3d
+
 
 __all__ = ["Mesh", "Normalized", "MESH_SUFFIXES", "as_mesh", "load_mesh", "save_mesh", "check_mesh_path",
            "normalize_mesh"]
@@ -105,6 +114,7 @@ def check_mesh_path(path: PathLikeStr) -> Path:
 
 def save_mesh(path: PathLikeStr, mesh: Mesh) -> None:
     """Write ``mesh`` to ``path`` (format from the extension, binary where the format has it)."""
+    o3d = _o3d()
     mesh = as_mesh("mesh", mesh)
     path = check_mesh_path(path)
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
@@ -156,6 +166,7 @@ def _parse_obj(text: str) -> tuple[FloatArray, list[list[int]]]:
 
 
 def _read_open3d(path: Path) -> tuple[FloatArray, list[list[int]]]:
+    o3d = _o3d()
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         legacy = o3d.io.read_triangle_mesh(path)
     vertices = np.asarray(legacy.vertices, dtype=np.float64)

@@ -19,6 +19,7 @@ import numpy as np
 
 from pcstream._typing import FloatArray, as_points
 from pcstream.errors import InputError
+from pcstream.extras import require
 from pcstream.meshio import Mesh
 
 __all__ = ["poisson_mesh", "Reconstruction", "MIN_POINTS", "NORMAL_NEIGHBOURS"]
@@ -65,6 +66,7 @@ def poisson_mesh(xyz: FloatArray, *, depth: int = 9, trim: float = 0.02, name: s
     the :class:`InputError` raised for clouds that cannot be meshed: too few distinct points,
     planar or collinear points, NaN/inf coordinates.
     """
+    require("open3d", "Poisson reconstruction")
     import open3d as o3d
 
     xyz = _check(xyz, depth, trim, name)

@@ -202,3 +202,84 @@ def test_installed_package_is_tested() -> None:
     import pcstream
 
     assert "site-packages" in pcstream.__file__
+
+
+def test_convert_in_out_positional_like_pdal_translate(capsys: pytest.CaptureFixture[str], shared,
+                                                       tmp_path: Path) -> None:
+    src = shared("las", "simple.las")
+    code, _, err = run_cli(capsys, "convert", str(src), str(tmp_path / "a.laz"), "-q")
+    assert code == 0, err
+    assert np.array_equal(laspy.read(tmp_path / "a.laz").X, laspy.read(src).X)
+    code, _, err = run_cli(capsys, "convert", str(src), str(tmp_path / "a.laz"), "-q")  # never replaces a file
+    assert code == 2
+    assert_one_line_error(err, "a.laz: exists", "-o")
+    code, _, err = run_cli(capsys, "convert", str(src), "-q")
+    assert code == 2
+    assert_one_line_error(err, "convert IN OUT")
+
+
+def test_stages_lists_every_stage_option_with_default_and_unit(capsys: pytest.CaptureFixture[str]) -> None:
+    from pcstream.stages import get_stage, stage_names
+
+    code, out, _ = run_cli(capsys, "stages")
+    assert code == 0
+    for name in stage_names():
+        assert f"\n{name}\n" in f"\n{out}"
+        for key in get_stage(name).options:
+            assert f"{name}.{key} (default" in out
+    assert "DATASET SPACINGS" in out  # radius's unit, unlike PDAL's and Open3D's
+    code, out, _ = run_cli(capsys, "stages", "--json")
+    stages = json.loads(out)
+    assert set(stages) == set(stage_names()) and stages["sor"]["options"]["k"]["default"] == 20
+    assert stages["sor"]["aliases"] == {"mean_k": "k", "nb_neighbors": "k", "multiplier": "std_ratio"}
+
+
+def test_help_shows_the_valid_values(capsys: pytest.CaptureFixture[str]) -> None:
+    from pcstream.stages import stage_names
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "{drop,classify,withhold}" in out and "{global,tile}" in out
+    assert ", ".join(stage_names()) in out
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "Exit codes" in capsys.readouterr().out
+
+
+def test_pdal_and_open3d_option_names_are_accepted(capsys: pytest.CaptureFixture[str], shared,
+                                                   tmp_path: Path) -> None:
+    src = shared("las", "simple.las")
+    for name, flags in (("pdal", ["sor.mean_k=8", "sor.multiplier=3"]), ("own", ["sor.k=8", "sor.std_ratio=3"])):
+        argv = ["denoise", str(src), "-o", str(tmp_path / f"{name}.las"), "--method", "sor", "-q", "--scheduler", "sync"]
+        for flag in flags:
+            argv += ["--stage-option", flag]
+        assert run_cli(capsys, *argv)[0] == 0
+    assert (tmp_path / "pdal.las").read_bytes() == (tmp_path / "own.las").read_bytes()
+    code, _, err = run_cli(capsys, "denoise", str(src), "-o", str(tmp_path / "x.las"), "--method", "sor",
+                           "--stage-option", "sor.k=3", "--stage-option", "sor.mean_k=4")
+    assert code == 2
+    assert_one_line_error(err, "sor.k is given twice")
+    assert not (tmp_path / "x.las").exists()
+
+
+@pytest.mark.parametrize("argv, extra", [
+    (["upsample", "{src}", "-o", "{out}/u.laz"], "upsample"),
+    (["run", "{src}", "-o", "{out}/r.laz", "--stages", "tpdn,punet"], "upsample"),
+    (["convert", "{src}", "{out}/p.parquet"], "parquet"),
+    (["mesh", "{src}", "-o", "{out}/m.ply"], "eval"),
+])
+def test_a_missing_extra_is_named_exit_2_nothing_written(shared, tmp_path: Path, argv: list[str], extra: str) -> None:
+    module = {"upsample": "torch", "parquet": "pyarrow", "eval": "open3d"}[extra]
+    src = shared("las", "simple.las")
+    hide = f"import sys; sys.modules[{module!r}] = None; from pcstream.cli import main; sys.exit(main())"
+    done = subprocess.run([sys.executable, "-c", hide, *(a.format(src=src, out=tmp_path) for a in argv)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert_one_line_error(done.stderr, f"pip install 'pcstream[{extra}]'", module)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_python_dash_m_pcstream_runs_the_command() -> None:
+    done = subprocess.run([sys.executable, "-m", "pcstream", "--version"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == f"pcstream {__version__}"

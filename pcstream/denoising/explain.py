@@ -11,6 +11,7 @@ import numpy as np
 from pcstream._typing import PathLikeStr
 from pcstream.denoising.threshold import DEGREES, ThresholdFit, Thresholds
 from pcstream.denoising.tpdn import soft_centre
+from pcstream.extras import require
 
 __all__ = ["fit_to_dict", "thresholds_to_dict", "write_explanation"]
 
@@ -43,6 +44,7 @@ def write_explanation(thresholds: Thresholds, prefix: PathLikeStr, *, title: str
     """Write ``<prefix>.json`` (per feature: histogram, polynomial, AICs, mode, inflection,
     threshold, soft-threshold centre) and ``<prefix>.png`` (histograms with the fitted
     polynomial and those three lines); returns both paths."""
+    require("matplotlib", "--explain's pictures")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -49,7 +49,7 @@ from pcstream.denoising.smooth import NoiseHistogram, merge_histograms as merge_
 from pcstream.denoising.smooth import reach, smooth
 from pcstream.denoising.threshold import DEGREES, Histograms, fit_thresholds, merge_histograms
 from pcstream.denoising.tpdn import Evidence, analyse, analysis_histograms, denoise
-from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, require
+from pcstream.stages import GlobalStat, Partial, Stage, StageContext, StageResult, declare_options, require
 
 __all__ = ["TPDN", "SMOOTH", "SOR", "RADIUS", "SorStat"]
 
@@ -104,7 +104,9 @@ TPDN = Stage(
     global_stat=GlobalStat(partial=_tpdn_partial, merge=merge_histograms, explain=_tpdn_explain,
                            carry_bytes=8.0 * len(Evidence._fields)),
     uses_spacing=True,
-    options=tuple(TPDN_DEFAULTS),
+    options=declare_options(TPDN_DEFAULTS, {
+        "degree": f"degree of the threshold polynomials, one of {', '.join(map(str, DEGREES))} (default: chosen by AIC)",
+        "thin": "also thin flat, redundant regions (true/false)"}),
     check=_tpdn_check,
     scores=True,
 )
@@ -197,7 +199,11 @@ SOR = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=900.0,
     global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
-    options=tuple(SOR_DEFAULTS),
+    options=declare_options(SOR_DEFAULTS, {
+        "k": "neighbours whose mean distance is judged (a count; PDAL mean_k, Open3D nb_neighbors)",
+        "std_ratio": "points farther than mean + std_ratio standard deviations of those mean distances are noise "
+                     "(PDAL multiplier)"}),
+    aliases={"mean_k": "k", "nb_neighbors": "k", "multiplier": "std_ratio"},
     check=_sor_check,
     scores=True,
 )
@@ -223,6 +229,10 @@ RADIUS = Stage(
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=100.0,
     uses_spacing=True,
-    options=tuple(RADIUS_DEFAULTS),
+    options=declare_options(RADIUS_DEFAULTS, {
+        "radius": "search radius in DATASET SPACINGS (the median nearest-neighbour distance), not coordinate "
+                  "units as in PDAL and Open3D",
+        "min_points": "fewest other points within the radius for a point to be kept (PDAL min_k, Open3D nb_points)"}),
+    aliases={"min_k": "min_points", "nb_points": "min_points"},
     check=_radius_check,
 )

@@ -28,8 +28,9 @@ NOISE_ACTIONS = ("drop", "classify", "withhold")
 THRESHOLD_SCOPES = ("global", "tile")
 
 
-def _opt(default: Any, help: str, flag: str, *, fingerprint: bool | str, factory: bool = False) -> Any:
-    meta = {"help": help, "flag": flag, "fingerprint": fingerprint}
+def _opt(default: Any, help: str, flag: str, *, fingerprint: bool | str, factory: bool = False,
+         choices: tuple[str, ...] | None = None) -> Any:
+    meta = {"help": help, "flag": flag, "fingerprint": fingerprint, "choices": choices}
     if factory:
         return field(default_factory=default, metadata=meta)
     return field(default=default, metadata=meta)
@@ -44,7 +45,7 @@ class RunOptions:
                                    fingerprint=True)
     stage_options: Mapping[str, Mapping[str, Any]] = _opt(
         dict, "per-stage options: {stage: {option: value}} (TOML table [run.stage_options.<stage>])",
-        "--stage-option", fingerprint=True, factory=True)
+        "--stage-option", fingerprint=True, factory=True)  # CLI: STAGE.KEY=VALUE, see pcstream stages
     memory: str | int = _opt("4GiB", "memory budget for the whole job (client, scheduler and workers), "
                              "bytes or e.g. 4GiB", "--memory", fingerprint=True)
     workers: int | None = _opt(None, "worker processes (default: planned from --memory and the cores)",
@@ -66,7 +67,8 @@ class RunOptions:
     restart: bool = _opt(False, "discard an existing tile store instead of resuming it", "--restart",
                          fingerprint=False)
     noise_action: str = _opt("drop", "what to do with noise: drop, classify (ASPRS class 7) or "
-                             "withhold (set the withheld flag)", "--noise-action", fingerprint=True)
+                             "withhold (set the withheld flag)", "--noise-action", fingerprint=True,
+                             choices=NOISE_ACTIONS)
     high_noise: bool = _opt(False, "classify noise as class 18 (high noise; LAS point formats 6-10)",
                             "--high-noise", fingerprint=True)
     assume_metric: bool = _opt(False, "take coordinates as metres even where they look like degrees (within "
@@ -88,7 +90,7 @@ class RunOptions:
                                   "across a tile seam are merged", "--dedup-tolerance", fingerprint=True)
     threshold_scope: str = _opt("global", "global: tiles share the merged statistic of a stage that has one "
                                 "(TPDn's thresholds, SOR's mean distance); tile: each tile fits its own",
-                                "--threshold-scope", fingerprint=True)
+                                "--threshold-scope", fingerprint=True, choices=THRESHOLD_SCOPES)
     scores: str | None = _opt(None, "write the per-point scores of the first scoring stage (TPDn's noise "
                               "probability) to this .npy or .parquet file: columns source (input file number), "
                               "index (point index in that file), score, one row per scored input point in tile order",
@@ -103,6 +105,7 @@ class RunOptions:
     def __post_init__(self) -> None:
         for name, hint in option_types().items():  # TOML and Python callers give any type: check each
             object.__setattr__(self, name, conform(name, getattr(self, name), hint))
+        object.__setattr__(self, "stage_options", _canonical(self.stage_options))
         sensor = parse_sensor_origin(self.sensor_origin)  # a TOML list becomes "X,Y,Z"
         object.__setattr__(self, "sensor_origin", sensor if isinstance(sensor, str) else ",".join(map(repr, sensor)))
         self.validate()
@@ -179,6 +182,24 @@ class RunOptions:
 
     def as_dict(self) -> dict[str, Any]:
         return {f.name: _jsonable(getattr(self, f.name)) for f in fields(self)}
+
+
+def _canonical(stage_options: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``stage_options`` with each stage's aliases (PDAL's and Open3D's names) under the
+    stage's own names; an option given under two names is an :class:`InputError`."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, given in stage_options.items():
+        aliases = get_stage(name).aliases if name in stage_names() and isinstance(given, Mapping) else {}
+        if not isinstance(given, Mapping):
+            raise InputError(f"stage_options: {name}: expected a table of options, got {given!r}")
+        options: dict[str, Any] = {}
+        for key, value in given.items():
+            canonical = aliases.get(key, key)
+            if canonical in options:
+                raise InputError(f"stage_options: {name}.{canonical} is given twice (also as {key})")
+            options[canonical] = value
+        out[name] = options
+    return out
 
 
 def _jsonable(value: Any) -> Any:

@@ -21,6 +21,7 @@ import numpy as np
 
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.tasks import SCORE_DTYPE
+from pcstream.extras import require
 from pcstream.files import replacing
 from pcstream.stages import get_stage
 from pcstream.tiling.store import TileStore, read_extra
@@ -36,6 +37,7 @@ def _npy(fh: IO[bytes], parts: Sequence[np.ndarray] | Any, total: int) -> None:
 
 
 def _parquet(fh: IO[bytes], parts: Sequence[np.ndarray] | Any) -> None:
+    require("pyarrow", "a .parquet scores file")
     import pyarrow as pa
     import pyarrow.parquet as pq
 

@@ -14,8 +14,12 @@ import os
 from collections.abc import Iterator
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
+
+from pcstream.extras import require
+
+require("pyarrow", "Parquet input and output")
+import pyarrow as pa  # noqa: E402 - after the check that names the extra
+import pyarrow.parquet as pq  # noqa: E402
 
 from pcstream.errors import InputError
 from pcstream.io import base

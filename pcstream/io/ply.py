@@ -84,7 +84,8 @@ class Reader(base.Reader):
     def _parse_header(self, f: BinaryIO) -> tuple[str, list[Element], dict[str, str]]:
         if f.readline(8).rstrip(b"\r\n") != b"ply":
             raise self.fail("not a PLY file (bad magic, expected 'ply')")
-        fmt, pieces = None, {}
+        fmt: str | None = None
+        pieces: dict[str, list[str]] = {}
         elements: list[tuple[str, int, list[tuple[str, str]] | None]] = []
         for number, raw in enumerate(f, start=2):
             words = raw.decode("latin-1").split()

@@ -22,8 +22,8 @@ import numpy as np
 from pcstream._typing import BoolArray, FloatArray
 from pcstream.errors import InputError
 
-__all__ = ["Stage", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES", "get_stage",
-           "stage_names", "require"]
+__all__ = ["Stage", "StageOption", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES",
+           "get_stage", "stage_names", "require", "declare_options"]
 
 S = TypeVar("S")
 
@@ -32,6 +32,21 @@ def require(ok: bool, stage: str, name: str, what: str, value: Any) -> None:
     """:class:`InputError` ``"stage.name: expected what, got value"`` unless ``ok``."""
     if not ok:
         raise InputError(f"{stage}.{name}: expected {what}, got {value!r}")
+
+
+class StageOption(NamedTuple):
+    """One option of a stage: its default and what it means, with its unit (what
+    ``pcstream stages`` prints)."""
+
+    default: Any
+    help: str
+
+
+def declare_options(defaults: Mapping[str, Any], help: Mapping[str, str]) -> dict[str, StageOption]:
+    """A stage's ``options`` from its ``defaults`` and one ``help`` text per option."""
+    if set(defaults) != set(help):
+        raise ValueError(f"options without help or default: {sorted(set(defaults) ^ set(help))}")
+    return {name: StageOption(default, help[name]) for name, default in defaults.items()}
 
 
 def _no_check(options: Mapping[str, Any]) -> None:
@@ -133,8 +148,9 @@ class Stage:
     uses_spacing: the stage reads ``ctx.spacing``, so the engine measures the dataset's exact
     median spacing before running it (an extra pass over the tiles; a second one for
     ``ctx.angular_spacing`` when the run has a sensor origin).
-    options: the names of the options it reads from ``ctx.options``; any other is refused
-    before the run (a misspelt option would otherwise be ignored).
+    options: the options it reads from ``ctx.options``, by name (see :class:`StageOption`);
+    any other is refused before the run (a misspelt option would otherwise be ignored).
+    aliases: other names a user may reach for (PDAL's or Open3D's), each → its option's name.
     check(options): raises :class:`InputError` for a bad option value, before the run (not
     in a tile task, after the tiling pass).
     scores: its results carry per-point scores (what ``--scores`` writes).
@@ -150,7 +166,8 @@ class Stage:
     global_stat: GlobalStat[Any] | None = None
     generates: bool = False
     uses_spacing: bool = False
-    options: tuple[str, ...] = ()
+    options: Mapping[str, StageOption] = field(default_factory=dict)
+    aliases: Mapping[str, str] = field(default_factory=dict)
     check: Callable[[Mapping[str, Any]], None] = _no_check
     scores: bool = False
 

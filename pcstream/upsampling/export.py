@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from pcstream.errors import InputError
+from pcstream.extras import require
 from pcstream.files import replacing
 from pcstream.upsampling.checkpoint import load_checkpoint
 
@@ -32,6 +33,7 @@ def plot_curve(log_csv: Path) -> Path | None:
     rows = read_log(log_csv)
     if not rows:
         return None
+    require("matplotlib", "the training curves' picture")
     import matplotlib
 
     matplotlib.use("Agg")

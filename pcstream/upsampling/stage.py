@@ -30,7 +30,7 @@ import numpy as np
 
 from pcstream._typing import FloatArray, is_number, is_whole
 from pcstream.errors import InputError
-from pcstream.stages import Stage, StageContext, StageResult, require
+from pcstream.stages import Stage, StageContext, StageResult, declare_options, require
 from pcstream.upsampling.infer import BATCH_PATCHES, BYTES_PER_PATCH_POINT
 from pcstream.upsampling.registry import get_upsampler
 from pcstream.upsampling.surface import BLOCK_BYTES
@@ -105,6 +105,15 @@ PUNET = Stage(
     imports=("torch",),
     generates=True,
     uses_spacing=True,
-    options=tuple(DEFAULTS),
+    options=declare_options(DEFAULTS, {
+        "ratio": "output points per input point, any real ≥ 1",
+        "target_count": "exactly this many output points in all (instead of ratio; met by the engine)",
+        "weights": "a model weights file (default: the shipped PU-Net ×4 checkpoint)",
+        "device": "where the model runs: auto, cpu, cuda or cuda:N",
+        "memory_mb": "memory for the inference batches in flight, MiB per task",
+        "seed": "seed of the patch sampling (a whole number)",
+        "model": "the registered upsampler to use",
+        "refine": "move the new points onto the input's local surface (true/false)",
+        "spread": "with refine: even the new points out over that surface first (true/false)"}),
     check=_check,
 )
