@@ -2,10 +2,14 @@
 VENV ?= .venv
 EXAMPLE := examples/data/part_scan.laz
 
-.PHONY: setup demo test check example
+.PHONY: setup demo test check example docs
 
-setup:
+# the environment is (re)made only when it is missing or pyproject.toml changed
+$(VENV)/.installed: pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh $(VENV) editable
+	touch $@
+
+setup: $(VENV)/.installed
 
 demo: setup
 	mkdir -p out
@@ -16,8 +20,11 @@ demo: setup
 test:
 	bash scripts/test.sh
 
-check:
+check: setup
 	$(VENV)/bin/pytest -x -q
+
+docs: setup
+	$(VENV)/bin/mkdocs build --strict -d out/site
 
 example: setup
 	$(VENV)/bin/python examples/make_example.py $(EXAMPLE)

@@ -21,3 +21,14 @@ def shared_path(*parts: str) -> Path:
 def shared() -> Callable[..., Path]:
     """``shared("las", "simple.las")`` → the path, or the test is skipped with a reason."""
     return shared_path
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """Say plainly when tests skipped for want of the real data, and where it comes from."""
+    missing = [r for r in terminalreporter.stats.get("skipped", [])
+               if "shared test data missing" in str(getattr(r, "longrepr", ""))]
+    if missing:
+        terminalreporter.write_line(
+            f"{len(missing)} tests skipped: they need the real scans and meshes in {DATA} (public LAS/LAZ "
+            "files, sensor PCDs and the PU-GAN test meshes; see that folder's README.md). Put the data there "
+            "to run them.", yellow=True, bold=True)

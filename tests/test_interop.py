@@ -154,19 +154,17 @@ def test_pcd_rgba_tensor_drops_alpha(tmp_path, o3d):
 # ------------------------------------------------- PLY × Open3D
 
 def test_ply_las_colour_open3d(tmp_path, o3d, shared):
-    """Fixed: long header comments (the LAS header) are split, so Open3D no longer aborts.
-    Documented: the tensor reader skips ushort/short/char/uint properties (colour, intensity,
-    point_source_id, scan_angle_rank); the legacy reader divides any colour by 255."""
+    """Fixed: long header comments (the LAS header) are split, so Open3D no longer aborts, and
+    16-bit values are written as ``uint16`` (8/16-bit signed as ``int``), types Open3D's tensor
+    reader keeps. Documented: the legacy reader divides any colour by 255."""
     chunk, header = source = las_rgb_source(shared)
     path = written(tmp_path, "a.ply", source)
     cloud = legacy(o3d, path)
     rgb = np.stack([chunk.attrs[c] for c in ("red", "green", "blue")], axis=1)
     assert same(np.asarray(cloud.points), chunk.xyz) and same(np.asarray(cloud.colors), rgb / 255.0)
     got = tensor(o3d, path)
-    assert same(got.pop("positions"), chunk.xyz)
-    skipped = {k for k, dt in header.dims.items() if dt in (np.int8, np.int16, np.uint16, np.uint32)}
-    assert skipped == {"intensity", "scan_angle_rank", "point_source_id", "red", "green", "blue"}
-    assert set(got) == set(header.dims) - skipped
+    assert same(got.pop("positions"), chunk.xyz) and same(got.pop("colors"), rgb)
+    assert set(got) == set(header.dims) - {"red", "green", "blue"}
     for name, values in got.items():
         assert same(values[:, 0], chunk.attrs[name]), name
 

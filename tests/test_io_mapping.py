@@ -125,7 +125,7 @@ def test_colour_dtype_in_float_formats(tmp_path: Path, dtype: type) -> None:
     rgb = np.random.default_rng(2).integers(0, np.iinfo(dtype).max + 1, size=(3, 200)).astype(dtype)
     chunk, like = cloud(red=rgb[0], green=rgb[1], blue=rgb[2])
     expected = {np.uint8: {".ply": "uchar", ".npy": "uint8", ".parquet": "uint8", ".txt": "uint8"},
-                np.uint16: {".ply": "ushort", ".npy": "uint16", ".parquet": "uint16", ".txt": "uint16"}}[dtype]
+                np.uint16: {".ply": "uint16", ".npy": "uint16", ".parquet": "uint16", ".txt": "uint16"}}[dtype]
     for suffix in FLOAT_FORMATS:
         back = round_trip(chunk, like, tmp_path / f"c{suffix}")
         types = stored_types(tmp_path / f"c{suffix}")

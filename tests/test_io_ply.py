@@ -200,7 +200,7 @@ def test_round_trip_many_dtypes_with_metadata(tmp_path):
     assert write(path, [chunk.take(slice(0, 30)), chunk.take(slice(30, 30)), chunk.take(slice(30, None))], like) == 77
     head = path.read_bytes().split(b"end_header\n")[0].decode()
     assert "comment pcstream_las eJzLSM3JyQcABiwCFQ==\n" in head
-    assert "element vertex 77 " in head and "property ushort red\n" in head and "property uchar synthetic\n" in head
+    assert "element vertex 77 " in head and "property uint16 red\n" in head and "property uchar synthetic\n" in head
     assert "property double normal_0\nproperty double normal_1\nproperty double normal_2\n" in head
     back, header = read(path)
     assert header.count == 77 and header.crs_wkt == wkt and header.meta["pcstream_las"] == like.meta["pcstream_las"]

@@ -42,8 +42,11 @@ PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": 
              "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
              "int32": "i4", "uint32": "u4", "float32": "f4", "float64": "f8"}
 _ENDIAN = {"ascii": "<", "binary_little_endian": "<", "binary_big_endian": ">"}
-_WRITE_TYPES = {  # numpy kind + itemsize → PLY type (64-bit integers: exact up to 2**53, checked)
-    "i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
+# numpy kind + itemsize → PLY type, the types Open3D's tensor reader keeps: it drops char, short,
+# ushort and uint (also by their sized names) but takes uint16, so 8/16-bit signed and 32-bit unsigned
+# integers are widened exactly (64-bit ones: exact up to 2**53, checked); pcstream_dims restores the dtype
+_WRITE_TYPES = {
+    "i1": "int", "u1": "uchar", "i2": "int", "u2": "uint16", "i4": "int", "u4": "double", "f4": "float",
     "f8": "double", "b1": "uchar", "f2": "float", "i8": "double", "u8": "double"}
 _COUNT_WIDTH = 20
 _BLOCK = 1 << 13  # vertices per block of the xyz copy: the block's records stay in L2
