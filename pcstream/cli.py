@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import _thread
 import argparse
+import functools
 import json
 import logging
 import math
@@ -22,7 +23,7 @@ import time
 import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args, get_origin
 
 from pcstream import __version__
 from pcstream.cli_engine import add_engine_options, run_options_from
@@ -175,7 +176,8 @@ _RUN_LIKE = ("denoise", "upsample")  # 'run' with fixed stages: they read a [run
 def _load_config(path: str | None, command: str, parsers: dict[str, Any]) -> dict[str, Any]:
     """The options a TOML file gives ``command``: its top-level keys, then (``denoise``,
     ``upsample``) the ``[run]`` table's keys the command takes, then its own table's. A table
-    that names no command, or a key the command does not know, is an :class:`InputError`."""
+    that names no command, or a key or value the command's schema (:func:`_schema`) refuses,
+    is an :class:`InputError` naming the file, the table and the key."""
     if path is None:
         return {}
     try:
@@ -199,39 +201,86 @@ def _load_config(path: str | None, command: str, parsers: dict[str, Any]) -> dic
 
     run_table = keys(data.get("run", {})) if command in _RUN_LIKE else {}
     run_table = {k: v for k, v in run_table.items() if k in known or k not in parsers["run"].option_defaults}
-    merged = keys({k: v for k, v in data.items() if not isinstance(v, dict)}) | run_table | keys(data.get(command, {}))
-    unknown = sorted(set(merged) - set(known))
-    if unknown:
-        raise InputError(f"{path}: unknown option(s) for '{command}': {', '.join(unknown)}")
-    for key, value in merged.items():
-        _check_config_value(path, key, value, parsers[command])
+    layers = [("top level", keys({k: v for k, v in data.items() if not isinstance(v, dict)})),
+              *([("[run]", run_table)] if command in _RUN_LIKE else []), (f"[{command}]", keys(data.get(command, {})))]
+    schema = _schema(command, parsers[command])
+    merged: dict[str, Any] = {}
+    for where, table in layers:
+        _validate(path, where, table, schema, command)
+        merged |= table
     return merged
 
 
-def _check_config_value(path: str, key: str, value: Any, parser: "_Parser") -> None:
-    """:class:`InputError` naming ``path`` and ``key`` when the TOML ``value`` is not of the
-    type the option takes (the engine's options by their declaration, the others by their flag)."""
-    from pcstream.engine.options import conform, option_fields, option_types
+# engine options whose validity depends on another option (checked once all are merged)
+_RELATED = {"stage_options", "explain"}
 
-    if key in {f.name for f in option_fields()}:
-        try:  # sensor_origin has its own parser, which RunOptions applies
-            conform(key, value, option_types()[key]) if key in option_types() else None
-        except InputError as error:
-            raise InputError(f"{path}: {error}") from None
-        return
-    action = next(a for a in parser._actions if a.dest == key)
-    if isinstance(action, argparse._StoreTrueAction):
-        ok, words = isinstance(value, bool), "true or false"
-    elif isinstance(action, argparse._CountAction) or action.type is int:
-        ok, words = isinstance(value, int) and not isinstance(value, bool), "a whole number"
-    elif action.type is float:
-        ok, words = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
-    else:
-        ok, words = isinstance(value, str), "text"
-    if ok and action.choices is not None and value not in action.choices:
-        ok, words = False, f"one of {', '.join(map(str, action.choices))}"
-    if not ok:
-        raise InputError(f"{path}: {key}: expected {words}, got {value!r}")
+
+def _validate(path: str, where: str, table: dict[str, Any], schema: type[Any], command: str) -> None:
+    """:class:`InputError` ``"FILE: TABLE: KEY: what is wrong"`` for the first key of ``table``
+    whose type ``schema`` refuses, or whose value the engine's options refuse."""
+    import msgspec
+
+    from pcstream.engine.options import RunOptions, option_types, schema_message
+
+    try:
+        msgspec.convert(table, schema, strict=True)
+    except msgspec.ValidationError as error:
+        text = str(error)
+        if text.startswith("Object contains unknown field"):
+            key = text.split("`")[1]
+            raise InputError(f"{path}: {where}: {key}: not an option of '{command}'") from None
+        key = text.split(" - at `$.", 1)[1].split("`")[0].split("[")[0].split(".")[0] if " - at `$." in text else "?"
+        message = schema_message(error)
+        if text.startswith("Invalid enum value"):
+            hint = next(f.type for f in msgspec.structs.fields(schema) if f.name == key)
+            choices = [c for arg in get_args(hint) for c in get_args(arg)]
+            message = f"expected one of {', '.join(map(str, choices))}"
+        raise InputError(f"{path}: {where}: {key}: {message}, given {table.get(key)!r}") from None
+    for key, value in table.items():
+        if key in option_types() and key not in _RELATED:
+            try:
+                RunOptions(**{key: value})
+            except InputError as error:
+                raise InputError(f"{path}: {where}: {error}") from None
+
+
+@functools.cache
+def _schema(command: str, parser: "_Parser") -> type[Any]:
+    """The msgspec schema of a ``[command]`` TOML table: every option the command takes, typed
+    as the engine declares it (:class:`~pcstream.engine.options.RunOptions`) or as its flag
+    parses (flags true/false, counts and ``type=int`` whole numbers, ``choices`` one of them);
+    an unknown key is refused."""
+    import msgspec
+
+    from pcstream.engine.options import option_types
+
+    engine = option_types()
+    fields: list[tuple[str, Any, Any]] = []
+    for action in parser._actions:
+        if action.dest not in parser.option_defaults:
+            continue
+        hint: Any
+        if action.dest in engine:
+            hint = engine[action.dest]
+            hint = hint | str if _is_list_type(hint) else hint  # "2,6" as well as [2, 6]
+        elif action.dest == "sensor_origin":
+            hint = str | list[float]
+        elif isinstance(action, argparse._StoreTrueAction):
+            hint = bool
+        elif isinstance(action, argparse._CountAction) or action.type is int:
+            hint = int
+        elif action.type is float:
+            hint = float
+        elif action.choices is not None:
+            hint = Literal[tuple(action.choices)]
+        else:
+            hint = str
+        fields.append((action.dest, hint | msgspec.UnsetType, msgspec.UNSET))
+    return msgspec.defstruct(f"{command}_options", fields, kw_only=True, forbid_unknown_fields=True)
+
+
+def _is_list_type(hint: Any) -> bool:
+    return get_origin(hint) is tuple or any(get_origin(a) is tuple for a in get_args(hint))
 
 
 def _inputs_of(config: dict[str, Any]) -> list[Path]:

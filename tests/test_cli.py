@@ -121,7 +121,7 @@ def test_denoise_and_upsample_read_the_run_table_under_their_own(capsys: pytest.
     assert code == 0 and json.loads(stdout)["memory"] == "3GiB"
 
 
-@pytest.mark.parametrize("text, needle", [("bogus = 1\n", "unknown option"), ("chunk_size = \n", "not valid TOML"),
+@pytest.mark.parametrize("text, needle", [("bogus = 1\n", "bogus: not an option of 'convert'"), ("chunk_size = \n", "not valid TOML"),
                                           ("[runn]\nmemory = '1GiB'\n", "unknown table(s) [runn]")])
 def test_bad_config(capsys: pytest.CaptureFixture[str], tmp_path: Path, text: str, needle: str) -> None:
     config = tmp_path / "bad.toml"
@@ -283,3 +283,42 @@ def test_a_missing_extra_is_named_exit_2_nothing_written(shared, tmp_path: Path,
 def test_python_dash_m_pcstream_runs_the_command() -> None:
     done = subprocess.run([sys.executable, "-m", "pcstream", "--version"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stdout.strip() == f"pcstream {__version__}"
+
+
+@pytest.mark.parametrize("table, key_value, expected", [
+    ("[run]", "scheduler = 5", "scheduler: expected text, got int"),
+    ("[run]", "memory = [1, 2]", "memory: expected int or text, got a list"),
+    ("[run]", 'classes = "2,x"', "classes: expected int, got text at [1]"),
+    ("[run]", "stage_options = 3", "stage_options: expected a table"),
+    ("[run]", 'dedup_tolerance = "a"', "dedup_tolerance: expected float, got text"),
+    ("[run]", 'quiet = "yes"', "quiet: expected bool, got text"),
+    ("[run]", "workers = -1", "workers: expected a positive integer"),
+    ("[run]", 'noise_action = "burn"', "noise_action: expected one of drop, classify, withhold"),
+    ("[convert]", 'offset = "middle"', "offset: expected one of none, auto"),
+    ("[convert]", "chunk_size = 1.5", "chunk_size: expected int, got float"),
+    ("top level", "verbose = true", "verbose: expected int, got bool"),
+])
+def test_a_bad_config_value_names_the_file_table_and_key(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                         table: str, key_value: str, expected: str) -> None:
+    config = tmp_path / "bad.toml"
+    config.write_text(f"{key_value}\n" if table == "top level" else f"{table}\n{key_value}\n")
+    command = "convert" if table == "[convert]" else "run"
+    code, _, err = run_cli(capsys, command, "in.las", "-o", str(tmp_path / "out.las"), "--config", str(config))
+    assert code == 2
+    assert_one_line_error(err, f"{config}: {table}: {expected}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def test_the_same_values_are_valid_on_the_command_line_and_in_toml(capsys: pytest.CaptureFixture[str],
+                                                                    tmp_path: Path) -> None:
+    config = tmp_path / "good.toml"
+    config.write_text('[run]\nclasses = "2,6"\nmemory = "2GiB"\nnoise_action = "classify"\nworkers = 2\n')
+    code, toml_out, _ = run_cli(capsys, "run", "in.las", "-o", "o.las", "--config", str(config), "--print-config")
+    assert code == 0
+    code, cli_out, _ = run_cli(capsys, "run", "in.las", "-o", "o.las", "--classes", "2,6", "--memory", "2GiB",
+                               "--noise-action", "classify", "--workers", "2", "--print-config")
+    from pcstream.engine.options import RunOptions
+
+    keys = ("classes", "memory", "noise_action", "workers")
+    from_toml, from_cli = json.loads(toml_out), json.loads(cli_out)
+    assert RunOptions(**{k: from_toml[k] for k in keys}) == RunOptions(**{k: from_cli[k] for k in keys})

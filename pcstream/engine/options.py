@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import os
 import re
-import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from functools import cache
-from typing import Any, Union, get_args, get_origin, get_type_hints
+from typing import Any, get_args, get_origin, get_type_hints
+
+import msgspec
 
 from dask.utils import parse_bytes
 
@@ -22,7 +23,8 @@ from pcstream.engine.sensor import parse_sensor_origin
 from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
 
-__all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields", "option_types", "conform"]
+__all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields", "option_types", "conform",
+           "schema_message"]
 
 NOISE_ACTIONS = ("drop", "classify", "withhold")
 THRESHOLD_SCOPES = ("global", "tile")
@@ -219,58 +221,34 @@ def option_types() -> dict[str, Any]:
     return {f.name: hints[f.name] for f in fields(RunOptions) if f.name != "sensor_origin"}  # parsed on its own
 
 
-def _words(hint: Any) -> str:
-    origin, args = get_origin(hint), get_args(hint)
-    if origin in (Union, types.UnionType):
-        return " or ".join("none" if a is type(None) else _words(a) for a in args)
-    if origin is tuple:
-        return f"a list of {dict([(int, 'whole numbers'), (str, 'names')]).get(args[0], args[0])} (or comma-separated text)"
-    if origin is Mapping or hint is Mapping:
-        return "a table"
-    return {bool: "true or false", int: "a whole number", float: "a number", str: "text"}.get(hint, str(hint))
+def _is_list(hint: Any) -> bool:
+    return get_origin(hint) is tuple or any(get_origin(a) is tuple for a in get_args(hint))
 
 
 def conform(name: str, value: Any, hint: Any) -> Any:
-    """``value`` as option ``name`` of type ``hint`` holds it (a list or comma-separated text
-    becomes a tuple, an int a float where a float is declared), or :class:`InputError`
-    naming the option, what it takes and what it got."""
-    origin, args = get_origin(hint), get_args(hint)
-    if origin in (Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        for arg in (a for a in args if a is not type(None)):
-            try:
-                return conform(name, value, arg)
-            except InputError:
-                continue
-    elif origin is tuple:
-        items = [v.strip() for v in value.split(",") if v.strip()] if isinstance(value, str) else value
-        if isinstance(items, (list, tuple)):
-            kind = args[0]
-            if kind is int and all(isinstance(v, str) and re.fullmatch(r"[+-]?\d+", v) for v in items):
-                items = [int(v) for v in items]  # comma-separated text
-            try:
-                return tuple(conform(name, v, kind) for v in items)
-            except InputError:
-                pass
-    elif origin is Mapping or hint is Mapping:
-        if isinstance(value, Mapping):
-            return value
-    elif hint is bool:
-        if isinstance(value, bool):
-            return value
-    elif hint is int:
-        if is_whole(value):
-            return value
-    elif hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-    elif hint is str:
-        if isinstance(value, str):
-            return value
-    else:
-        return value
-    raise InputError(f"{name}: expected {_words(hint)}, got {value!r}")
+    """``value`` as option ``name`` of type ``hint`` holds it (checked by msgspec, strictly:
+    no text for a number, no number for a flag; a list or comma-separated text becomes a
+    tuple, an int a float where a float is declared), or :class:`InputError` naming the
+    option, the type it takes and what it got."""
+    given, lax = value, False
+    if isinstance(value, str) and _is_list(hint):
+        value, lax = [v.strip() for v in value.split(",") if v.strip()], True  # comma-separated text
+    try:
+        return msgspec.convert(value, hint, strict=not lax)
+    except msgspec.ValidationError as error:
+        raise InputError(f"{name}: {schema_message(error)}, given {given!r}") from None
+
+
+def schema_message(error: Exception) -> str:
+    """msgspec's "Expected `int | null`, got `str` - at `$.workers`" as "expected int or
+    none, got text" (where it points inside a value, that place: "at [1]")."""
+    text, _, where = str(error).partition(" - at `$")
+    words = {"`": "", "null": "none", "str": "text", "array": "a list", "object": "a table", " | ": " or ",
+             "Expected": "expected"}
+    for old, new in words.items():
+        text = text.replace(old, new)
+    where = where.rstrip("`")
+    return f"{text} at {where}" if where and not where.startswith(".") else text
 
 
 def option_fields() -> list[Any]:
