@@ -230,3 +230,17 @@ def test_every_example_is_linked(script: str) -> None:
     docs = "\n".join(p.read_text(encoding="utf-8") for p in PAGES[1:])
     assert f"](examples/{script})" in readme or f"examples/{script}" in docs, \
         f"examples/{script} is linked from neither README.md nor docs/"
+
+
+def test_python_blocks_type_check(tmp_path: Path) -> None:
+    """A user's script made of a page's examples, for each page, is mypy clean against
+    pcstream's own types (py.typed), laspy's and Open3D's (one mypy run for all pages)."""
+    pytest.importorskip("mypy")
+    scripts = []
+    for page in (p for p in PAGES if any(b.lang == "python" for b in blocks(p))):
+        script = tmp_path / f"{page.stem.lower()}_examples.py"
+        script.write_text("\n\n".join(b.text for b in blocks(page) if b.lang == "python"))
+        scripts.append(str(script))
+    done = subprocess.run([sys.executable, "-m", "mypy", "--ignore-missing-imports", "--no-incremental",
+                           "--cache-dir", str(tmp_path / "cache"), *scripts], capture_output=True, text=True)
+    assert len(scripts) >= 2 and done.returncode == 0, done.stdout
