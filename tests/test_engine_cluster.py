@@ -68,8 +68,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _start_cluster(tmp_path: Path, *extra: str) -> tuple[str, list[subprocess.Popen], object]:
-    """A `dask scheduler` and two one-thread `dask worker` processes (``extra`` worker flags)."""
+def _start_cluster(tmp_path: Path, *extra: str, cwd: Path | None = None) -> tuple[str, list[subprocess.Popen], object]:
+    """A `dask scheduler` and two one-thread `dask worker` processes (``extra`` worker flags;
+    ``cwd``: the workers' working directory)."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     logs = open(tmp_path / "dask.log", "w")
@@ -77,7 +78,8 @@ def _start_cluster(tmp_path: Path, *extra: str) -> tuple[str, list[subprocess.Po
                                "--no-dashboard"], stdout=logs, stderr=logs)]
     time.sleep(1.5)
     procs += [subprocess.Popen([str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
-                                "--local-directory", str(tmp_path / f"w{i}"), *extra], stdout=logs, stderr=logs)
+                                "--local-directory", str(tmp_path / f"w{i}"), *extra], stdout=logs, stderr=logs,
+                               cwd=cwd)
               for i in range(2)]
     from distributed import Client
 
@@ -273,3 +275,43 @@ def test_a_closed_client_is_refused_before_any_work(tmp_path: Path, shared) -> N
     with pytest.raises(InputError, match="client: expected a distributed.Client, got str"):
         pcstream.run(shared("las", "simple.las"), tmp_path / "out.las", client="tcp://127.0.0.1:1")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_relative_paths_work_on_workers_running_elsewhere(tmp_path: Path, shared) -> None:
+    here, elsewhere = tmp_path / "here", tmp_path / "elsewhere"
+    here.mkdir()
+    elsewhere.mkdir()
+    (here / "in.laz").write_bytes(shared("las", "autzen_trim.laz").read_bytes())
+    address, procs, logs = _start_cluster(tmp_path, cwd=elsewhere)
+    try:
+        done = subprocess.run([sys.executable, "-m", "pcstream", "run", "in.laz", "-o", "out.laz", "--scheduler", address,
+                               "--memory", "1GiB", "--stages", "none", "--tile-points", str(COMMON["tile_points"]), "-q"],
+                              cwd=here, capture_output=True, text=True, timeout=600)
+    finally:
+        _stop_cluster(procs, logs)
+    assert done.returncode == 0, done.stderr
+    assert (here / "out.laz").read_bytes() == _sync_output(here / "in.laz", tmp_path / "sync.laz")
+    assert sorted(p.name for p in here.iterdir()) == ["in.laz", "out.laz"]  # no store, no probe left
+    assert list(elsewhere.iterdir()) == []
+
+
+class _FakeClient:
+    """A client whose workers write the probe where this process cannot read it."""
+
+    def __init__(self, answer: str) -> None:
+        self.answer = answer
+
+    def run(self, function: object, directory: str, token: str) -> dict[str, str]:
+        return {"tcp://10.0.0.9:4000": self.answer}
+
+
+@pytest.mark.parametrize("answer, needle", [
+    ("/nonexistent/.pcstream-probe-x", "on a filesystem this process does not see"),
+    ("error: Permission denied", "cannot write in"),
+])
+def test_the_store_probe_names_workers_that_do_not_share_it(tmp_path: Path, answer: str, needle: str) -> None:
+    from pcstream.engine.schedule import _probe_store
+
+    with pytest.raises(InputError, match=needle) as caught:
+        _probe_store(_FakeClient(answer), "tcp://10.0.0.1:8786", tmp_path / ".out.laz.tiles")
+    assert "tcp://10.0.0.9:4000" in str(caught.value) and str(tmp_path) in str(caught.value)

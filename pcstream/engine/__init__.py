@@ -185,7 +185,8 @@ def run(src: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], dst: str
     for stage in stages:
         for module in stage.imports:
             require(module, f"the {stage.name} stage")
-    store = Path(opts.tile_store) if opts.tile_store else default_store(dst)
+    # absolute: a worker of a user's cluster runs in a directory of its own
+    store = (Path(opts.tile_store) if opts.tile_store else default_store(dst)).absolute()
     check_targets(opts, dst, store, paths)
     if opts.dry_run:
         plan = _plan(paths, stages, opts, dst, store, client)[0]

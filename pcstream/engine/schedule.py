@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -43,8 +44,38 @@ def _version() -> str:
     return pcstream.__version__
 
 
-def _isdir(path: str) -> bool:
-    return os.path.isdir(path)
+def _write_probe(directory: str, token: str) -> str:
+    """On a worker: write ``token`` to a new file in ``directory``; its path, or why not."""
+    path = os.path.join(directory, f".pcstream-probe-{token}-{uuid.uuid4().hex[:12]}")  # one per worker
+    try:
+        with open(path, "x") as probe:
+            probe.write(token)
+    except OSError as error:
+        return f"error: {error.strerror or error}"
+    return path
+
+
+def _probe_store(client: Any, address: str, store: Path) -> None:
+    """:class:`InputError` unless every worker can write a file in the tile store's directory
+    that this process then reads back: the same filesystem, seen at the same path."""
+    token = uuid.uuid4().hex
+    written = client.run(_write_probe, str(store.parent), token)
+    problems = {}
+    for worker, path in written.items():
+        if path.startswith("error: "):
+            problems[worker] = f"cannot write in {store.parent} ({path[7:]})"
+            continue
+        try:
+            seen = Path(path).read_text() == token
+            Path(path).unlink()
+        except OSError:
+            seen = False
+        if not seen:
+            problems[worker] = f"writes {store.parent} on a filesystem this process does not see"
+    if problems:
+        listed = "; ".join(f"{w}: {why}" for w, why in sorted(problems.items()))
+        raise InputError(f"scheduler: the workers at {address} must share the tile store's directory with this "
+                         f"process (a shared filesystem, the same path): {listed}")
 
 
 class Executor:
@@ -210,9 +241,7 @@ def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int]:
     wrong = {w: v for w, v in versions.items() if v != __version__}
     if wrong:
         raise InputError(f"scheduler: workers at {address} run another pcstream version than {__version__}: {wrong}")
-    blind = [w for w, ok in client.run(_isdir, str(store.parent)).items() if not ok]
-    if blind:
-        raise InputError(f"scheduler: workers {blind} cannot see the tile store's directory {store.parent}")
+    _probe_store(client, address, store)
     threads = min(int(w["nthreads"]) for w in workers.values())
     return len(workers), threads
 
