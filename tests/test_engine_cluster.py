@@ -315,3 +315,41 @@ def test_the_store_probe_names_workers_that_do_not_share_it(tmp_path: Path, answ
     with pytest.raises(InputError, match=needle) as caught:
         _probe_store(_FakeClient(answer), "tcp://10.0.0.1:8786", tmp_path / ".out.laz.tiles")
     assert "tcp://10.0.0.9:4000" in str(caught.value) and str(tmp_path) in str(caught.value)
+
+
+def _cluster_client(memory_limit: str) -> Iterator[object]:
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None,
+                      memory_limit=memory_limit) as cluster, Client(cluster, set_as_default=False) as client:
+        yield client
+
+
+def test_workers_too_small_for_one_tile_are_refused_in_one_line(tmp_path: Path, shared) -> None:
+    import pcstream
+
+    for client in _cluster_client("40MiB"):
+        with pytest.raises(InputError, match=r"scheduler: the cluster's workers \(memory limit 40 MiB, 1 thread"):
+            pcstream.run(shared("las", "autzen_trim.laz"), tmp_path / "out.laz", client=client,
+                         stages=("tpdn", "smooth"), memory="2GiB", quiet=True, dry_run=True)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_path: Path, shared) -> None:
+    import logging
+
+    import pcstream
+
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    logger = logging.getLogger("pcstream")
+    logger.addHandler(handler)
+    try:
+        for client in _cluster_client("3GiB"):
+            report = pcstream.run(shared("las", "autzen_trim.laz"), tmp_path / "out.laz", client=client,
+                                  stages=("tpdn",), memory="1GiB", quiet=True, dry_run=True)
+    finally:
+        logger.removeHandler(handler)
+    assert any("6,144 MiB in all, more than --memory 1GiB" in r.getMessage() for r in records)
+    assert "limit 3,072 MiB" in report["plan"]

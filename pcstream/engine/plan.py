@@ -321,7 +321,7 @@ def _configs(cores: int, workers: int | None, threads: int | None) -> list[tuple
 
 
 def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | None = None,
-              cluster: tuple[int, int] | None = None) -> Plan:
+              cluster: tuple[int, int, int] | None = None) -> Plan:
     """Plan a run of ``stages`` over the surveyed inputs under ``options.memory``.
 
     The counting pass fills a fine histogram (a ``HIST_CELLS`` cubic grid, or with
@@ -331,7 +331,9 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     threads) are then chosen together by :func:`pcstream.engine.tilesize.choose`: the least
     estimated makespan whose largest tile, halo rows included, fits a task's memory.
 
-    cluster: (workers, threads) of a remote cluster (its processes are not ours to size).
+    cluster: (workers, threads, memory limit per worker or 0) of a remote cluster: its
+    processes are not ours to size, but each task must fit its worker's limit as well as
+    the budget (a warning when the workers' limits add up to more than the budget).
     Reads the inputs once to count points per fine grid cell. Raises :class:`InputError`
     when the budget cannot hold one minimal tile.
     """
@@ -357,8 +359,13 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
     client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
     # (worker processes, threads each); 0 processes: the tasks run in this process, one at a time
+    worker_limit = cluster[2] if cluster else 0
     if cluster:
-        configs = [cluster]
+        configs = [cluster[:2]]
+        if worker_limit and cluster[0] * worker_limit > budget:
+            log.warning("memory: the cluster's %d workers may use %s MiB each, %s MiB in all, more than --memory %s: "
+                        "tasks are sized to the budget, which the workers' own limits do not enforce", cluster[0],
+                        f"{worker_limit // MIB:,}", f"{cluster[0] * worker_limit // MIB:,}", options.memory)
     elif sync:
         configs = [(0, 1)]
     else:
@@ -380,12 +387,19 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     fits = []
     for w, t in configs:
         per_task = (free - client_work - fixed(w)) / task_slots(w, t)
+        if worker_limit:  # a remote worker's own limit holds its tasks and its fixed cost
+            per_task = min(per_task, (worker_limit * SAFETY - worker_fixed) / t)
         rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
         if rows_fit >= min_rows:
             fits.append((w, t, rows_fit))
     if not fits:
         need = min(client_fixed + client_work + fixed(w)
                    + task_slots(w, t) * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
+        if worker_limit:
+            raise InputError(f"scheduler: the cluster's workers (memory limit {worker_limit / MIB:,.0f} MiB, "
+                             f"{configs[0][1]} thread(s) each) are too small for one minimal tile of "
+                             f"{MIN_TILE_POINTS:,} points (+ halo) with stages {', '.join(s.name for s in stages)} "
+                             "under --memory " + str(options.memory) + "; give the workers more memory or fewer threads")
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {math.ceil(need / MIB):,} MiB")
@@ -422,6 +436,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     client_bytes = int(client_fixed + client_work + (imports + largest_task if in_process else 0))
     # in-process, the watchdog stops the run past the whole budget (see schedule.Executor)
     memory_limit = _memory_limit(budget, 0, 1) if in_process else _memory_limit(budget, client_bytes, workers)
+    memory_limit = worker_limit or memory_limit  # a remote cluster's workers keep their own
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
                 client_bytes, memory_limit, budget,

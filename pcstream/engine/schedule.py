@@ -221,9 +221,10 @@ def user_client(client: Any, opts: Any, *, explicit: bool) -> tuple[Any, Any]:
     return (default, opts) if default.status == "running" else (None, opts)
 
 
-def remote_shape(address: str, store: Path, client: Any = None) -> tuple[int, int]:
-    """(workers, threads per worker) of the cluster at ``address`` (or of ``client``'s, left
-    open), after checking it can run us."""
+def remote_shape(address: str, store: Path, client: Any = None) -> tuple[int, int, int]:
+    """(workers, threads per worker, memory limit per worker in bytes, 0: none) of the
+    cluster at ``address`` (or of ``client``'s, left open), after checking it can run us;
+    the smallest worker's figures, which every task must fit."""
     if client is not None:
         return _check_remote(client, str(client.scheduler.address), store)
     client = _connect(address)
@@ -233,7 +234,7 @@ def remote_shape(address: str, store: Path, client: Any = None) -> tuple[int, in
         client.close()
 
 
-def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int]:
+def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int, int]:
     workers = client.scheduler_info(n_workers=-1)["workers"]
     if not workers:
         raise InputError(f"scheduler: {address} has no workers")
@@ -243,7 +244,8 @@ def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int]:
         raise InputError(f"scheduler: workers at {address} run another pcstream version than {__version__}: {wrong}")
     _probe_store(client, address, store)
     threads = min(int(w["nthreads"]) for w in workers.values())
-    return len(workers), threads
+    limits = [int(w.get("memory_limit") or 0) for w in workers.values()]
+    return len(workers), threads, min(limits) if all(limits) else 0
 
 
 def worker_environ() -> dict[str, Any]:
