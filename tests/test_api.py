@@ -200,3 +200,16 @@ def test_denoise_depth_frame_example_keeps_the_far_table(shared, tmp_path: Path)
     assert float(far[2].rstrip("%")) < 5.0 < float(far[3].rstrip("%"))  # per range / one spacing
     points, header = pcstream.read(tmp_path / "c.pcd")
     assert 0.95 * 209_280 < len(points.xyz) < 209_280 and header.meta["sensor_frame"] is True
+
+
+def test_file_urls_are_paths_and_other_urls_or_buffers_are_refused(tmp_path: Path) -> None:
+    import io
+
+    url = (EXAMPLES / "data" / "part_scan.laz").as_uri()
+    chunk, header = pcstream.read(url)
+    assert header.count == len(chunk) == 102_500
+    assert pcstream.write((tmp_path / "a.npy").as_uri(), chunk.xyz[:10]) == 10 and (tmp_path / "a.npy").exists()
+    with pytest.raises(pcstream.InputError, match="only local paths and file:// URLs"):
+        pcstream.read("s3://bucket/scan.laz")
+    with pytest.raises(TypeError, match="got BytesIO .*laspy.read"):
+        pcstream.read(io.BytesIO(b"LASF"))  # type: ignore[arg-type]

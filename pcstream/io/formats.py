@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import importlib
 import os
+import urllib.parse
+import urllib.request
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -13,7 +15,7 @@ from pcstream.errors import InputError
 from pcstream.io.base import FiniteReader, Reader, WriteOptions, Writer
 from pcstream.io.points import CloudHeader, PointChunk
 
-__all__ = ["FORMATS", "format_of", "open_reader", "open_writer", "read", "read_coordinates", "write"]
+__all__ = ["FORMATS", "format_of", "local_path", "open_reader", "open_writer", "read", "read_coordinates", "write"]
 
 # extension → (format name, module under pcstream.io that defines Reader / Writer classes)
 FORMATS: dict[str, tuple[str, str]] = {
@@ -27,6 +29,20 @@ FORMATS: dict[str, tuple[str, str]] = {
     ".npy": ("npy", "npy"),
     ".parquet": ("parquet", "parquet"),
 }
+
+
+def local_path(path: str | os.PathLike[str]) -> str | os.PathLike[str]:
+    """``path`` itself, or the local path of a ``file://`` URL; :class:`InputError` for any
+    other URL (pcstream reads and writes local files)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"path: expected a file path or a file:// URL, got {type(path).__name__} (for LAS/LAZ "
+                        "bytes in memory, laspy.read(...) gives a LasData that pcstream's functions take)")
+    if isinstance(path, str) and "://" in path:
+        url = urllib.parse.urlparse(path)
+        if url.scheme != "file" or url.netloc not in ("", "localhost"):
+            raise InputError(f"{path}: only local paths and file:// URLs are read and written here")
+        return urllib.request.url2pathname(url.path)
+    return path
 
 
 def format_of(path: str | os.PathLike[str]) -> str:
@@ -50,12 +66,14 @@ def open_reader(path: str | os.PathLike[str], *, drop_nan: bool = False, **optio
     :class:`FiniteReader`: one pass at open time counts them). ``options`` go to the
     format's reader.
     """
+    path = local_path(path)
     reader: Reader = _module(path).Reader(path, **options)
     return FiniteReader(reader) if drop_nan else reader
 
 
 def open_writer(path: str | os.PathLike[str], like: CloudHeader, options: WriteOptions = WriteOptions()) -> Writer:
     """An atomic chunked writer for ``path``, chosen by extension, shaped like ``like``."""
+    path = local_path(path)
     writer: Writer = _module(path).Writer(path, like, options)
     return writer
 
