@@ -120,65 +120,21 @@ def write(path: PathLikeStr, points: Any, *, like: CloudHeader | None = None, op
     from pcstream.io import WriteOptions, formats
     from pcstream.io.points import CloudHeader, PointChunk
 
-    source = None
+    quantisation: dict[str, Any] = {}
     if isinstance(points, PointChunk):
         chunk = points
     else:
         given = points_of("points", points)
-        source = given.source if given.kind != "numpy" else None
-        chunk = PointChunk(given.xyz, _attributes_of(source) if source is not None else {})
+        chunk, quantisation = PointChunk(given.xyz, given.attributes()), given.quantisation()
     if attrs:
         chunk = PointChunk(chunk.xyz, {**chunk.attrs, **{k: np.asarray(v) for k, v in attrs.items()}})
     dims = {k: np.dtype((v.dtype, v.shape[1:])) if v.ndim > 1 else v.dtype for k, v in chunk.attrs.items()}
     if like is None:
         bounds = (chunk.xyz.min(axis=0), chunk.xyz.max(axis=0)) if len(chunk) else None
-        like = CloudHeader(format="npy", count=len(chunk), dims=dims, bounds=bounds, **_quantisation_of(source))
+        like = CloudHeader(format="npy", count=len(chunk), dims=dims, bounds=bounds, **quantisation)
     elif attrs:
         like = dataclasses.replace(like, dims={**like.dims, **{k: dims[k] for k in attrs}})
     return formats.write(path, chunk, like, options or WriteOptions())
-
-
-def _quantisation_of(source: Any) -> dict[str, Any]:
-    """A LasData's scales, offsets and CRS, so that its coordinates are written as they are."""
-    if source is None or not type(source).__module__.startswith("laspy"):
-        return {}
-    crs = source.header.parse_crs()
-    return {"scale": np.array(source.header.scales, np.float64), "offset": np.array(source.header.offsets, np.float64),
-            "crs_wkt": None if crs is None else crs.to_wkt()}
-
-
-def _attributes_of(source: Any) -> dict[str, np.ndarray]:
-    """The per-point attributes a LasData or Open3D PointCloud carries, by pcstream's names:
-    LAS dimensions as they are; Open3D's ``colors`` as ``red``/``green``/``blue`` (uint8
-    when they are whole multiples of 1/255, as Open3D reads 8-bit colour, else uint16) and
-    ``normals`` as ``nx``/``ny``/``nz``; other tensor attributes by their own names."""
-    module = type(source).__module__
-    if module.startswith("laspy"):
-        return {name: np.asarray(source[name]) for name in source.point_format.dimension_names
-                if name not in ("X", "Y", "Z")}
-    if ".t." in f"{module}.":
-        values = {name: source.point[name].numpy() for name in source.point if name != "positions"}
-    else:
-        values = {name: np.asarray(getattr(source, name)) for name in ("colors", "normals") if len(getattr(source, name))}
-    out: dict[str, np.ndarray] = {}
-    for name, value in values.items():
-        if name == "colors":
-            out.update(zip(("red", "green", "blue"), _colour_channels(value)))
-        elif name == "normals":
-            out.update(zip(("nx", "ny", "nz"), np.asarray(value, np.float64).T))
-        else:
-            out[name] = value[:, 0] if value.ndim == 2 and value.shape[1] == 1 else value
-    return out
-
-
-def _colour_channels(colors: np.ndarray) -> np.ndarray:
-    """(3, N) integer channels of Open3D colours: (N, 3) floats in [0, 1], or integers as they are."""
-    if colors.dtype.kind in "ui":
-        return colors.T
-    eight = np.clip(colors, 0, 1) * 255
-    if np.array_equal(eight, np.round(eight)):
-        return np.round(eight).astype(np.uint8).T
-    return np.round(np.clip(colors, 0, 1) * 65535).astype(np.uint16).T
 
 
 def run(src: PathLikeStr | Sequence[PathLikeStr], dst: PathLikeStr, *, client: Any = None,

@@ -5,8 +5,9 @@
 the object it came from); its methods build the result in the kind that was given:
 :meth:`~GivenPoints.subset` (a kept subset, attributes kept), :meth:`~GivenPoints.moved`
 (the same points at new coordinates) and :meth:`~GivenPoints.extended` (the inputs, then new
-points that take their attributes from the nearest input). A path gives and gets back an
-``(N, 3)`` array. Neither laspy nor Open3D is imported unless such an object is passed.
+points that take their attributes from the nearest input); :meth:`~GivenPoints.attributes`
+and :meth:`~GivenPoints.quantisation` give what a writer needs. A path gives and gets
+back an ``(N, 3)`` array. Neither laspy nor Open3D is imported unless such an object is passed.
 """
 from __future__ import annotations
 
@@ -61,6 +62,41 @@ class GivenPoints:
     xyz: FloatArray
     kind: Kind
     source: Any
+
+    def attributes(self) -> dict[str, np.ndarray]:
+        """The per-point attributes ``source`` carries, by pcstream's names: LAS dimensions as
+        they are; Open3D's ``colors`` as ``red``/``green``/``blue`` (uint8 when they are whole
+        multiples of 1/255, as Open3D reads 8-bit colour, else uint16) and ``normals`` as
+        ``nx``/``ny``/``nz``; other tensor attributes by their own names; none for an array."""
+        if self.kind == "numpy":
+            return {}
+        if self.kind == "laspy":
+            return {name: np.asarray(self.source[name]) for name in self.source.point_format.dimension_names
+                    if name not in ("X", "Y", "Z")}
+        if self.kind == "open3d.t":
+            values = {name: self.source.point[name].numpy() for name in self.source.point if name != "positions"}
+        else:
+            values = {name: np.asarray(getattr(self.source, name)) for name in ("colors", "normals")
+                      if len(getattr(self.source, name))}
+        out: dict[str, np.ndarray] = {}
+        for name, value in values.items():
+            if name == "colors":
+                out.update(zip(("red", "green", "blue"), _colour_channels(value)))
+            elif name == "normals":
+                out.update(zip(("nx", "ny", "nz"), np.asarray(value, np.float64).T))
+            else:
+                out[name] = value[:, 0] if value.ndim == 2 and value.shape[1] == 1 else value
+        return out
+
+    def quantisation(self) -> dict[str, Any]:
+        """A LasData's ``scale``, ``offset`` and ``crs_wkt`` (the :class:`CloudHeader` fields
+        that write its coordinates as they are); empty for other kinds."""
+        if self.kind != "laspy":
+            return {}
+        header = self.source.header
+        crs = header.parse_crs()
+        return {"scale": np.array(header.scales, np.float64), "offset": np.array(header.offsets, np.float64),
+                "crs_wkt": None if crs is None else crs.to_wkt()}
 
     def subset(self, keep: BoolArray) -> Any:
         """The points where ``keep: (N,) bool`` is True, attributes and all, as ``kind``."""
@@ -117,6 +153,16 @@ class GivenPoints:
                     cloud.point[name] = o3d.core.Tensor(self.source.point[name].numpy()[rows])
             return cloud
         return np.ascontiguousarray(xyz)
+
+
+def _colour_channels(colors: np.ndarray) -> np.ndarray:
+    """(3, N) integer channels of Open3D colours: (N, 3) floats in [0, 1], or integers as they are."""
+    if colors.dtype.kind in "ui":
+        return colors.T
+    eight = np.clip(colors, 0, 1) * 255
+    if np.array_equal(eight, np.round(eight)):
+        return np.round(eight).astype(np.uint8).T
+    return np.round(np.clip(colors, 0, 1) * 65535).astype(np.uint16).T
 
 
 def points_of(name: str, value: object) -> GivenPoints:
