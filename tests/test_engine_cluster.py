@@ -353,3 +353,62 @@ def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_pat
         logger.removeHandler(handler)
     assert any("6,144 MiB in all, more than --memory 1GiB" in r.getMessage() for r in records)
     assert "limit 3,072 MiB" in report["plan"]
+
+
+def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_path: Path, shared) -> None:
+    address, procs, logs = _start_cluster(tmp_path, "--no-nanny")
+    out = tmp_path / "out.laz"
+    store = tmp_path / ".out.laz.tiles"
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(shared("las", "autzen_trim.laz")), "-o",
+                                str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
+                                "--tile-points", "20000", "--worker-timeout", "3", "-q"],
+                               stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not store.exists() and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        for worker in procs[1:]:
+            worker.kill()
+            worker.wait()
+        started = time.monotonic()
+        _, err = run.communicate(timeout=120)
+        waited = time.monotonic() - started
+    finally:
+        _stop_cluster(procs[:1], logs)
+    assert run.returncode == 1, err
+    assert "no worker for 3 s (--worker-timeout)" in err and "tasks cancelled" in err
+    assert f"rm -r '{store}'" in err and "rerun the same command to resume" in err
+    assert store.is_dir() and not out.exists()
+    assert waited < 30
+
+
+def test_ctrl_c_on_the_client_cancels_its_tasks_on_a_remote_cluster(tmp_path: Path, shared) -> None:
+    from distributed import Client
+
+    address, procs, logs = _start_cluster(tmp_path)
+    out = tmp_path / "out.laz"
+    store = tmp_path / ".out.laz.tiles"
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(shared("las", "autzen_trim.laz")),
+                                "-o", str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
+                                "--tile-points", "20000", "-q"], stderr=subprocess.PIPE, text=True,
+                               preexec_fn=default_sigint)
+        deadline = time.monotonic() + 120
+        with Client(address, timeout="20s", set_as_default=False) as watcher:
+            while time.monotonic() < deadline and run.poll() is None and not any(watcher.processing().values()):
+                time.sleep(0.2)
+            run.send_signal(signal.SIGINT)
+            _, err = run.communicate(timeout=60)
+            busy = deadline
+            for _ in range(50):  # the scheduler forgets the job's tasks within seconds, not at their end
+                if not any(watcher.processing().values()) and not watcher.run_on_scheduler(
+                        lambda dask_scheduler: [k for k in dask_scheduler.tasks if "pcstream-" in str(k)]):
+                    busy = time.monotonic()
+                    break
+                time.sleep(0.2)
+    finally:
+        _stop_cluster(procs, logs)
+    assert run.returncode == 130, err
+    assert busy < deadline, "tasks still on the scheduler 10 s after Ctrl-C"
+    assert f"rm -r '{store}'" in err and "MiB) is kept" in err

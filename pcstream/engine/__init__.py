@@ -23,7 +23,7 @@ from pcstream.engine.plan import MIB, Plan, Survey, make_plan, survey
 from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
 from pcstream.engine.spacing import dataset_spacing
-from pcstream.engine.schedule import Executor, executor, remote_shape, user_client
+from pcstream.engine.schedule import Executor, NoWorkers, executor, remote_shape, user_client
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm
 from pcstream.engine.targets import check_targets
@@ -230,7 +230,8 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
                          scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole)
         # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
         with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
-                      memory_limit=plan.memory_limit, retries=opts.retries, store=store, client=client) as ex:
+                      memory_limit=plan.memory_limit, retries=opts.retries, store=store, client=client,
+                      worker_timeout=opts.worker_timeout) as ex:
             infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
             peaks = ex.peaks()
         phase_done("processing")
@@ -262,10 +263,11 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
     disk becomes a :class:`ProcessingError` saying what the store needed)."""
     try:
         yield
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, NoWorkers) as stopped:
         if is_store(store) and is_tiled(store):
-            log.warning("interrupted: the tile store %s is kept; rerun the same command to resume, or delete it",
-                        store)
+            log.warning("%s: the tile store %s (%s MiB) is kept: rerun the same command to resume, or remove it "
+                        "with rm -r '%s' (or rerun with --restart)", "interrupted" if isinstance(
+                            stopped, KeyboardInterrupt) else "stopped", store, f"{_size(store) / MIB:,.0f}", store)
         elif is_store(store):
             _remove(store)
         raise
@@ -282,6 +284,11 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
         raise
     if not opts.keep_tiles:
         _remove(store)
+
+
+def _size(store: Path) -> int:
+    """Bytes of the files under ``store``."""
+    return sum(p.stat().st_size for p in store.rglob("*") if p.is_file())
 
 
 def _remove(store: Path) -> None:

@@ -100,6 +100,8 @@ class RunOptions:
     explain: str | None = _opt(None, "write each global statistic's fitted thresholds to this directory "
                                "(TPDn: tpdn.json and tpdn.png)", "--explain", fingerprint=False)
     retries: int = _opt(1, "times a failed tile task is retried", "--retries", fingerprint=False)
+    worker_timeout: float = _opt(60.0, "seconds a cluster may have no worker at all before the run stops (the tile "
+                                 "store is kept: rerun to resume)", "--worker-timeout", fingerprint=False)
     report: str | None = _opt(None, "write a JSON report to this path", "--report", fingerprint=False)
     quiet: bool = _opt(False, "no progress bars", "--quiet", fingerprint=False)
     dry_run: bool = _opt(False, "print the plan and exit without processing", "--dry-run", fingerprint=False)
@@ -160,6 +162,8 @@ class RunOptions:
         if self.explain is not None and self.threshold_scope != "global":
             raise InputError("explain: the thresholds are fitted per tile with threshold_scope='tile'; "
                              "explain needs threshold_scope='global'")
+        if not self.worker_timeout > 0:
+            raise InputError(f"worker_timeout: expected a positive number of seconds, got {self.worker_timeout!r}")
         if not is_whole(self.retries) or self.retries < 0:
             raise InputError(f"retries: expected a non-negative integer, got {self.retries!r}")
 

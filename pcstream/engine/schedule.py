@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -33,7 +34,7 @@ from pcstream.engine.tasks import vm_hwm, vm_rss
 
 log = logging.getLogger("pcstream")
 
-__all__ = ["Executor", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
+__all__ = ["Executor", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
 
 CONNECT_TIMEOUT_S = 5
 
@@ -78,20 +79,28 @@ def _probe_store(client: Any, address: str, store: Path) -> None:
                          f"process (a shared filesystem, the same path): {listed}")
 
 
+class NoWorkers(ProcessingError):
+    """The cluster had no worker for ``worker_timeout`` seconds (its tasks were cancelled)."""
+
+
 class Executor:
     """Runs one function over many items; yields (item, result) as tasks complete.
 
     memory_limit: the workers' limit in bytes (0: unknown), for the message when a task's
-    worker keeps dying. Without a client the items run here, one at a time, and past
+    worker keeps dying. worker_timeout: seconds the cluster may have no worker before
+    :class:`NoWorkers` is raised. Leaving a map early (an error, Ctrl-C) cancels its tasks
+    that have not finished, on the scheduler too. Without a client the items run here, one at a time, and past
     ``TERMINATE_FRACTION`` of ``memory_limit`` (when set) a watchdog stops the run as the
     nanny would stop a worker: this process's resident memory is polled every
     ``WATCH_S`` seconds.
     """
 
-    def __init__(self, client: Any = None, retries: int = 0, memory_limit: int = 0) -> None:
+    def __init__(self, client: Any = None, retries: int = 0, memory_limit: int = 0,
+                 worker_timeout: float = 60.0) -> None:
         self.client = client
         self.retries = retries
         self.memory_limit = memory_limit
+        self.worker_timeout = worker_timeout
 
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
         if self.client is None:
@@ -107,16 +116,25 @@ class Executor:
 
         futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False): item
                    for item, key in zip(items, keys)}
-        for future in as_completed(futures, loop=self.client.loop):
-            if future.status == "error":
-                exc = future.exception()
-                for other in futures:
-                    other.cancel()
-                if isinstance(exc, KilledWorker):
-                    raise ProcessingError(_killed_message(futures[future], self.memory_limit)) from exc
-                raise exc
-            yield futures[future], future.result()
-            future.release()
+        watch = _WorkerWatch(self.client, list(futures), self.worker_timeout)
+        try:
+            for future in as_completed(futures, loop=self.client.loop):
+                if watch.lost:
+                    raise NoWorkers(f"scheduler: no worker for {self.worker_timeout:g} s (--worker-timeout); "
+                                    f"{sum(not f.done() or f.cancelled() for f in futures):,} of {len(futures):,} "
+                                    "tasks cancelled")
+                if future.status == "error":
+                    exc = future.exception()
+                    if isinstance(exc, KilledWorker):
+                        raise ProcessingError(_killed_message(futures[future], self.memory_limit)) from exc
+                    raise exc
+                yield futures[future], future.result()
+                future.release()
+        finally:
+            watch.stop()
+            unfinished = [f for f in futures if not f.done()]
+            if unfinished:  # an error or Ctrl-C: nothing of this job keeps running on the cluster
+                self.client.cancel(unfinished)
 
     def peaks(self) -> dict[str, int]:
         """Peak RSS (VmHWM, bytes) of this process and of every worker process."""
@@ -128,6 +146,39 @@ class Executor:
 
 
 WATCH_S = 0.05
+WORKER_POLL_S = 1.0
+
+
+class _WorkerWatch:
+    """A thread that cancels ``futures`` once ``client``'s cluster has had no worker for
+    ``timeout`` seconds; ``lost`` says it did."""
+
+    def __init__(self, client: Any, futures: list[Any], timeout: float) -> None:
+        self.lost = False
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, args=(client, futures, timeout), daemon=True,
+                                        name="pcstream-worker-watch")
+        self._thread.start()
+
+    def _watch(self, client: Any, futures: list[Any], timeout: float) -> None:
+        since: float | None = None
+        while not self._done.wait(WORKER_POLL_S):
+            try:
+                workers = len(client.scheduler_info(n_workers=-1)["workers"])
+            except Exception:  # noqa: BLE001 - the scheduler itself gone: as good as no worker
+                workers = 0
+            if workers:
+                since = None
+                continue
+            since = since if since is not None else time.monotonic()
+            if time.monotonic() - since >= timeout:
+                self.lost = True
+                client.cancel(futures)
+                return
+
+    def stop(self) -> None:
+        self._done.set()
+        self._thread.join(timeout=5)
 
 
 class _OverMemory(Exception):
@@ -288,7 +339,7 @@ def _workers_deaf_to_ctrl_c() -> Iterator[None]:
 
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
-             store: Path, client: Any = None) -> Iterator[Executor]:
+             store: Path, client: Any = None, worker_timeout: float = 60.0) -> Iterator[Executor]:
     """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT),
     or on the caller's ``client``, which stays open.
 
@@ -297,7 +348,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     """
     if client is not None:
         _check_remote(client, str(client.scheduler.address), store)
-        yield Executor(client, retries)
+        yield Executor(client, retries, worker_timeout=worker_timeout)
         return
     if scheduler == "sync":
         yield Executor(memory_limit=memory_limit)
@@ -306,7 +357,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
         client = _connect(scheduler)
         try:
             _check_remote(client, scheduler, store)
-            yield Executor(client, retries)
+            yield Executor(client, retries, worker_timeout=worker_timeout)
         finally:
             client.close()
         return
@@ -333,7 +384,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
         try:
             with Client(cluster, set_as_default=False) as client:
                 client.register_plugin(WorkerSetup())
-                yield Executor(client, retries, memory_limit)
+                yield Executor(client, retries, memory_limit, worker_timeout)
         finally:
             cluster.close(timeout=10)
             stop_resource_tracker()
