@@ -322,3 +322,14 @@ def test_the_same_values_are_valid_on_the_command_line_and_in_toml(capsys: pytes
     keys = ("classes", "memory", "noise_action", "workers")
     from_toml, from_cli = json.loads(toml_out), json.loads(cli_out)
     assert RunOptions(**{k: from_toml[k] for k in keys}) == RunOptions(**{k: from_cli[k] for k in keys})
+
+
+def test_every_pass_over_the_tiles_has_a_bar_in_points(capsys: pytest.CaptureFixture[str], shared,
+                                                       tmp_path: Path) -> None:
+    code, _, err = run_cli(capsys, "denoise", str(shared("las", "autzen_trim.laz")), "-o", str(tmp_path / "d.laz"),
+                           "--scheduler", "sync", "--tile-points", "30000")
+    assert code == 0, err
+    for label in ("tiling", "spacing", "tpdn statistic", "smooth statistic", "tiles", "stitching"):
+        assert any(line.startswith(label + " ") for line in err.splitlines()), (label, err)
+    assert "tiles/s" not in next(line for line in err.splitlines() if line.startswith("tiles "))  # points per second
+    assert "task-seconds" in err and "wall seconds:" in err

@@ -53,9 +53,10 @@ def test_summary_states_the_report() -> None:
                                                                              "total": 3 * 2**20}}
     assert summary(report).splitlines() == [
         "1,000 points in, 990 out (o.las: 990)",
-        "  sor: 10 noise, 0 generated, 1.2 s",
+        "  sor: 10 noise, 0 generated, 1.2 task-seconds",
         "tiles: 4 tasks, 1 resumed, 0 retried; 0 seam duplicates dropped",
-        "seconds: planning 0.5, tiling 1.0",
+        "wall seconds: planning 0.5, tiling 1.0 (a stage's task-seconds are summed over its tasks, which run in "
+        "parallel)",
         "peak memory: 3 MiB summed over 2 process(es)",
     ]
     exact = {**report, "surplus_generated": 1234}  # an upsampling run asked for an exact count

@@ -143,23 +143,37 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
     if any(stage.uses_spacing for stage in stages):
-        cfg = dataset_spacing(ex, cfg, tasks, key)
+        cfg = dataset_spacing(_Tracked(ex, "spacing", plan, opts.quiet), cfg, tasks, key)
     partial_seconds: dict[str, float] = {}
     for index, stage in enumerate(stages):
         if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):
             continue
-        partials = dict(ex.map(partial_task, tasks, cfg, index, keys=[f"{k}-stat{index}" for k in keys]))
+        statistic = _Tracked(ex, f"{stage.name} statistic", plan, opts.quiet)
+        partials = dict(statistic.map(partial_task, tasks, cfg, index, keys=[f"{k}-stat{index}" for k in keys]))
         merged = partials[tasks[0]][0]
         for task in tasks[1:]:
             merged = stage.global_stat.merge(merged, partials[task][0])
         partial_seconds[stage.name] = partial_seconds.get(stage.name, 0.0) + sum(s for _, s in partials.values())
         cfg = cfg.with_stat(index, merged)
-    infos = []
-    with progress_bar("tiles", len(tasks), quiet=opts.quiet, unit="tiles") as bar:
-        for _, info in ex.map(run_task, tasks, cfg, keys=keys):
-            infos.append(info)
-            bar.advance(1)
+    infos = [info for _, info in _Tracked(ex, "tiles", plan, opts.quiet).map(run_task, tasks, cfg, keys=keys)]
     return infos, partial_seconds, len(tasks) - len(pending), cfg
+
+
+class _Tracked:
+    """``ex`` whose ``map`` shows a bar of the points its tasks hold (core and halo rows, as
+    planned), so that rates and times left compare work of tiles of any size."""
+
+    def __init__(self, ex: Executor, label: str, plan: Plan, quiet: bool) -> None:
+        self.ex, self.label, self.plan, self.quiet = ex, label, plan, quiet
+
+    def map(self, fn: Any, items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
+        def points(task: Any) -> float:
+            return float(self.plan.rows[task.tile]) / task.parts
+
+        with progress_bar(self.label, sum(points(t) for t in items), quiet=self.quiet) as bar:
+            for item, result in self.ex.map(fn, items, *args, keys=keys):
+                bar.advance(points(item))
+                yield item, result
 
 
 def _done(cfg: TaskConfig, task: Any) -> bool:

@@ -79,12 +79,13 @@ def summary(report: dict[str, Any]) -> str:
     for name, t in report["stages"].items():
         effect = (f"{int(t['moved']):,} moved onto the surface" if t.get("moved")
                   else f"{int(t['removed']):,} noise, {int(t['generated']):,} generated")
-        lines.append(f"  {name}: {effect}, {t['seconds']:.1f} s")
+        lines.append(f"  {name}: {effect}, {t['seconds']:.1f} task-seconds")
     tiles = report["tiles"]
     surplus = f", {report['surplus_generated']:,} surplus generated points thinned" if report["surplus_generated"] else ""
     lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried; "
                  f"{report['deduplicated_generated']:,} seam duplicates dropped{surplus}")
-    lines.append("seconds: " + ", ".join(f"{phase} {sec:.1f}" for phase, sec in report["seconds"].items()))
+    lines.append("wall seconds: " + ", ".join(f"{phase} {sec:.1f}" for phase, sec in report["seconds"].items())
+                 + " (a stage's task-seconds are summed over its tasks, which run in parallel)")
     lines.append(f"peak memory: {report['peak_rss_bytes']['total'] / 2**20:,.0f} MiB summed over "
                  f"{len(report['peak_rss_bytes']['processes'])} process(es)")
     return "\n".join(lines)

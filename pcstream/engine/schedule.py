@@ -24,7 +24,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pcstream import __version__
 from pcstream._children import stop_resource_tracker
@@ -34,7 +34,7 @@ from pcstream.engine.tasks import vm_hwm, vm_rss
 
 log = logging.getLogger("pcstream")
 
-__all__ = ["Executor", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
+__all__ = ["Executor", "TaskMapper", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
 
 CONNECT_TIMEOUT_S = 5
 
@@ -77,6 +77,13 @@ def _probe_store(client: Any, address: str, store: Path) -> None:
         listed = "; ".join(f"{w}: {why}" for w, why in sorted(problems.items()))
         raise InputError(f"scheduler: the workers at {address} must share the tile store's directory with this "
                          f"process (a shared filesystem, the same path): {listed}")
+
+
+class TaskMapper(Protocol):
+    """What a pass over the tasks needs of an :class:`Executor`: ``map``."""
+
+    def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any,
+            keys: Sequence[str]) -> Iterator[tuple[Any, Any]]: ...
 
 
 class NoWorkers(ProcessingError):

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 
 from pcstream.denoising.tpdn import spacing_over_range
 from pcstream.engine.plan import TaskSpec
-from pcstream.engine.schedule import Executor
+from pcstream.engine.schedule import TaskMapper
 from pcstream.engine.tasks import TaskConfig, eligible, load_task
 
 __all__ = ["nearest_distances", "spacing_task", "reference_spacing", "dataset_spacing", "BINS_PER_OCTAVE"]
@@ -71,7 +71,7 @@ def spacing_task(cfg: TaskConfig, angular: bool, spec: TaskSpec) -> tuple[np.nda
     return bins, counts
 
 
-def reference_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str, *,
+def reference_spacing(ex: TaskMapper, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str, *,
                       angular: bool = False) -> float | None:
     """The exact median nearest-neighbour distance of the dataset's distinct judged points
     (``angular``: over range, with ``cfg.sensor``; None when there is none to measure)."""
@@ -99,7 +99,7 @@ def _in_bins(dist: np.ndarray, wanted: set[int]) -> np.ndarray:
 
 
 
-def dataset_spacing(ex: Executor, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str) -> TaskConfig:
+def dataset_spacing(ex: TaskMapper, cfg: TaskConfig, tasks: Sequence[TaskSpec], key: str) -> TaskConfig:
     """``cfg`` with :func:`reference_spacing` as its spacing (``cfg.spacing``, the plan's
     sample, when there is nothing to measure) and, with a sensor, the angular spacing (None
     when there is nothing to measure), each measured once per tile store (kept in its attrs
