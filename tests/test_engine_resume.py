@@ -124,3 +124,13 @@ def test_a_changed_input_is_refused_naming_it(tmp_path: Path, shared) -> None:
     os.utime(src, ns=(src.stat().st_atime_ns, src.stat().st_mtime_ns + 10**9))
     with pytest.raises(InputError, match=r"inputs\[0\]\.mtime_ns"):
         run(src, tmp_path / "b.las", **common)
+
+
+def test_a_resumed_runs_figures_are_its_own() -> None:
+    from pcstream.engine.report import stage_totals
+
+    earlier = {"skipped": True, "vmhwm": 2**31, "stages": [{"stage": "tpdn", "seconds": 391.1, "input": 100, "removed": 5}]}
+    now = {"skipped": False, "vmhwm": 2**28, "stages": [{"stage": "tpdn", "seconds": 2.5, "input": 50, "removed": 1}]}
+    totals = stage_totals([earlier, now])["tpdn"]
+    assert totals["seconds"] == 2.5  # this run's work only
+    assert totals["input"] == 150 and totals["removed"] == 6  # what the output holds: every task

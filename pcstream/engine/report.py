@@ -14,15 +14,16 @@ __all__ = ["build_report", "write_report", "stage_totals", "summary"]
 def stage_totals(infos: Iterable[dict[str, Any]],
                  partial_seconds: Mapping[str, float] | None = None) -> dict[str, dict[str, float]]:
     """Per-stage sums over task infos: seconds (the final pass's, plus ``partial_seconds``,
-    a stage's task-seconds in its global-statistic pass, also reported alone), input points,
-    removed, generated, moved."""
+    a stage's task-seconds in its global-statistic pass, also reported alone; a task done
+    by an earlier, resumed run adds none: the figures are this run's work), input points,
+    removed, generated, moved (of every task: what the output holds)."""
     totals: dict[str, dict[str, float]] = {}
     for info in infos:
         for entry in info.get("stages", []):
             t = totals.setdefault(entry["stage"], {"seconds": 0.0, "input": 0, "removed": 0, "generated": 0,
                                                    "moved": 0})
             for key in t:
-                t[key] += entry.get(key, 0)
+                t[key] += 0 if key == "seconds" and info.get("skipped") else entry.get(key, 0)
     for name, seconds in (partial_seconds or {}).items():
         if name in totals:
             totals[name]["seconds"] += seconds
@@ -37,7 +38,7 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
                  config: dict[str, Any], sensor: Sequence[float] | None = None,
                  angular_spacing: float | None = None) -> dict[str, Any]:
     """The report as a JSON-able dict (see :func:`write_report`)."""
-    task_peaks = [info.get("vmhwm", 0) for info in infos]
+    task_peaks = [info.get("vmhwm", 0) for info in infos if not info.get("skipped")]  # this run's tasks
     return {
         "inputs": inputs,
         "input_points": input_count,  # as the stages saw them: without the dropped_invalid ones
