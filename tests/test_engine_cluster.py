@@ -204,6 +204,8 @@ def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
     report = outcome["report"]
     assert isinstance(report, dict) and report["tiles"]["tasks"] >= 16
     assert done_at_kill < report["tiles"]["tasks"]  # killed mid-run, with tasks left to do
+    assert report["tiles"]["workers_lost"] == 1  # the nanny's restarted worker has a new address
+    assert report["tiles"]["retries"] >= 1  # the task it was running, run again elsewhere
     assert not psutil.pid_exists(victim) or psutil.Process(victim).status() == psutil.STATUS_ZOMBIE
     # in this test session's process, whose resident memory is the whole session's: room for it
     local = run(src, tmp_path / "local.laz", scheduler="sync", **{**options, "memory": "8GiB"})

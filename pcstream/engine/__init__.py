@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,8 +36,8 @@ from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
-from pcstream.tiling.store import (TileStore, create_store, is_store, is_tiled, las_packing, read_marker, remove_store,
-                                   write_points)
+from pcstream.tiling.store import (TileStore, count_started, create_store, is_store, is_tiled, las_packing,
+                                   read_marker, remove_store, write_points)
 
 log = logging.getLogger("pcstream")
 
@@ -241,24 +242,26 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
         phase_done("tiling")
         cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
                          plan.task_threads, opts.noise_action, opts.high_noise, opts.classes,
-                         scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole)
+                         scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole,
+                         run=uuid.uuid4().hex[:12])
         # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
         with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
                       memory_limit=plan.memory_limit, retries=opts.retries, store=store, client=client,
                       worker_timeout=opts.worker_timeout) as ex:
             infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
-            peaks = ex.peaks()
+            peaks, workers_lost = ex.peaks(), ex.workers_lost()
         phase_done("processing")
         generated_total = target - _kept_inputs(infos) if whole and target is not None else target
         counts = _stitch(store, plan, infos, dst, opts, generated_total)
         side = _side_outputs(store, plan, cfg, opts)
         phase_done("stitching")
         peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
-        attempts = sum(1 for p in store.glob("results/tile-*/part-*-attempt-*.npy") if p.name.count(".") == 1)
+        ran = sum(not info.get("skipped") for info in infos)  # tasks this run did (not resumed)
+        retries = count_started(store, cfg.run) - ran  # attempts past one: retried, or lost with a worker
         report = build_report(inputs=paths, outputs=counts.written, input_count=int(plan.counts.sum()),
                               dropped_invalid=sv.dropped_invalid, infos=infos, partial_seconds=partial_seconds,
                               peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo,
-                              tasks=len(plan.tasks), resumed=resumed, retries=attempts - len(plan.tasks),
+                              tasks=len(plan.tasks), resumed=resumed, retries=retries, workers_lost=workers_lost,
                               deduplicated=counts.deduplicated, surplus=counts.surplus,
                               seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
                               client_peak_by_phase=client_peak, config=opts.as_dict(), sensor=plan.sensor,

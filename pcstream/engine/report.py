@@ -34,6 +34,7 @@ def stage_totals(infos: Iterable[dict[str, Any]],
 def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int, dropped_invalid: int,
                  infos: list[dict[str, Any]], partial_seconds: Mapping[str, float],
                  peaks: dict[str, int], plan_text: str, spacing: float, halo: float, tasks: int, resumed: int, retries: int,
+                 workers_lost: int,
                  deduplicated: int, surplus: int, seconds: dict[str, float], client_peak_by_phase: dict[str, int],
                  config: dict[str, Any], sensor: Sequence[float] | None = None,
                  angular_spacing: float | None = None) -> dict[str, Any]:
@@ -48,7 +49,9 @@ def build_report(*, inputs: list[str], outputs: dict[str, int], input_count: int
         "stages": stage_totals(infos, partial_seconds),
         "deduplicated_generated": deduplicated,
         "surplus_generated": surplus,  # generated points thinned to meet an exact target count
-        "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries},
+        # retries: task attempts past the first in this run (a failure retried, or a task lost
+        # with its worker and run again); workers_lost: workers that left the cluster during the run
+        "tiles": {"tasks": tasks, "resumed": resumed, "retries": retries, "workers_lost": workers_lost},
         "spacing": spacing,
         "halo": halo,
         "sensor": None if sensor is None else [float(c) for c in sensor],  # spacing judged per range from it
@@ -83,7 +86,8 @@ def summary(report: dict[str, Any]) -> str:
         lines.append(f"  {name}: {effect}, {t['seconds']:.1f} task-seconds")
     tiles = report["tiles"]
     surplus = f", {report['surplus_generated']:,} surplus generated points thinned" if report["surplus_generated"] else ""
-    lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried; "
+    lost = f" ({tiles['workers_lost']} worker(s) lost)" if tiles.get("workers_lost") else ""
+    lines.append(f"tiles: {tiles['tasks']} tasks, {tiles['resumed']} resumed, {tiles['retries']} retried{lost}; "
                  f"{report['deduplicated_generated']:,} seam duplicates dropped{surplus}")
     lines.append("wall seconds: " + ", ".join(f"{phase} {sec:.1f}" for phase, sec in report["seconds"].items())
                  + " (a stage's task-seconds are summed over its tasks, which run in parallel)")

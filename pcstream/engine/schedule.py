@@ -108,6 +108,7 @@ class Executor:
         self.retries = retries
         self.memory_limit = memory_limit
         self.worker_timeout = worker_timeout
+        self._seen: set[str] = set()  # every worker address seen while tasks ran
 
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
         if self.client is None:
@@ -123,7 +124,7 @@ class Executor:
 
         futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False): item
                    for item, key in zip(items, keys)}
-        watch = _WorkerWatch(self.client, list(futures), self.worker_timeout)
+        watch = _WorkerWatch(self.client, list(futures), self.worker_timeout, self._seen)
         try:
             for future in as_completed(futures, loop=self.client.loop):
                 if watch.lost:
@@ -143,6 +144,13 @@ class Executor:
             if unfinished:  # an error or Ctrl-C: nothing of this job keeps running on the cluster
                 self.client.cancel(unfinished)
 
+    def workers_lost(self) -> int:
+        """Workers seen while tasks ran that have left the cluster since (a nanny's restart
+        gives the worker a new address: the old one counts as lost)."""
+        if self.client is None:
+            return 0
+        return len(self._seen - set(self.client.scheduler_info(n_workers=-1)["workers"]))
+
     def peaks(self) -> dict[str, int]:
         """Peak RSS (VmHWM, bytes) of this process and of every worker process."""
         peaks = {f"client (pid {os.getpid()})": vm_hwm()}
@@ -158,10 +166,12 @@ WORKER_POLL_S = 1.0
 
 class _WorkerWatch:
     """A thread that cancels ``futures`` once ``client``'s cluster has had no worker for
-    ``timeout`` seconds; ``lost`` says it did."""
+    ``timeout`` seconds; ``lost`` says it did. Every worker address it sees joins ``seen``."""
 
-    def __init__(self, client: Any, futures: list[Any], timeout: float) -> None:
+    def __init__(self, client: Any, futures: list[Any], timeout: float, seen: set[str]) -> None:
         self.lost = False
+        self._seen = seen
+        self._seen.update(client.scheduler_info(n_workers=-1)["workers"])
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._watch, args=(client, futures, timeout), daemon=True,
                                         name="pcstream-worker-watch")
@@ -171,9 +181,11 @@ class _WorkerWatch:
         since: float | None = None
         while not self._done.wait(WORKER_POLL_S):
             try:
-                workers = len(client.scheduler_info(n_workers=-1)["workers"])
+                addresses = client.scheduler_info(n_workers=-1)["workers"]
             except Exception:  # noqa: BLE001 - the scheduler itself gone: as good as no worker
-                workers = 0
+                addresses = {}
+            self._seen.update(addresses)
+            workers = len(addresses)
             if workers:
                 since = None
                 continue

@@ -27,7 +27,7 @@ from pcstream.engine.carry import drop_carries, input_digest, load_carry, save_c
 from pcstream.engine.plan import TaskSpec
 from pcstream.errors import PcstreamError, ProcessingError
 from pcstream.stages import Partial, Stage, StageContext, StageResult, get_stage
-from pcstream.tiling.store import TileData, TileStore, read_marker, write_result
+from pcstream.tiling.store import TileData, TileStore, mark_started, read_marker, write_result
 
 __all__ = ["TaskConfig", "SCORE_DTYPE", "eligible", "load_task", "apply_stages", "run_task", "partial_task", "vm_hwm",
            "vm_rss", "reset_peak"]
@@ -54,6 +54,7 @@ class TaskConfig:
     # a generating stage's ratio is of the task's core before the stages ran (an exact count
     # after stages that remove points): scaled by the core points it gets over those
     ratio_of_input: bool = False
+    run: str = ""  # this invocation's id: its task attempts are counted apart from a resumed run's
 
     def context(self, core: np.ndarray, origin: np.ndarray, stage: str, *, initial_core: int | None = None,
                 **more: Any) -> StageContext:
@@ -304,6 +305,7 @@ def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
     done = read_marker(Path(cfg.store), spec.tile, spec.part)
     if done is not None:
         return {**done, "skipped": True}
+    mark_started(Path(cfg.store), spec.tile, spec.part, cfg.run)
     store, points, origin, owns = load_task(cfg, spec)
     log: list[dict[str, Any]] = []
     scored: list[np.ndarray] | None = [] if cfg.scores else None

@@ -440,6 +440,19 @@ def write_result(path: Path, tile: int, part: int, data: TileData, info: dict[st
     return attempt
 
 
+def mark_started(path: Path, tile: int, part: int, run: str) -> None:
+    """Record that run ``run`` started (tile, part): an empty ``part-PPP.started-RUN-ID``
+    file per attempt, so that attempts which never finished (a lost worker) are counted."""
+    directory = _tile_dir(path, tile)
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / f"part-{part:03d}.started-{run}-{uuid.uuid4().hex[:8]}").touch()
+
+
+def count_started(path: Path, run: str) -> int:
+    """How many task attempts run ``run`` started (see :func:`mark_started`)."""
+    return sum(1 for _ in path.glob(f"results/tile-*/part-*.started-{run}-*"))
+
+
 def read_marker(path: Path, tile: int, part: int) -> dict[str, Any] | None:
     """The completion marker of (tile, part), or None when the task is not done."""
     marker = _marker(path, tile, part)
