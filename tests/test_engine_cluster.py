@@ -414,3 +414,15 @@ def test_ctrl_c_on_the_client_cancels_its_tasks_on_a_remote_cluster(tmp_path: Pa
     assert run.returncode == 130, err
     assert busy < deadline, "tasks still on the scheduler 10 s after Ctrl-C"
     assert f"rm -r '{store}'" in err and "MiB) is kept" in err
+
+
+def test_denoise_writes_the_same_bytes_on_sync_a_local_cluster_and_a_remote_one(tmp_path: Path, shared,
+                                                                                 dask_cluster: str) -> None:
+    src = shared("las", "autzen_trim.laz")
+    outputs = {}
+    for scheduler in ("sync", "local", dask_cluster):  # the tiling does not depend on who runs the tasks
+        out = tmp_path / f"{len(outputs)}.laz"
+        report = run(src, out, scheduler=scheduler, stages=("tpdn", "smooth"), memory="2GiB", quiet=True)
+        outputs[scheduler] = (out.read_bytes(), report["tiles"]["tasks"])
+    assert len({data for data, _ in outputs.values()}) == 1
+    assert min(tasks for _, tasks in outputs.values()) >= 2  # tiled, not one task

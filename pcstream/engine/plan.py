@@ -358,8 +358,14 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     free = budget * SAFETY - client_fixed
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
     client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
-    # (worker processes, threads each); 0 processes: the tasks run in this process, one at a time
+    # (worker processes, threads each); 0 processes: the tasks run in this process, one at a time.
+    # The tiling is chosen for this machine's own configs whatever runs the tasks (sync, a
+    # LocalCluster, a remote cluster), so that every scheduler writes the same bytes; the
+    # config that runs them must then fit its largest task (else the tiles are re-chosen).
     worker_limit = cluster[2] if cluster else 0
+    local_configs = _configs(cores, options.workers, options.threads)
+    if options.workers is None and options.threads is None:
+        local_configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
     if cluster:
         configs = [cluster[:2]]
         if worker_limit and cluster[0] * worker_limit > budget:
@@ -369,9 +375,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     elif sync:
         configs = [(0, 1)]
     else:
-        configs = _configs(cores, options.workers, options.threads)
-        if options.workers is None and options.threads is None:
-            configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
+        configs = local_configs
     # a task never holds more rows than the inputs have points (all identical points: no
     # extent, a fallback spacing, a halo that the area estimate blows up)
     min_rows = min(MIN_TILE_POINTS * (1 + _halo_fraction(MIN_TILE_POINTS, halo, density)), max(sv.count, 1))
@@ -379,21 +383,23 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     def task_threads(w: int, t: int) -> int:
         return compute_threads(w, t, cores)
 
-    def fixed(w: int) -> float:
-        """What the config's processes cost before any task: this process imports the stages'
-        libraries when it runs the tasks; a remote cluster's workers are not ours."""
-        return imports if w == 0 else 0 if cluster else w * worker_fixed
+    def fitting(candidates: list[tuple[int, int]], remote: bool) -> list[tuple[int, int, float]]:
+        """(workers, threads, rows a task may hold) of the ``candidates`` that hold a minimal tile."""
+        out = []
+        for w, t in candidates:
+            # this process imports the stages' libraries when it runs the tasks; a remote cluster's workers are not ours
+            fixed = imports if w == 0 else 0 if remote else w * worker_fixed
+            per_task = (free - client_work - fixed) / task_slots(w, t)
+            if remote and worker_limit:  # a remote worker's own limit holds its tasks and its fixed cost
+                per_task = min(per_task, (worker_limit * SAFETY - worker_fixed) / t)
+            rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
+            if rows_fit >= min_rows:
+                out.append((w, t, rows_fit))
+        return out
 
-    fits = []
-    for w, t in configs:
-        per_task = (free - client_work - fixed(w)) / task_slots(w, t)
-        if worker_limit:  # a remote worker's own limit holds its tasks and its fixed cost
-            per_task = min(per_task, (worker_limit * SAFETY - worker_fixed) / t)
-        rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
-        if rows_fit >= min_rows:
-            fits.append((w, t, rows_fit))
+    fits = fitting(configs, remote=bool(cluster))
     if not fits:
-        need = min(client_fixed + client_work + fixed(w)
+        need = min(client_fixed + client_work + (imports if w == 0 else 0 if cluster else w * worker_fixed)
                    + task_slots(w, t) * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         if worker_limit:
             raise InputError(f"scheduler: the cluster's workers (memory limit {worker_limit / MIB:,.0f} MiB, "
@@ -403,6 +409,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {math.ceil(need / MIB):,} MiB")
+    canonical = fits if configs is local_configs else (fitting(local_configs, remote=False) or fits)
     if options.tile_points is not None:
         workers, threads, rows_max = fits[0]
         core_max = _core_points(rows_max, halo, density)
@@ -420,12 +427,22 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     halo = float(sum(stage.halo(spacing * reach) for stage in stages))
     widths = halo_widths(halo, h0.scale)
     if options.tile_points is not None:
-        chosen = _coarsest_fitting(fine, fine_counts, widths, rows_max)
+        chosen = _coarsest_fitting(fine, fine_counts, widths, canonical[0][2])  # as a local run would
+        if chosen.rows.max(initial=0) > rows_max:  # this scheduler's tasks hold less than a local run's
+            chosen = _coarsest_fitting(fine, fine_counts, widths, rows_max)
     else:
         tilings = candidates(fine, fine_counts, widths) + box_candidates(
-            fine, fine_counts, widths, sorted({rows for _, _, rows in fits}),
-            least=sv.count / (BOX_WAVES * max(task_slots(w, t) for w, t, _ in fits)))
-        chosen, workers, threads, rows_max = choose(tilings, fits, cores)
+            fine, fine_counts, widths, sorted({rows for _, _, rows in canonical}),
+            least=sv.count / (BOX_WAVES * max(task_slots(w, t) for w, t, _ in canonical)))
+        chosen, workers, threads, rows_max = choose(tilings, canonical, cores)
+        if canonical is not fits:  # run on this scheduler's config, if it holds the largest tile
+            runs = [f for f in fits if chosen.rows.max(initial=0) <= f[2]]
+            if runs:
+                workers, threads, rows_max = choose([chosen], runs, cores)[1:]
+            else:
+                log.info("tiles: this scheduler's tasks hold fewer rows than a local run's; tiles re-chosen to fit, "
+                         "so the output may differ from a local run's")
+                chosen, workers, threads, rows_max = choose(tilings, fits, cores)
     grid, counts, rows = chosen
     tasks = _tasks(counts, rows, rows_max)
     out_rows = int(rows.max(initial=0))
