@@ -2,6 +2,7 @@
 `dask worker` processes on 127.0.0.1, a dead address, Ctrl-C leaving no worker behind."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -426,3 +427,15 @@ def test_denoise_writes_the_same_bytes_on_sync_a_local_cluster_and_a_remote_one(
         outputs[scheduler] = (out.read_bytes(), report["tiles"]["tasks"])
     assert len({data for data, _ in outputs.values()}) == 1
     assert min(tasks for _, tasks in outputs.values()) >= 2  # tiled, not one task
+
+
+@pytest.mark.slow
+def test_run_writes_the_same_bytes_on_sync_a_local_cluster_and_a_remote_one(tmp_path: Path, shared,
+                                                                             dask_cluster: str) -> None:
+    src = shared("las", "autzen_trim.laz")
+    hashes = set()
+    for number, scheduler in enumerate(("sync", "local", dask_cluster)):  # TPDn, smoothing and PU-Net
+        out = tmp_path / f"{number}.laz"
+        run(src, out, scheduler=scheduler, memory="2GiB", quiet=True)
+        hashes.add(hashlib.sha256(out.read_bytes()).hexdigest())
+    assert len(hashes) == 1
