@@ -327,7 +327,9 @@ def test_every_generated_point_on_real_lidar_lies_within_two_dataset_spacings_of
     inputs = np.column_stack([before.x, before.y, before.z])
     synthetic = np.asarray(after.synthetic, dtype=bool)
     new = np.column_stack([after.x, after.y, after.z])[synthetic]
-    assert len(new) == 3 * len(inputs)
+    # tiled (2 tasks, as a LocalCluster run): each tile keeps the new points its core owns, so
+    # the ratio holds to a fraction of a percent (--target-count makes it exact)
+    assert abs(len(new) - 3 * len(inputs)) < 0.005 * 3 * len(inputs)
     bound = REACH * GAP * spacing + np.linalg.norm(after.header.scales) / 2  # the output's rounding
     dist, _ = cKDTree(inputs).query(new)
     assert dist.max() <= bound
