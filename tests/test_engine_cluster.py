@@ -331,9 +331,10 @@ def _cluster_client(memory_limit: str) -> Iterator[object]:
 def test_workers_too_small_for_one_tile_are_refused_in_one_line(tmp_path: Path, shared) -> None:
     import pcstream
 
+    src = shared("las", "autzen_trim.laz")
     for client in _cluster_client("40MiB"):
         with pytest.raises(InputError, match=r"scheduler: the cluster's workers \(memory limit 40 MiB, 1 thread"):
-            pcstream.run(shared("las", "autzen_trim.laz"), tmp_path / "out.laz", client=client,
+            pcstream.run(src, tmp_path / "out.laz", client=client,
                          stages=("tpdn", "smooth"), memory="2GiB", quiet=True, dry_run=True)
     assert list(tmp_path.iterdir()) == []
 
@@ -343,6 +344,7 @@ def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_pat
 
     import pcstream
 
+    src = shared("las", "autzen_trim.laz")
     records: list[logging.LogRecord] = []
     handler = logging.Handler()
     handler.emit = records.append  # type: ignore[method-assign]
@@ -350,7 +352,7 @@ def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_pat
     logger.addHandler(handler)
     try:
         for client in _cluster_client("3GiB"):
-            report = pcstream.run(shared("las", "autzen_trim.laz"), tmp_path / "out.laz", client=client,
+            report = pcstream.run(src, tmp_path / "out.laz", client=client,
                                   stages=("tpdn",), memory="1GiB", quiet=True, dry_run=True)
     finally:
         logger.removeHandler(handler)
@@ -359,11 +361,12 @@ def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_pat
 
 
 def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")  # before any process starts: a skip leaves none behind
     address, procs, logs = _start_cluster(tmp_path, "--no-nanny")
     out = tmp_path / "out.laz"
     store = tmp_path / ".out.laz.tiles"
     try:
-        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(shared("las", "autzen_trim.laz")), "-o",
+        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(src), "-o",
                                 str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
                                 "--tile-points", "20000", "--worker-timeout", "3", "-q"],
                                stderr=subprocess.PIPE, text=True)
@@ -378,7 +381,7 @@ def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_pat
         _, err = run.communicate(timeout=120)
         waited = time.monotonic() - started
     finally:
-        _stop_cluster(procs[:1], logs)
+        _stop_cluster(procs, logs)  # the killed workers are reaped already
     assert run.returncode == 1, err
     assert "no worker for 3 s (--worker-timeout)" in err and "tasks cancelled" in err
     assert f"rm -r '{store}'" in err and "rerun the same command to resume" in err
@@ -389,11 +392,12 @@ def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_pat
 def test_ctrl_c_on_the_client_cancels_its_tasks_on_a_remote_cluster(tmp_path: Path, shared) -> None:
     from distributed import Client
 
+    src = shared("las", "autzen_trim.laz")  # before any process starts: a skip leaves none behind
     address, procs, logs = _start_cluster(tmp_path)
     out = tmp_path / "out.laz"
     store = tmp_path / ".out.laz.tiles"
     try:
-        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(shared("las", "autzen_trim.laz")),
+        run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(src),
                                 "-o", str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
                                 "--tile-points", "20000", "-q"], stderr=subprocess.PIPE, text=True,
                                preexec_fn=default_sigint)
