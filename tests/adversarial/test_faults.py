@@ -186,19 +186,24 @@ def test_a_full_disk_fails_cleanly_and_a_rerun_gives_the_same_bytes(phase: str, 
     work.mkdir()
     out = work / "out.laz"
     argv = command(src, out, "sync")
-    if phase == "plan":
-        ballast = fill(small_disk)
-        proc = start(argv)
-    else:
-        proc = start(argv)
-        try:
-            assert wait_for(proc, reached(phase, out)), "the run ended before the phase"
+    for _ in range(3):  # a run that ends before the disk fills did not meet the fault: again
+        if phase == "plan":
             ballast = fill(small_disk)
-        except BaseException:
-            proc.kill()
-            proc.communicate()
-            raise
-    _, err = proc.communicate(timeout=120)
+            proc = start(argv)
+        else:
+            proc = start(argv)
+            try:
+                assert wait_for(proc, reached(phase, out)), "the run ended before the phase"
+                ballast = fill(small_disk)
+            except BaseException:
+                proc.kill()
+                proc.communicate()
+                raise
+        _, err = proc.communicate(timeout=120)
+        if proc.returncode != 0:
+            break
+        ballast.unlink()
+        out.unlink()
     assert proc.returncode == 1, err
     lines = err.strip().splitlines()
     assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith("pcstream: failed:"), err
