@@ -9,22 +9,12 @@ exact float64 distance to it bounds the answer, and every triangle that could be
 from __future__ import annotations
 
 from itertools import chain
-from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import BoolArray, FloatArray, IntArray
-from pcstream.extras import require
-
-
-def _o3d() -> Any:
-    """open3d, or :class:`~pcstream.extras.MissingExtra` naming the extra that brings it."""
-    require("open3d", "point-to-face distances")
-    import open3d
-
-    return open3d
-
+from pcstream.extras import load
 
 __all__ = ["point_triangle_distances", "mesh_distances"]
 
@@ -74,7 +64,7 @@ def point_triangle_distances(p: FloatArray, a: FloatArray, b: FloatArray, c: Flo
 
 def _open3d_nearest(points: FloatArray, vertices: FloatArray, faces: IntArray) -> IntArray:
     """``(N,) int64``: the triangle Open3D's float32 scene finds nearest to each point."""
-    o3d = _o3d()
+    o3d = load("open3d", "point-to-face distances")
     v32 = np.ascontiguousarray(vertices, dtype=np.float32)
     f32 = np.ascontiguousarray(faces, dtype=np.uint32)
     q32 = np.ascontiguousarray(points, dtype=np.float32)

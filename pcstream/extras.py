@@ -5,11 +5,13 @@ come with extras, and a feature that needs a missing one says which to install.
 """
 from __future__ import annotations
 
+import importlib
 import importlib.util
+from typing import Any
 
 from pcstream.errors import InputError
 
-__all__ = ["EXTRAS", "MissingExtra", "require"]
+__all__ = ["EXTRAS", "MissingExtra", "require", "load"]
 
 # extra → (module it provides, what needs it)
 EXTRAS: dict[str, tuple[str, str]] = {
@@ -31,3 +33,10 @@ def require(module: str, what: str) -> None:
         extra = next(name for name, (provides, _) in EXTRAS.items() if provides == module)
         raise MissingExtra(f"{what} needs {module}, which is not installed: pip install 'pcstream[{extra}]' "
                            "(or 'pcstream[all]')")
+
+
+def load(module: str, what: str) -> Any:
+    """``module`` imported (see :func:`require` for when it is missing), typed as Any: Open3D's
+    stubs declare required arguments that its bindings default."""
+    require(module, what)
+    return importlib.import_module(module)

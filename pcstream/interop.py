@@ -19,16 +19,11 @@ from typing import Any, Literal
 import numpy as np
 
 from pcstream._typing import BoolArray, FloatArray, as_points
+from pcstream.extras import load
 
 __all__ = ["GivenPoints", "points_of", "Kind"]
 
 Kind = Literal["numpy", "laspy", "open3d", "open3d.t"]
-
-
-def _open3d() -> Any:
-    import open3d
-
-    return open3d  # as Any: its stubs declare required arguments that the bindings default
 
 
 def _las(header: Any, points: Any) -> Any:
@@ -105,7 +100,7 @@ class GivenPoints:
         if self.kind == "open3d":
             return self.source.select_by_index(np.flatnonzero(keep).tolist())
         if self.kind == "open3d.t":
-            o3d = _open3d()
+            o3d = load("open3d", "Open3D point clouds")
             return self.source.select_by_mask(o3d.core.Tensor(np.ascontiguousarray(keep)))
         return self.xyz[keep]
 
@@ -137,7 +132,7 @@ class GivenPoints:
             las.update_header()
             return las
         if self.kind == "open3d":
-            o3d = _open3d()
+            o3d = load("open3d", "Open3D point clouds")
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz)))
             for name in ("colors", "normals"):
                 values = np.asarray(getattr(self.source, name))
@@ -145,7 +140,7 @@ class GivenPoints:
                     setattr(cloud, name, o3d.utility.Vector3dVector(np.ascontiguousarray(values[rows])))
             return cloud
         if self.kind == "open3d.t":
-            o3d = _open3d()
+            o3d = load("open3d", "Open3D point clouds")
             positions = self.source.point.positions
             cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz.astype(positions.numpy().dtype), device=positions.device))
             for name in self.source.point:

@@ -12,23 +12,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from pcstream._typing import FloatArray, IntArray, PathLikeStr, as_points
 from pcstream.files import create_temporary
 from pcstream.errors import FormatError, InputError
-from pcstream.extras import require
-
-
-def _o3d() -> Any:
-    """open3d, or :class:`~pcstream.extras.MissingExtra` naming the extra that brings it."""
-    require("open3d", "reading and writing meshes")
-    import open3d
-
-    return open3d
-
+from pcstream.extras import load
 
 __all__ = ["Mesh", "Normalized", "MESH_SUFFIXES", "as_mesh", "load_mesh", "save_mesh", "check_mesh_path",
            "normalize_mesh"]
@@ -114,7 +105,7 @@ def check_mesh_path(path: PathLikeStr) -> Path:
 
 def save_mesh(path: PathLikeStr, mesh: Mesh) -> None:
     """Write ``mesh`` to ``path`` (format from the extension, binary where the format has it)."""
-    o3d = _o3d()
+    o3d = load("open3d", "reading and writing meshes")
     mesh = as_mesh("mesh", mesh)
     path = check_mesh_path(path)
     legacy = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
@@ -166,7 +157,7 @@ def _parse_obj(text: str) -> tuple[FloatArray, list[list[int]]]:
 
 
 def _read_open3d(path: Path) -> tuple[FloatArray, list[list[int]]]:
-    o3d = _o3d()
+    o3d = load("open3d", "reading and writing meshes")
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         legacy = o3d.io.read_triangle_mesh(path)
     vertices = np.asarray(legacy.vertices, dtype=np.float64)

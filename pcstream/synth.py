@@ -18,19 +18,10 @@ import numpy as np
 
 from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import ProcessingError
-from pcstream.extras import require
+from pcstream.extras import load
 from pcstream.meshio import MESH_SUFFIXES, Mesh, as_mesh, load_mesh, normalize_mesh, save_mesh
 from pcstream.metrics import p2f_distances
 from pcstream.parts import PART_KINDS, procedural_part, procedural_parts
-
-
-def _o3d() -> Any:
-    """open3d, or :class:`~pcstream.extras.MissingExtra` naming the extra that brings it."""
-    require("open3d", "synthetic scans of meshes")
-    import open3d
-
-    return open3d
-
 
 __all__ = ["NoiseResult", "OutlierResult", "SynthCase", "Level", "BENCHMARK_LEVELS", "normalize_mesh",
            "poisson_disk", "random_surface", "sample_input", "add_noise", "add_outliers", "far_outliers", "make_case",
@@ -88,7 +79,7 @@ BENCHMARK_LEVELS = (
 
 def _legacy(mesh: Mesh) -> Any:
     """``mesh`` as an Open3D legacy TriangleMesh."""
-    mesh, o3d = as_mesh("mesh", mesh), _o3d()
+    mesh, o3d = as_mesh("mesh", mesh), load("open3d", "synthetic scans of meshes")
     return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
                                      o3d.utility.Vector3iVector(mesh.faces.astype(np.int32)))
 
@@ -105,7 +96,8 @@ def poisson_disk(mesh: Mesh, n: int, *, seed: int) -> FloatArray:
     """
     _check_count("n", n)
     legacy = _legacy(mesh)
-    _o3d().utility.random.seed(int(np.random.SeedSequence(seed).generate_state(1)[0] >> 1))  # Open3D takes int32
+    o3d = load("open3d", "synthetic scans of meshes")
+    o3d.utility.random.seed(int(np.random.SeedSequence(seed).generate_state(1)[0] >> 1))  # Open3D takes int32
     points = np.asarray(legacy.sample_points_poisson_disk(int(n), init_factor=5).points, dtype=np.float64)
     if len(points) != n:
         raise ProcessingError(f"poisson_disk: Open3D returned {len(points)} of the {n} points asked for")
