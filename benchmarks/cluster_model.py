@@ -39,6 +39,7 @@ from _common import require_quiet_machine, save, table
 
 from pcstream.stages import get_stage
 from pcstream.testing import replicate
+from pcstream.tiling.store import stored_bytes
 
 SOURCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "autzen_trim.laz"
 NOOP_TASKS = 2000
@@ -53,7 +54,7 @@ def measure_job(source: Path, *options: str) -> dict[str, Any]:
                         "--tile-store", str(store), "--keep-tiles", "--report", str(report), "-q", *options],
                        check=True)
         data = json.loads(report.read_text())
-        data["store_bytes"] = sum(p.stat().st_size for p in store.rglob("*") if p.is_file())
+        data["store_bytes"] = stored_bytes(store)
     return data
 
 

@@ -23,7 +23,7 @@ import time
 import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin
+from typing import Any, Literal, get_args
 
 from pcstream import __version__
 from pcstream.cli_engine import add_engine_options, run_options_from
@@ -252,7 +252,7 @@ def _schema(command: str, parser: "_Parser") -> type[Any]:
     an unknown key is refused."""
     import msgspec
 
-    from pcstream.engine.options import option_types
+    from pcstream.engine.options import is_list_hint, option_types
 
     engine = option_types()
     fields: list[tuple[str, Any, Any]] = []
@@ -262,7 +262,7 @@ def _schema(command: str, parser: "_Parser") -> type[Any]:
         hint: Any
         if action.dest in engine:
             hint = engine[action.dest]
-            hint = hint | str if _is_list_type(hint) else hint  # "2,6" as well as [2, 6]
+            hint = hint | str if is_list_hint(hint) else hint  # "2,6" as well as [2, 6]
         elif action.dest == "sensor_origin":
             hint = str | list[float]
         elif isinstance(action, argparse._StoreTrueAction):
@@ -277,10 +277,6 @@ def _schema(command: str, parser: "_Parser") -> type[Any]:
             hint = str
         fields.append((action.dest, hint | msgspec.UnsetType, msgspec.UNSET))
     return msgspec.defstruct(f"{command}_options", fields, kw_only=True, forbid_unknown_fields=True)
-
-
-def _is_list_type(hint: Any) -> bool:
-    return get_origin(hint) is tuple or any(get_origin(a) is tuple for a in get_args(hint))
 
 
 def _inputs_of(config: dict[str, Any]) -> list[Path]:

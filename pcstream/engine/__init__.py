@@ -37,7 +37,7 @@ from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, get_stage
 from pcstream.tiling.store import (TileStore, count_started, create_store, is_store, is_tiled, las_packing,
-                                   read_marker, remove_store, write_points)
+                                   read_marker, remove_store, stored_bytes, write_points)
 
 log = logging.getLogger("pcstream")
 
@@ -282,9 +282,10 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
         yield
     except (KeyboardInterrupt, NoWorkers) as stopped:
         if is_store(store) and is_tiled(store):
+            how = "interrupted" if isinstance(stopped, KeyboardInterrupt) else "stopped"
             log.warning("%s: the tile store %s (%s MiB) is kept: rerun the same command to resume, or remove it "
-                        "with rm -r '%s' (or rerun with --restart)", "interrupted" if isinstance(
-                            stopped, KeyboardInterrupt) else "stopped", store, f"{_size(store) / MIB:,.0f}", store)
+                        "with rm -r '%s' (or rerun with --restart)", how, store, f"{stored_bytes(store) / MIB:,.0f}",
+                        store)
         elif is_store(store):
             _remove(store)
         raise
@@ -301,11 +302,6 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
         raise
     if not opts.keep_tiles:
         _remove(store)
-
-
-def _size(store: Path) -> int:
-    """Bytes of the files under ``store``."""
-    return sum(p.stat().st_size for p in store.rglob("*") if p.is_file())
 
 
 def _remove(store: Path) -> None:

@@ -24,7 +24,7 @@ from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
 
 __all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields", "option_types", "conform",
-           "schema_message"]
+           "schema_message", "is_list_hint"]
 
 NOISE_ACTIONS = ("drop", "classify", "withhold")
 THRESHOLD_SCOPES = ("global", "tile")
@@ -225,7 +225,8 @@ def option_types() -> dict[str, Any]:
     return {f.name: hints[f.name] for f in fields(RunOptions) if f.name != "sensor_origin"}  # parsed on its own
 
 
-def _is_list(hint: Any) -> bool:
+def is_list_hint(hint: Any) -> bool:
+    """Whether an option of type ``hint`` holds a list (``tuple[...]``, maybe ``| None``)."""
     return get_origin(hint) is tuple or any(get_origin(a) is tuple for a in get_args(hint))
 
 
@@ -235,7 +236,7 @@ def conform(name: str, value: Any, hint: Any) -> Any:
     tuple, an int a float where a float is declared), or :class:`InputError` naming the
     option, the type it takes and what it got."""
     given, lax = value, False
-    if isinstance(value, str) and _is_list(hint):
+    if isinstance(value, str) and is_list_hint(hint):
         value, lax = [v.strip() for v in value.split(",") if v.strip()], True  # comma-separated text
     try:
         return msgspec.convert(value, hint, strict=not lax)

@@ -383,13 +383,16 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     def task_threads(w: int, t: int) -> int:
         return compute_threads(w, t, cores)
 
+    def fixed(w: int, remote: bool) -> float:
+        """What the config's processes cost before any task: this process imports the stages'
+        libraries when it runs the tasks; a remote cluster's workers are not ours."""
+        return imports if w == 0 else 0 if remote else w * worker_fixed
+
     def fitting(candidates: list[tuple[int, int]], remote: bool) -> list[tuple[int, int, float]]:
         """(workers, threads, rows a task may hold) of the ``candidates`` that hold a minimal tile."""
         out = []
         for w, t in candidates:
-            # this process imports the stages' libraries when it runs the tasks; a remote cluster's workers are not ours
-            fixed = imports if w == 0 else 0 if remote else w * worker_fixed
-            per_task = (free - client_work - fixed) / task_slots(w, t)
+            per_task = (free - client_work - fixed(w, remote)) / task_slots(w, t)
             if remote and worker_limit:  # a remote worker's own limit holds its tasks and its fixed cost
                 per_task = min(per_task, (worker_limit * SAFETY - worker_fixed) / t)
             rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
@@ -399,7 +402,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
 
     fits = fitting(configs, remote=bool(cluster))
     if not fits:
-        need = min(client_fixed + client_work + (imports if w == 0 else 0 if cluster else w * worker_fixed)
+        need = min(client_fixed + client_work + fixed(w, bool(cluster))
                    + task_slots(w, t) * _task_bytes(costs, min_rows, task_threads(w, t)) for w, t in configs) / SAFETY
         if worker_limit:
             raise InputError(f"scheduler: the cluster's workers (memory limit {worker_limit / MIB:,.0f} MiB, "

@@ -365,8 +365,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     Leaving the block (also by KeyboardInterrupt) closes the client and stops every worker
     process this call started.
     """
-    if client is not None:
-        _check_remote(client, str(client.scheduler.address), store)
+    if client is not None:  # checked by remote_shape when the run was planned
         yield Executor(client, retries, worker_timeout=worker_timeout)
         return
     if scheduler == "sync":

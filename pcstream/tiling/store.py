@@ -53,7 +53,8 @@ from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
 
 __all__ = ["TileData", "TileStore", "create_store", "remove_store", "is_store", "is_tiled", "strangers", "las_packing", "write_points",
-           "write_result", "read_result", "read_marker", "read_extra", "CHUNK_BYTES", "SLAB_BYTES", "STORE_MARKER"]
+           "write_result", "read_result", "read_marker", "read_extra", "stored_bytes", "mark_started", "count_started",
+           "CHUNK_BYTES", "SLAB_BYTES", "STORE_MARKER"]
 
 CHUNK_BYTES = 4 * 2**20  # largest Zarr chunk of the records array
 SLAB_BYTES = 16 * 2**20  # pass 2's write buffer (rounded down to whole Zarr chunks)
@@ -438,6 +439,11 @@ def write_result(path: Path, tile: int, part: int, data: TileData, info: dict[st
     tmp.write_text(json.dumps({**info, "attempt": attempt, "points": len(rec)}))
     os.replace(tmp, marker)
     return attempt
+
+
+def stored_bytes(path: Path) -> int:
+    """Bytes of the files under the tile store ``path``."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
 def mark_started(path: Path, tile: int, part: int, run: str) -> None:
