@@ -66,6 +66,13 @@ def same(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and np.array_equal(a, b)
 
 
+def assert_same_cloud(back: PointChunk, chunk: PointChunk) -> None:
+    """``back`` (read by pcstream) holds ``chunk``'s coordinates and every attribute, equal."""
+    assert same(back.xyz, chunk.xyz)
+    for name, values in chunk.attrs.items():
+        assert same(back.attrs[name], values), name
+
+
 # ---------------------------------------------------------------- readers
 
 @pytest.fixture(scope="module")
@@ -219,10 +226,7 @@ def test_pcl_pcd2ply_reads_pcd(tmp_path, make):
     chunk, header = source = las_source() if make == "las" else sensor_source()
     path = written(tmp_path, "a.pcd", source)
     _pcl_convert("pcl_pcd2ply", ["-format", "1", str(path), str(tmp_path / "pcl.ply")])
-    back, _ = read(tmp_path / "pcl.ply")
-    assert same(back.xyz, chunk.xyz)
-    for name, values in chunk.attrs.items():
-        assert same(back.attrs[name], values), name
+    assert_same_cloud(read(tmp_path / "pcl.ply")[0], chunk)
 
 
 @pytest.mark.parametrize("mode", ["0", "1", "2"])  # PCL writes ascii / binary / binary_compressed
@@ -232,9 +236,7 @@ def test_pcl_convert_pcd_ascii_binary_reads_pcd(tmp_path, mode):
     _pcl_convert("pcl_convert_pcd_ascii_binary", [str(path), str(tmp_path / "pcl.pcd"), mode, "17"])
     back, header = read(tmp_path / "pcl.pcd")
     assert header.meta["pcd_data"] == ("ascii", "binary", "binary_compressed")[int(mode)]
-    assert same(back.xyz, chunk.xyz)
-    for name, values in chunk.attrs.items():
-        assert same(back.attrs[name], values), name
+    assert_same_cloud(back, chunk)
 
 
 @pytest.mark.parametrize("make", ["las", "sensor"])
@@ -242,10 +244,7 @@ def test_pcl_ply2pcd_reads_ply(tmp_path, make):
     chunk, _ = source = las_source() if make == "las" else sensor_source()
     path = written(tmp_path, "a.ply", source)
     _pcl_convert("pcl_ply2pcd", ["-format", "1", str(path), str(tmp_path / "pcl.pcd")])
-    back, _ = read(tmp_path / "pcl.pcd")
-    assert same(back.xyz, chunk.xyz)
-    for name, values in chunk.attrs.items():
-        assert same(back.attrs[name], values), name
+    assert_same_cloud(read(tmp_path / "pcl.pcd")[0], chunk)
 
 
 # ------------------------------------------------- LAS / LAZ × laspy and a lasinfo-style check
