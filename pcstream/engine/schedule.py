@@ -120,23 +120,32 @@ class Executor:
                     raise ProcessingError(_over_message(item, over.rss, self.memory_limit)) from None
                 yield item, result
             return
-        from distributed import KilledWorker, as_completed
+        from distributed import CancelledError, KilledWorker, as_completed
 
         futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False): item
                    for item, key in zip(items, keys)}
         watch = _WorkerWatch(self.client, list(futures), self.worker_timeout, self._seen)
+        def no_workers() -> NoWorkers:
+            return NoWorkers(f"scheduler: no worker for {self.worker_timeout:g} s (--worker-timeout); "
+                             f"{sum(not f.done() or f.cancelled() for f in futures):,} of {len(futures):,} "
+                             "tasks cancelled")
+
         try:
             for future in as_completed(futures, loop=self.client.loop):
                 if watch.lost:
-                    raise NoWorkers(f"scheduler: no worker for {self.worker_timeout:g} s (--worker-timeout); "
-                                    f"{sum(not f.done() or f.cancelled() for f in futures):,} of {len(futures):,} "
-                                    "tasks cancelled")
+                    raise no_workers()
                 if future.status == "error":
                     exc = future.exception()
                     if isinstance(exc, KilledWorker):
                         raise ProcessingError(_killed_message(futures[future], self.memory_limit)) from exc
                     raise exc
-                yield futures[future], future.result()
+                try:
+                    result = future.result()
+                except CancelledError:
+                    if watch.lost:  # cancelled by the watch between the check above and here
+                        raise no_workers() from None
+                    raise
+                yield futures[future], result
                 future.release()
         finally:
             watch.stop()
@@ -192,7 +201,7 @@ class _WorkerWatch:
             since = since if since is not None else time.monotonic()
             if time.monotonic() - since >= timeout:
                 self.lost = True
-                client.cancel(futures)
+                client.cancel([f for f in futures if not f.done()])  # a finished one keeps its result
                 return
 
     def stop(self) -> None:
