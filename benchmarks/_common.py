@@ -48,6 +48,22 @@ def run_measured(code: str) -> dict[str, Any]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def run_process(command: list[str], cwd: Path | None = None) -> dict[str, float]:
+    """Run ``command`` as a whole process, as a user would: its wall ``seconds`` and
+    ``peak_mib``, the largest peak RSS of it and the children it waited for (wait4's
+    ru_maxrss: the process tree's largest, not their sum). Fails on a non-zero exit."""
+    start = time.perf_counter()
+    child = subprocess.Popen(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert child.stderr is not None
+    err = child.stderr.read()
+    _, status, usage = os.wait4(child.pid, 0)
+    seconds = time.perf_counter() - start
+    child.returncode = os.waitstatus_to_exitcode(status)
+    if child.returncode:
+        raise RuntimeError(f"{' '.join(command)}: exit {child.returncode}: {err.decode(errors='replace')[-2000:]}")
+    return {"seconds": seconds, "peak_mib": usage.ru_maxrss / 1024}
+
+
 def save(name: str, rows: list[dict[str, Any]], load: float, extra: dict[str, Any] | None = None) -> Path:
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["available", "write_pcd", "read_pcd", "pcl_mls", "pcl_factor", "median_spacing"]
+__all__ = ["available", "write_pcd", "read_pcd", "pcl_mls", "pcl_factor", "median_spacing", "lidar_cloud", "LAS"]
 
+LAS = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "autzen_trim.laz"
 TUNE = Path(__file__).resolve().parent / "results" / "smooth_tune.json"
 PCL_FACTOR_FALLBACK = 5.0  # the issue's own setting, where smooth_tune.py has not run
 
@@ -25,6 +26,18 @@ def median_spacing(xyz: np.ndarray, workers: int = 1) -> float:
     from scipy.spatial import cKDTree
 
     return float(np.median(cKDTree(xyz).query(xyz, k=2, workers=workers)[0][:, 1]))
+
+
+def lidar_cloud(points: int) -> np.ndarray:
+    """(points, 3) offset copies of ``autzen_trim.laz`` side by side in x (the last copy cut
+    short), moved to start at the origin so that float32 files keep millimetres."""
+    from pcstream.io import read
+
+    xyz = read(LAS)[0].xyz
+    width = np.ptp(xyz[:, 0]) * 1.05
+    copies = -(-points // len(xyz))
+    cloud = np.concatenate([xyz + [i * width, 0.0, 0.0] for i in range(copies)])[:points]
+    return cloud - cloud.min(axis=0)
 
 
 def pcl_factor() -> float:

@@ -63,18 +63,22 @@ def _median_run(results: list[dict]) -> dict:
     return merged
 
 
+OUTSIDE_PROCESSING = ("survey", "planning", "tiling", "stitching", "side outputs")
+
+
 def _row(result: dict, memory: str) -> dict:
     points, phases = result["points"], result["phases"]
     return {"points": points, "tasks": result["tasks"], "repeats": len(result["tiling_runs_s"]),
             "seconds": result["seconds"],
             "Mpts_per_s": points / result["seconds"] / 1e6,
             "decode_Mpts_s": result["decoded"] / result["decode_s"] / 1e6,
-            "planning_s": phases["planning"], "tiling_s": phases["tiling"],
+            "planning_s": phases["survey"] + phases["planning"], "tiling_s": phases["tiling"],
             "tiling_Mpts_s": points / phases["tiling"] / 1e6,
             "tiling_Mpts_s_slowest": points / max(result["tiling_runs_s"]) / 1e6,
             "tiling_Mpts_s_fastest": points / min(result["tiling_runs_s"]) / 1e6,
             "tiling_to_decode": (points / phases["tiling"]) / (result["decoded"] / result["decode_s"]),
-            "processing_s": phases["processing"], "stitching_s": phases["stitching"],
+            "processing_s": sum(v for k, v in phases.items() if k not in OUTSIDE_PROCESSING),
+            "stitching_s": phases["stitching"],
             "estimated_MiB": result["estimated_mib"], "summed_peak_MiB": result["total_peak_mib"], "budget": memory}
 
 

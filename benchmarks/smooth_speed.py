@@ -21,19 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from _common import require_quiet_machine, save, table
-from _peers import available, median_spacing, pcl_factor, write_pcd
+from _peers import available, lidar_cloud, median_spacing, pcl_factor, write_pcd
 from pcstream.denoising.smooth import smooth
-from pcstream.io import read
-
-LAS = Path(__file__).resolve().parents[2] / "shared" / "data" / "las" / "autzen_trim.laz"
-
-
-def cloud(points: int) -> np.ndarray:
-    """(points, 3) offset copies of autzen_trim side by side in x (the last copy cut short)."""
-    xyz = read(LAS)[0].xyz
-    width = np.ptp(xyz[:, 0]) * 1.05
-    copies = -(-points // len(xyz))
-    return np.concatenate([xyz + [i * width, 0.0, 0.0] for i in range(copies)])[:points]
 
 
 def main() -> None:
@@ -43,7 +32,7 @@ def main() -> None:
     parser.add_argument("--force", action="store_true", help="record even on a busy machine")
     args = parser.parse_args()
     load = require_quiet_machine(args.force)
-    xyz = cloud(args.points)
+    xyz = lidar_cloud(args.points)
     spacing = median_spacing(xyz, workers=2)
     rows = []
     for threads in (1, 2):
@@ -57,7 +46,7 @@ def main() -> None:
     if available():
         with tempfile.TemporaryDirectory() as tmp:
             src, dst = Path(tmp) / "in.pcd", Path(tmp) / "out.pcd"
-            write_pcd(src, xyz - xyz.min(axis=0))  # float32 PCD: local coordinates keep the precision
+            write_pcd(src, xyz)
             radius = pcl_factor() * spacing
             times = []
             for _ in range(args.repeat):

@@ -106,11 +106,17 @@ def test_sor_stage_tiles_match_the_untiled_filter():
         near = core | (np.abs(xyz[:, 0] - 5) < halo)
         ctx = StageContext(core=core[near], spacing=spacing, options=opts)
         parts.append((near, ctx, SOR.global_stat.partial(xyz[near], {}, ctx)))
-    stat = SOR.global_stat.merge(parts[0][2], parts[1][2])
-    for (near, ctx, _), core in zip(parts, tiles):
+    stat = SOR.global_stat.merge(parts[0][2].stat, parts[1][2].stat)
+    carried = np.zeros(len(xyz), dtype=bool)
+    for (near, ctx, partial), core in zip(parts, tiles):
         res = SOR.run(xyz[near], {}, StageContext(core=ctx.core, spacing=spacing, stat=stat, options=opts))
         keeps[np.flatnonzero(near)[ctx.core]] = res.keep[ctx.core]
+        # the partial pass's mean distances, carried, give the final pass the same decisions
+        reused = SOR.run(xyz[near], {}, StageContext(core=ctx.core, spacing=spacing, stat=stat, options=opts,
+                                                      carry=partial.carry))
+        carried[np.flatnonzero(near)[ctx.core]] = reused.keep[ctx.core]
     assert np.array_equal(keeps, sor(xyz, k=20, std_ratio=2.0))
+    assert np.array_equal(carried, keeps)
 
 
 def test_radius_stage_uses_spacing_units():

@@ -48,7 +48,8 @@ def test_local_cluster_stays_under_the_budget_and_matches_sync(tmp_path: Path, s
     try:  # a process of its own, as a user runs it: the client's memory is the run's, not this test session's
         done = subprocess.run([sys.executable, "-W", "error", "-m", "pcstream", "run", str(src), "-o",
                                str(tmp_path / "local.laz"), "--memory", "1GiB", "--report", str(tmp_path / "report.json"),
-                               "--stages", "none", "--tile-points", str(COMMON["tile_points"]), "-q"],
+                               "--stages", "none", "--tile-points", str(COMMON["tile_points"]), "--workers", "1",
+                               "-q"],
                               capture_output=True, text=True, timeout=600)
     finally:
         if held is not None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 
 import laspy
@@ -109,12 +110,13 @@ def test_the_tile_store_is_kept_on_request_and_sorted_by_tile(tmp_path: Path, sh
     assert store.attrs["fingerprint"]["options"]["tile_points"] == _tile_points(src)
 
 
-@pytest.mark.parametrize(("scheduler", "processes"), [("sync", "memory of this process"),
-                                                      ("local", "memory per worker")])
+@pytest.mark.parametrize(("scheduler", "workers", "processes"), [
+    ("sync", None, "memory of this process"), ("local", None, "on threads of its own"),
+    ("local", 1, "memory per worker")])
 def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path: Path, shared, capsys: pytest.CaptureFixture,
-                                                     scheduler: str, processes: str) -> None:
+                                                     scheduler: str, workers: int | None, processes: str) -> None:
     src = shared("las", "autzen_trim.laz")
-    report = _identity(src, tmp_path / "out.laz", dry_run=True, scheduler=scheduler)
+    report = _identity(src, tmp_path / "out.laz", dry_run=True, scheduler=scheduler, workers=workers)
     text = capsys.readouterr().out
     for word in ("tiles:", "points per tile", "halo", "workers", processes, "memory total", "disk"):
         assert word in text
@@ -305,3 +307,17 @@ def test_plan_does_not_shatter_a_small_dense_cloud() -> None:
     options = RunOptions(memory="1GiB", stages=("tpdn", "punet"))
     plan = make_plan(survey([str(example)]), [get_stage(s) for s in options.stages], options)
     assert len(plan.tasks) < 500
+
+
+@pytest.mark.parametrize(("workers", "cluster"), [(None, []), (1, ["cluster start"])])
+def test_the_report_times_every_phase_and_pass_in_order(tmp_path: Path, shared, workers: int | None,
+                                                       cluster: list[str]) -> None:
+    src = shared("las", "simple.las")
+    start = time.perf_counter()
+    report = run(src, tmp_path / "out.las", stages=("radius", "sor"), workers=workers, quiet=True)
+    wall = time.perf_counter() - start
+    passes = ["spacing", "sor statistic", "tiles"]
+    assert list(report["seconds"]) == ["survey", "planning", "tiling", *cluster, *passes,
+                                       *(["cluster stop"] if cluster else []), "stitching"]
+    assert all(s >= 0 for s in report["seconds"].values()) and sum(report["seconds"].values()) <= wall
+    assert list(report["peak_rss_bytes"]["client_by_phase"]) == list(report["seconds"])

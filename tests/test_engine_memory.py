@@ -11,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from functools import partial
@@ -21,8 +22,8 @@ import numpy as np
 import pytest
 
 from pcstream.engine import RunOptions, run
-from pcstream.engine.plan import MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
-from pcstream.engine.schedule import executor
+from pcstream.engine.plan import CLIENT_MIB, MIB, SAFETY, TERMINATE_FRACTION, make_plan, survey
+from pcstream.engine.schedule import executor, in_process_limit
 from pcstream.engine.tasks import vm_rss
 from pcstream.errors import InputError, ProcessingError
 from pcstream.stages import get_stage
@@ -94,9 +95,11 @@ def test_punet_plans_count_each_compute_threads_inference_batch(memory: str) -> 
     assert plan.task_bytes(rows) >= max(per_stage)  # the stages' working sets, one at a time
     assert plan.est_worker == plan.worker_fixed + plan.threads * plan.task_bytes(rows)
     assert plan.est_total <= plan.budget * SAFETY
-    # the nanny kills past each worker's share of the budget, above the estimate
     kill = plan.memory_limit * TERMINATE_FRACTION
-    assert plan.est_worker < kill and plan.client_bytes + plan.workers * kill <= plan.budget + plan.workers
+    if plan.threaded:  # the one worker's threads are this process's: stopped past the whole budget
+        assert plan.est_total < kill <= plan.budget + 1
+    else:  # the nanny kills past each worker's share of the budget, above the estimate
+        assert plan.est_worker < kill and plan.client_bytes + plan.workers * kill <= plan.budget + plan.workers
 
 
 def test_stages_working_sets_are_not_added_and_thread_memory_shrinks_tasks() -> None:
@@ -225,3 +228,62 @@ def test_the_reported_client_peak_is_the_runs_not_the_callers(tmp_path: Path, sh
     peaks = json.loads(done.stdout.strip().splitlines()[-1])
     client = next(v for k, v in peaks.items() if k.startswith("client"))
     assert client < 600 * 2**20
+
+
+def _where(seconds: float, n: int) -> tuple[int, str]:
+    time.sleep(seconds)
+    return n, threading.current_thread().name
+
+
+def test_a_threaded_executor_runs_its_tasks_at_once_on_threads_of_this_process() -> None:
+    with executor("threads", workers=1, threads=2, memory_limit=0, retries=0, store=Path(".")) as ex:
+        assert ex.client is None
+        start = time.perf_counter()
+        results = dict(ex.map(_where, list(range(4)), 0.3, keys=[str(i) for i in range(4)]))
+        took = time.perf_counter() - start
+    assert sorted(results) == [0, 1, 2, 3] and [n for n, _ in results.values()] == [0, 1, 2, 3]
+    assert {name for _, name in results.values()} == {"pcstream-task-0", "pcstream-task-1"}
+    assert took < 1.0  # two at a time: about 0.6 s, not 1.2
+
+
+def _fail_one(n: int) -> int:
+    time.sleep(0.05 if n == 0 else 0.5)
+    if n == 0:
+        raise ValueError("task 0 failed")
+    return n
+
+
+def test_a_threaded_task_error_reaches_the_caller_once_the_tasks_in_flight_end() -> None:
+    # the other task's writes must be over before the caller removes the tile store
+    with executor("threads", workers=1, threads=2, memory_limit=0, retries=0, store=Path(".")) as ex:
+        with pytest.raises(ValueError, match="task 0 failed"):
+            list(ex.map(_fail_one, [0, 1, 2, 3], keys=list("0123")))
+    assert not [t for t in threading.enumerate() if t.name.startswith("pcstream-task-")]
+
+
+def test_a_threaded_run_past_its_memory_limit_stops_naming_the_tasks_in_flight() -> None:
+    limit = vm_rss() + 300 * MIB
+    with executor("threads", workers=1, threads=2, memory_limit=int(limit / TERMINATE_FRACTION), retries=0,
+                  store=Path(".")) as ex:
+        with pytest.raises(ProcessingError, match=r"(80000000 and 1000|1000 and 80000000|80000000): this process "
+                                                  r"reached [\d,]+ MiB running it, past 95% of its"):
+            list(ex.map(_hold, [80_000_000, 1_000], keys=["hog", "small"]))
+
+
+def test_an_in_process_limit_leaves_aside_what_the_caller_held_before_the_run() -> None:
+    assert in_process_limit(2**30, 0) == in_process_limit(2**30, CLIENT_MIB * MIB) == 2**30
+    assert in_process_limit(2**30, CLIENT_MIB * MIB + 5 * 2**30) == 6 * 2**30  # a notebook's own 5 GiB
+    assert in_process_limit(0, 8 * 2**30) == 0  # no limit stays no limit
+
+
+def test_a_local_plan_of_one_worker_runs_on_threads_here_with_the_bytes_of_sync(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")
+    options = dict(stages=("sor",), memory="1GiB", quiet=True)
+    threaded = run(src, tmp_path / "threads.laz", **options)
+    assert "on threads of its own" in threaded["plan"] and threaded["tiles"]["tasks"] > 1
+    assert len(threaded["peak_rss_bytes"]["processes"]) == 1  # no worker process
+    run(src, tmp_path / "sync.laz", scheduler="sync", **options)
+    assert (tmp_path / "threads.laz").read_bytes() == (tmp_path / "sync.laz").read_bytes()
+    forced = run(src, tmp_path / "worker.laz", workers=1, **options)  # asked for: a worker process
+    assert any(k.startswith("worker") for k in forced["peak_rss_bytes"]["processes"])
+    assert (tmp_path / "worker.laz").read_bytes() == (tmp_path / "sync.laz").read_bytes()

@@ -39,6 +39,24 @@ def test_nearest_distances_match_the_naive_loop(n: int, seed: int, duplicates: b
     assert np.allclose(np.sort(nearest_distances(xyz, core)), nearest_naive(xyz, core), rtol=0, atol=1e-12)
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 400), st.integers(0, 2**31), st.sampled_from([0, 1, 6]))
+def test_nearest_distances_are_bit_equal_to_those_of_numpy_unique_and_a_kd_tree(n: int, seed: int,
+                                                                                decimals: int) -> None:
+    """The spacing (a median of these values) must not change with how the distinct rows are found."""
+    rng = np.random.default_rng(seed)
+    xyz = np.round(rng.uniform(-4, 4, (n, 3)), decimals) * rng.choice([1.0, 1e-3, 1e4])
+    core = rng.random(n) < 0.6
+    unique, inverse = np.unique(xyz, axis=0, return_inverse=True)
+    if len(unique) < 2:
+        assert len(nearest_distances(xyz, core)) == 0
+        return
+    is_core = np.zeros(len(unique), bool)
+    is_core[inverse.reshape(-1)[core]] = True
+    expected = np.sort(cKDTree(unique).query(unique[is_core], k=2)[0][:, 1])
+    assert np.array_equal(np.sort(nearest_distances(xyz, core)), expected)
+
+
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if not LONE_STAR.exists():

@@ -166,8 +166,11 @@ def _sor_stat(mean: FloatArray) -> SorStat:
     return SorStat(len(mean), float(mean.sum()), float(np.dot(mean, mean)))
 
 
-def _sor_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> SorStat:
-    return _sor_stat(sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)[np.asarray(ctx.core, dtype=bool)])
+def _sor_partial(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> Partial[SorStat]:
+    """The tile's mean-distance sums, carrying every row's mean distance: the final pass then
+    needs no k-NN query of its own."""
+    mean = sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)
+    return Partial(_sor_stat(mean[np.asarray(ctx.core, dtype=bool)]), {"mean": mean})
 
 
 def _sor_merge(a: SorStat, b: SorStat) -> SorStat:
@@ -175,7 +178,7 @@ def _sor_merge(a: SorStat, b: SorStat) -> SorStat:
 
 
 def _sor_run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
-    mean = sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)
+    mean = ctx.carry["mean"] if ctx.carry is not None else sor_means(xyz, k=_sor_k(ctx), workers=ctx.threads)
     stat: SorStat = _sor_stat(mean[np.asarray(ctx.core, dtype=bool)]) if ctx.stat is None else ctx.stat
     if stat.n < 2:
         return StageResult(keep=mean > 0, scores=mean)
@@ -198,7 +201,7 @@ SOR = Stage(
     run=_sor_run,
     halo=lambda spacing: 10.0 * spacing,
     bytes_per_point=900.0,
-    global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge),
+    global_stat=GlobalStat(partial=_sor_partial, merge=_sor_merge, carry_bytes=8.0),
     options=declare_options(SOR_DEFAULTS, {
         "k": "neighbours whose mean distance is judged (a count; PDAL mean_k, Open3D nb_neighbors)",
         "std_ratio": "points farther than mean + std_ratio standard deviations of those mean distances are noise "

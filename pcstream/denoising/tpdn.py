@@ -54,7 +54,8 @@ from pcstream.denoising.threshold import (EDGES, Histograms, ThresholdFit, Thres
                                        histograms)
 from pcstream.denoising.triangulate import Triangulation, triangulate
 
-__all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "SOFT_CENTRE_SPREADS", "analyse", "reference_spacing",
+__all__ = ["DenoiseResult", "Analysis", "Evidence", "MIN_POINTS", "SOFT_CENTRE_SPREADS", "analyse", "distinct_rows",
+           "reference_spacing",
            "spacing_over_range", "tpdn_partial", "analysis_histograms", "denoise", "noise_probability", "soft_centre"]
 
 log = logging.getLogger(__name__)
@@ -153,11 +154,17 @@ def _median_spacing(d1: FloatArray, ranges: FloatArray) -> float:
 
 
 def _distinct(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
-    """The distinct rows of (N, 3) ``pts``, centred and in :func:`spatial_order`, the (N,)
-    int64 row of each input point among them and the (U,) int64 input row of each."""
-    centred = pts - pts.mean(axis=0) if len(pts) else pts
-    order = spatial_order(centred)
-    ordered = centred[order]
+    """The distinct rows of (N, 3) ``pts``, centred: :func:`distinct_rows` of ``pts`` less their mean."""
+    return distinct_rows(pts - pts.mean(axis=0) if len(pts) else pts)
+
+
+def distinct_rows(pts: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
+    """The distinct rows of (N, 3) ``pts`` in :func:`spatial_order` (the rows ``np.unique(pts,
+    axis=0)`` holds, in another order, at a third of its time and without holding the GIL
+    in its sort), the (N,) int64 row of each input point among them and the (U,) int64 input
+    row of each."""
+    order = spatial_order(pts)
+    ordered = pts[order]
     first = np.ones(len(pts), dtype=bool)
     first[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)  # equal rows are adjacent in the order
     inverse = np.empty(len(pts), dtype=np.int64)

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyproj
 
 from pcstream.engine.options import RunOptions
 from pcstream.engine.outputs import explain, write_scores
@@ -26,7 +25,7 @@ from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, 
 from pcstream.engine.spacing import dataset_spacing
 from pcstream.engine.schedule import Executor, NoWorkers, executor, remote_shape, user_client
 from pcstream.engine.stitch import StitchCounts, stitch
-from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm
+from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm, vm_rss
 from pcstream.engine.targets import check_targets
 from pcstream.errors import InputError, ProcessingError, describe_os_error, is_disk_full
 from pcstream.extras import require
@@ -66,6 +65,8 @@ def _refuse_geographic(sv: Survey, stages: list[Stage], assume_metric: bool) -> 
     in_degrees = abs(sv.lo[0]) <= 180 and abs(sv.hi[0]) <= 180 and abs(sv.lo[1]) <= 90 and abs(sv.hi[1]) <= 90
     if not spatial or not in_degrees or assume_metric:
         return
+    import pyproj
+
     header = sv.headers[0]
     wkt = header.crs_wkt
     if (wkt is None and header.format in ("las", "laz")) or (wkt is not None and pyproj.CRS.from_wkt(wkt).is_geographic):
@@ -133,18 +134,34 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
                               f"{int(plan.counts.sum()):,}: did an input change during the run?")
 
 
-def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
-             opts: RunOptions) -> tuple[list[dict], dict[str, float], int, TaskConfig]:
+class Phases:
+    """Wall seconds of a run's phases, in order, and this process's peak RSS (VmHWM, bytes)
+    at the end of each: which phase set the client's peak. A phase named twice adds up."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.client_peak: dict[str, int] = {}
+        self._last = time.perf_counter()
+
+    def done(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self._last
+        self.client_peak[name], self._last = vm_hwm(), now
+
+
+def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str, opts: RunOptions,
+             phases: Phases) -> tuple[list[dict], dict[str, float], int, TaskConfig]:
     """Global-statistic passes (threshold_scope 'global'; skipped when every task is done and
     nothing is to be explained) then the final pass over the tasks not yet done; task infos,
     each stage's task-seconds in its partial pass, the number resumed and the config with
-    the merged statistics."""
+    the merged statistics. Each pass is a phase of ``phases``."""
     stages = [get_stage(name) for name in cfg.stages]
     tasks = list(plan.tasks)
     keys = [f"{key}-{t.tile:06d}-{t.part:03d}" for t in tasks]
     pending = [t for t in tasks if not _done(cfg, t)]
     if any(stage.uses_spacing for stage in stages):
         cfg = dataset_spacing(_Tracked(ex, "spacing", plan, opts.quiet), cfg, tasks, key)
+        phases.done("spacing")
     partial_seconds: dict[str, float] = {}
     for index, stage in enumerate(stages):
         if stage.global_stat is None or opts.threshold_scope == "tile" or not (pending or opts.explain):
@@ -156,7 +173,9 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str,
             merged = stage.global_stat.merge(merged, partials[task][0])
         partial_seconds[stage.name] = partial_seconds.get(stage.name, 0.0) + sum(s for _, s in partials.values())
         cfg = cfg.with_stat(index, merged)
+        phases.done(f"{stage.name} statistic")
     infos = [info for _, info in _Tracked(ex, "tiles", plan, opts.quiet).map(run_task, tasks, cfg, keys=keys)]
+    phases.done("tiles")
     return infos, partial_seconds, len(tasks) - len(pending), cfg
 
 
@@ -212,49 +231,56 @@ def run(src: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], dst: str
 
 
 def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
-          store: Path, client: Any = None) -> tuple[Plan, Survey]:
+          store: Path, client: Any = None, phases: Phases | None = None) -> tuple[Plan, Survey]:
+    phases = phases or Phases()
     remote = client is not None or opts.scheduler.startswith("tcp://")
     cluster = remote_shape(opts.scheduler, store, client) if remote else None
     sv = survey(paths, drop_invalid=opts.drop_invalid)
     _check_request(sv, stages, opts, dst)
-    return make_plan(sv, stages, opts, cluster=cluster), sv
+    phases.done("survey")
+    plan = make_plan(sv, stages, opts, cluster=cluster)
+    phases.done("planning")
+    return plan, sv
 
 
 def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path,
          client: Any = None) -> dict[str, Any]:
     reset_peak()  # the report's client peak is this run's, not the caller's history
-    clock = {"start": time.perf_counter()}
-    client_peak: dict[str, int] = {}  # the client's VmHWM at the end of each phase: which phase set it
-
-    def phase_done(name: str) -> None:
-        clock[name], client_peak[name] = time.perf_counter(), vm_hwm()
-
-    plan, sv = _plan(paths, stages, opts, dst, store, client)
+    held_before = vm_rss()  # a caller's own memory, which in-process tasks' limit leaves aside
+    phases = Phases()
+    plan, sv = _plan(paths, stages, opts, dst, store, client, phases)
     stage_options, target, whole = _exact_count(opts, plan)
     if plan.advice:
         log.warning("%s", plan.advice)
-    phase_done("planning")
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
     resuming = open_for_resume(store, fp, restart=opts.restart)
     with _store_lifetime(store, plan, opts):
         if not resuming:
             _tile(store, plan, fp, opts)
-        phase_done("tiling")
+        phases.done("tiling")
         cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
                          plan.task_threads, opts.noise_action, opts.high_noise, opts.classes,
                          scores=opts.scores is not None, sensor=plan.sensor, ratio_of_input=whole,
                          run=uuid.uuid4().hex[:12])
-        # a plan with no worker processes runs its tasks here (a small budget's best use; see make_plan)
-        with executor("sync" if plan.workers == 0 else opts.scheduler, workers=plan.workers, threads=plan.threads,
+        # a plan with no worker processes runs its tasks here (a small budget's best use; see
+        # make_plan), and a plan of one worker process on threads of this one
+        scheduler = "sync" if plan.workers == 0 else "threads" if plan.threaded else opts.scheduler
+        with executor(scheduler, workers=plan.workers, threads=plan.threads,
                       memory_limit=plan.memory_limit, retries=opts.retries, store=store, client=client,
-                      worker_timeout=opts.worker_timeout) as ex:
-            infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts)
-            peaks, workers_lost = ex.peaks(), ex.workers_lost()
-        phase_done("processing")
+                      worker_timeout=opts.worker_timeout, held_before=held_before) as ex:
+            if ex.client is not None:
+                phases.done("cluster start")
+            infos, partial_seconds, resumed, cfg = _process(ex, cfg, plan, f"pcstream-{fingerprint_key(fp)}", opts,
+                                                            phases)
+            peaks, workers_lost, on_cluster = ex.peaks(), ex.workers_lost(), ex.client is not None
+        if on_cluster:
+            phases.done("cluster stop")
         generated_total = target - _kept_inputs(infos) if whole and target is not None else target
         counts = _stitch(store, plan, infos, dst, opts, generated_total)
+        phases.done("stitching")
         side = _side_outputs(store, plan, cfg, opts)
-        phase_done("stitching")
+        if side:
+            phases.done("side outputs")
         peaks.update(Executor().peaks())  # the client's peak again, now that stitching is done
         ran = sum(not info.get("skipped") for info in infos)  # tasks this run did (not resumed)
         retries = count_started(store, cfg.run) - ran  # attempts past one: retried, or lost with a worker
@@ -263,8 +289,7 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
                               peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo,
                               tasks=len(plan.tasks), resumed=resumed, retries=retries, workers_lost=workers_lost,
                               deduplicated=counts.deduplicated, surplus=counts.surplus,
-                              seconds={k: clock[k] - clock[p] for p, k in zip(list(clock)[:-1], list(clock)[1:])},
-                              client_peak_by_phase=client_peak, config=opts.as_dict(), sensor=plan.sensor,
+                              seconds=phases.seconds, client_peak_by_phase=phases.client_peak, config=opts.as_dict(), sensor=plan.sensor,
                               angular_spacing=cfg.angular_spacing)
         report.update(side)
         _warn_unjudged(report, opts, dst)

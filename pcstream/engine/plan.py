@@ -141,6 +141,9 @@ class Plan:
     carry_bytes: float = 0.0  # per row: what global-statistic passes leave on disk for the final pass
     sensor: Sensor | None = None  # a single sensor frame's origin (see engine.sensor)
     reach: float = 1.0  # the halo's spacing over ``spacing``: the farthest point's, with a sensor
+    # the planned worker process runs as threads of this process instead (a local run whose
+    # plan chose one worker: the same tasks at once, without a worker's start-up)
+    threaded: bool = False
 
     @property
     def est_rows(self) -> int:
@@ -201,6 +204,11 @@ class Plan:
             f"memory of this process: estimated {self.client_bytes / MIB:,.0f} MiB with its tasks, stopped past "
             f"{self.memory_limit * TERMINATE_FRACTION / MIB:,.0f} MiB",
         ] if self.workers == 0 else [
+            f"workers: none, the tasks run in this process, {self.threads} at a time on threads of its own, "
+            f"{self.task_threads} compute thread(s) each",
+            f"memory of this process: estimated {self.est_total / MIB:,.0f} MiB with its tasks, stopped past "
+            f"{self.memory_limit * TERMINATE_FRACTION / MIB:,.0f} MiB",
+        ] if self.threaded else [
             f"workers: {self.workers} process(es) x {self.threads} thread(s), {self.task_threads} "
             f"compute thread(s) per task",
             f"memory per worker: estimated {self.est_worker / MIB:,.0f} MiB (fixed {self.worker_fixed / MIB:,.0f}"
@@ -452,15 +460,19 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     client_work = max(client_work, SORT_BYTES, out_rows * STITCH_ROWS * sv.row_bytes)
     largest_task = _task_bytes(costs, out_rows, task_threads(workers, threads))
     in_process = workers == 0
+    # one planned worker process of a local run: its threads are this process's (the memory
+    # model keeps the worker's own fixed cost, as a margin; the tiles are those of the plan)
+    threaded = workers == 1 and not cluster and not sync and options.workers is None
     # in-process tasks run in the client too (freed memory is not always returned: add, not max)
     client_bytes = int(client_fixed + client_work + (imports + largest_task if in_process else 0))
     # in-process, the watchdog stops the run past the whole budget (see schedule.Executor)
-    memory_limit = _memory_limit(budget, 0, 1) if in_process else _memory_limit(budget, client_bytes, workers)
+    memory_limit = (_memory_limit(budget, 0, 1) if in_process or threaded
+                    else _memory_limit(budget, client_bytes, workers))
     memory_limit = worker_limit or memory_limit  # a remote cluster's workers keep their own
     return Plan(sv, grid, counts, rows, tasks, spacing, halo,
                 workers, threads, task_threads(workers, threads), chunk_points, costs, worker_fixed,
                 client_bytes, memory_limit, budget,
-                sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None), sensor, reach)
+                sum(s.global_stat.carry_bytes for s in stages if s.global_stat is not None), sensor, reach, threaded)
 
 
 def _physical_memory() -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import _thread
 import logging
 import os
+import queue
 import signal
 import sys
 import threading
@@ -29,7 +30,7 @@ from typing import Any, Protocol
 from pcstream import __version__
 from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, ProcessingError
-from pcstream.engine.plan import MIB, TERMINATE_FRACTION
+from pcstream.engine.plan import CLIENT_MIB, MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm, vm_rss
 
 log = logging.getLogger("pcstream")
@@ -96,21 +97,26 @@ class Executor:
     memory_limit: the workers' limit in bytes (0: unknown), for the message when a task's
     worker keeps dying. worker_timeout: seconds the cluster may have no worker before
     :class:`NoWorkers` is raised. Leaving a map early (an error, Ctrl-C) cancels its tasks
-    that have not finished, on the scheduler too. Without a client the items run here, one at a time, and past
-    ``TERMINATE_FRACTION`` of ``memory_limit`` (when set) a watchdog stops the run as the
-    nanny would stop a worker: this process's resident memory is polled every
-    ``WATCH_S`` seconds.
+    that have not finished, on the scheduler too. Without a client the items run here:
+    one at a time in this thread, or with ``threads`` > 1 that many at once on threads of
+    this process (see :func:`_map_on_threads`); past ``TERMINATE_FRACTION`` of
+    ``memory_limit`` (when set) a watchdog stops the run as the nanny would stop a worker:
+    this process's resident memory is polled every ``WATCH_S`` seconds.
     """
 
     def __init__(self, client: Any = None, retries: int = 0, memory_limit: int = 0,
-                 worker_timeout: float = 60.0) -> None:
+                 worker_timeout: float = 60.0, threads: int = 1) -> None:
         self.client = client
         self.retries = retries
         self.memory_limit = memory_limit
         self.worker_timeout = worker_timeout
+        self.threads = threads
         self._seen: set[str] = set()  # every worker address seen while tasks ran
 
     def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
+        if self.client is None and self.threads > 1 and len(items) > 1:
+            yield from _map_on_threads(fn, items, args, self.threads, self.memory_limit)
+            return
         if self.client is None:
             for item in items:
                 try:
@@ -171,6 +177,66 @@ class Executor:
 
 WATCH_S = 0.05
 WORKER_POLL_S = 1.0
+
+
+def _map_on_threads(fn: Callable[..., Any], items: Sequence[Any], args: tuple[Any, ...], threads: int,
+                    memory_limit: int) -> Iterator[tuple[Any, Any]]:
+    """(item, ``fn(*args, item)``) as they complete, ``threads`` items at a time on daemon
+    threads of this process (as a worker process runs its tasks on its threads).
+
+    Leaving early: the threads take no new item. After an error (a task's, or this
+    process's memory past ``TERMINATE_FRACTION`` of ``memory_limit``) the items in flight
+    are waited for, so that nothing writes into a tile store that is then removed; after
+    Ctrl-C they are not (the store is kept, and a task's result is written atomically).
+    """
+    todo: queue.SimpleQueue[Any] = queue.SimpleQueue()
+    for item in items:
+        todo.put(item)
+    done: queue.SimpleQueue[tuple[Any, Any, BaseException | None]] = queue.SimpleQueue()
+    stop = threading.Event()
+    running: dict[int, Any] = {}  # thread id → its item in flight
+
+    def work() -> None:
+        while not stop.is_set():
+            try:
+                item = todo.get_nowait()
+            except queue.Empty:
+                return
+            running[threading.get_ident()] = item
+            try:
+                done.put((item, fn(*args, item), None))
+            except BaseException as error:  # noqa: BLE001 - handed to the consuming thread
+                done.put((item, None, error))
+            running.pop(threading.get_ident(), None)
+
+    pool = [threading.Thread(target=work, name=f"pcstream-task-{i}", daemon=True)
+            for i in range(min(threads, len(items)))]
+    for thread in pool:
+        thread.start()
+    limit = int(memory_limit * TERMINATE_FRACTION)
+    interrupted = False
+    try:
+        for _ in range(len(items)):
+            while True:  # this thread is the watchdog while it waits
+                try:
+                    item, result, error = done.get(timeout=WATCH_S)
+                    break
+                except queue.Empty:
+                    rss = vm_rss() if limit > 0 else 0
+                    if rss > limit:
+                        flight = " and ".join(str(i) for i in list(running.values())) or "a task"
+                        raise ProcessingError(_over_message(flight, rss, memory_limit)) from None
+            if error is not None:
+                raise error
+            yield item, result
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        stop.set()
+        if not interrupted:
+            for thread in pool:
+                thread.join()
 
 
 class _WorkerWatch:
@@ -365,11 +431,22 @@ def _workers_deaf_to_ctrl_c() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+def in_process_limit(memory_limit: int, held_before: int) -> int:
+    """The memory limit of a run whose tasks run in this process: the plan's ``memory_limit``
+    plus what the process held before the run (``held_before`` bytes of RSS) beyond the
+    interpreter and libraries the plan counts (``CLIENT_MIB``): a caller's own data is not
+    the run's."""
+    return memory_limit + max(0, held_before - CLIENT_MIB * MIB) if memory_limit else 0
+
+
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
-             store: Path, client: Any = None, worker_timeout: float = 60.0) -> Iterator[Executor]:
-    """An :class:`Executor` for ``scheduler`` ('sync': in this process, 'local' or tcp://HOST:PORT),
-    or on the caller's ``client``, which stays open.
+             store: Path, client: Any = None, worker_timeout: float = 60.0,
+             held_before: int = 0) -> Iterator[Executor]:
+    """An :class:`Executor` for ``scheduler`` ('sync': in this process, one task at a time;
+    'threads': in this process, ``threads`` tasks at a time; 'local' or tcp://HOST:PORT),
+    or on the caller's ``client``, which stays open. ``held_before``: this process's RSS
+    before the run (see :func:`in_process_limit`).
 
     Leaving the block (also by KeyboardInterrupt) closes the client and stops every worker
     process this call started.
@@ -377,8 +454,9 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     if client is not None:  # checked by remote_shape when the run was planned
         yield Executor(client, retries, worker_timeout=worker_timeout)
         return
-    if scheduler == "sync":
-        yield Executor(memory_limit=memory_limit)
+    if scheduler in ("sync", "threads"):
+        yield Executor(memory_limit=in_process_limit(memory_limit, held_before),
+                       threads=threads if scheduler == "threads" else 1)
         return
     if scheduler != "local":
         client = _connect(scheduler)

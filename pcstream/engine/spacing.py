@@ -24,7 +24,7 @@ import numpy as np
 import zarr
 from scipy.spatial import cKDTree
 
-from pcstream.denoising.tpdn import spacing_over_range
+from pcstream.denoising.tpdn import distinct_rows, spacing_over_range
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.schedule import TaskMapper
 from pcstream.engine.tasks import TaskConfig, eligible, load_task
@@ -47,11 +47,11 @@ def nearest_distances(xyz: np.ndarray, core: np.ndarray, sensor: np.ndarray | No
     """(C,) float64 distance from each distinct core point of ``xyz: (N, 3)`` (``core: (N,)``
     bool) to the nearest other distinct point of ``xyz``, in no particular order; with
     ``sensor`` ((3,), same frame) over the point's range, for the points not at the sensor."""
-    unique, inverse = np.unique(xyz, axis=0, return_inverse=True)
+    unique, inverse, _ = distinct_rows(xyz)  # in spatial order: the queries run twice as fast
     if len(unique) < 2:
         return np.empty(0)
     is_core = np.zeros(len(unique), bool)
-    is_core[inverse.reshape(-1)[core]] = True
+    is_core[inverse[core]] = True
     dist, _ = cKDTree(unique).query(unique[is_core], k=2)
     d1 = np.asarray(dist[:, 1], np.float64)
     return d1 if sensor is None else spacing_over_range(d1, np.linalg.norm(unique[is_core] - sensor, axis=1))

@@ -41,16 +41,17 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, TypeVar
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar
 
 import numpy as np
 import zarr
 
 from pcstream._typing import BoolArray, FloatArray, IntArray
-from pcstream.io.las import record_decoder, template_decoder
-from pcstream.io.las_points import RecordDecoder
 from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
+
+if TYPE_CHECKING:
+    from pcstream.io.las_points import RecordDecoder
 
 __all__ = ["TileData", "TileStore", "create_store", "remove_store", "is_store", "is_tiled", "strangers", "las_packing", "write_points",
            "write_result", "read_result", "read_marker", "read_extra", "stored_bytes", "mark_started", "count_started",
@@ -113,6 +114,10 @@ def las_packing(headers: Sequence[CloudHeader], dims: dict[str, np.dtype]) -> di
     decoded columns, and no decoding while tiling): ``{"record_size": B, "sources": [{"pcstream_las",
     "scale", "offset"}, ...]}`` when every source is LAS with one record layout whose decoding
     is exactly ``dims``; None otherwise (decoded columns)."""
+    if any(h.format not in ("las", "laz") for h in headers):
+        return None
+    from pcstream.io.las import record_decoder  # laspy, imported for LAS inputs alone
+
     wanted = [(k, np.dtype(v)) for k, v in dims.items()]
     decoders = [d for d in map(record_decoder, headers) if d is not None and list(d.dims.items()) == wanted]
     layouts = {d.point_format.dtype() for d in decoders}
@@ -156,6 +161,8 @@ class TileStore:
 
     @functools.cached_property
     def _decoders(self) -> list[RecordDecoder]:
+        from pcstream.io.las import template_decoder  # laspy: only for a store of LAS records
+
         return [template_decoder(s["pcstream_las"], s["scale"], s["offset"]) for s in self.attrs["packing"]["sources"]]
 
     def _unpack(self, records: np.ndarray, source: np.ndarray) -> tuple[FloatArray, dict[str, np.ndarray]]:
