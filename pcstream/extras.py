@@ -11,7 +11,7 @@ from typing import Any
 
 from pcstream.errors import InputError
 
-__all__ = ["EXTRAS", "MissingExtra", "require", "load"]
+__all__ = ["EXTRAS", "MissingExtra", "require", "load", "cuda_problem"]
 
 # extra → (module it provides, what needs it)
 EXTRAS: dict[str, tuple[str, str]] = {
@@ -40,3 +40,16 @@ def load(module: str, what: str) -> Any:
     stubs declare required arguments that its bindings default."""
     require(module, what)
     return importlib.import_module(module)
+
+
+def cuda_problem(device: str) -> str | None:
+    """Why the CUDA ``device`` ('cuda' or 'cuda:N') cannot be used in this process, or None."""
+    if importlib.util.find_spec("torch") is None:
+        return "torch is not installed"
+    import torch
+
+    if not torch.cuda.is_available():
+        return "torch sees no CUDA device (torch.cuda.is_available() is False)"
+    index = int(device.partition(":")[2] or 0)
+    count = torch.cuda.device_count()
+    return None if index < count else f"there are {count} CUDA device(s), numbered from 0"

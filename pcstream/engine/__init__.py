@@ -23,7 +23,8 @@ from pcstream.engine.plan import MIB, Plan, Survey, make_plan, survey
 from pcstream.engine.report import build_report, summary, write_report
 from pcstream.engine.resume import default_store, fingerprint, fingerprint_key, open_for_resume
 from pcstream.engine.spacing import dataset_spacing
-from pcstream.engine.schedule import Executor, NoWorkers, executor, remote_shape, user_client
+from pcstream.engine.schedule import (Executor, NoWorkers, check_devices, executor, remote_shape, task_resources,
+                                      user_client)
 from pcstream.engine.stitch import StitchCounts, stitch
 from pcstream.engine.tasks import TaskConfig, partial_task, reset_peak, run_task, vm_hwm, vm_rss
 from pcstream.engine.targets import check_targets
@@ -34,7 +35,7 @@ from pcstream.io.base import WriteOptions
 from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
-from pcstream.stages import Stage, get_stage
+from pcstream.stages import Stage, cuda_devices, get_stage
 from pcstream.tiling.store import (TileStore, count_started, create_store, is_store, is_tiled, las_packing,
                                    read_marker, remove_store, stored_bytes, write_points)
 
@@ -174,7 +175,9 @@ def _process(ex: Executor, cfg: TaskConfig, plan: Plan, key: str, opts: RunOptio
         partial_seconds[stage.name] = partial_seconds.get(stage.name, 0.0) + sum(s for _, s in partials.values())
         cfg = cfg.with_stat(index, merged)
         phases.done(f"{stage.name} statistic")
-    infos = [info for _, info in _Tracked(ex, "tiles", plan, opts.quiet).map(run_task, tasks, cfg, keys=keys)]
+    resources = task_resources(ex.client, cuda_devices(stages, cfg.stage_options))
+    infos = [info for _, info in _Tracked(ex, "tiles", plan, opts.quiet).map(run_task, tasks, cfg, keys=keys,
+                                                                            resources=resources)]
     phases.done("tiles")
     return infos, partial_seconds, len(tasks) - len(pending), cfg
 
@@ -186,12 +189,13 @@ class _Tracked:
     def __init__(self, ex: Executor, label: str, plan: Plan, quiet: bool) -> None:
         self.ex, self.label, self.plan, self.quiet = ex, label, plan, quiet
 
-    def map(self, fn: Any, items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
+    def map(self, fn: Any, items: Sequence[Any], *args: Any, keys: Sequence[str],
+            resources: dict[str, float] | None = None) -> Iterator[tuple[Any, Any]]:
         def points(task: Any) -> float:
             return float(self.plan.rows[task.tile]) / task.parts
 
         with progress_bar(self.label, sum(points(t) for t in items), quiet=self.quiet) as bar:
-            for item, result in self.ex.map(fn, items, *args, keys=keys):
+            for item, result in self.ex.map(fn, items, *args, keys=keys, resources=resources):
                 bar.advance(points(item))
                 yield item, result
 
@@ -234,7 +238,10 @@ def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
           store: Path, client: Any = None, phases: Phases | None = None) -> tuple[Plan, Survey]:
     phases = phases or Phases()
     remote = client is not None or opts.scheduler.startswith("tcp://")
-    cluster = remote_shape(opts.scheduler, store, client) if remote else None
+    devices = cuda_devices(stages, opts.stage_options)
+    cluster = remote_shape(opts.scheduler, store, client, devices) if remote else None
+    if not remote:
+        check_devices(devices)
     sv = survey(paths, drop_invalid=opts.drop_invalid)
     _check_request(sv, stages, opts, dst)
     phases.done("survey")

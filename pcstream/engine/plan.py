@@ -37,7 +37,7 @@ from pcstream.errors import InputError
 from pcstream.io.base import FiniteReader, Reader
 from pcstream.io.formats import open_reader
 from pcstream.io.points import CloudHeader
-from pcstream.stages import Stage
+from pcstream.stages import Stage, cuda_devices
 from pcstream.engine.tilesize import (Candidate, box_candidates, candidate, candidates, choose, compute_threads,
                                       prefix_sums, task_slots)
 from pcstream.tiling.boxes import Tiling
@@ -372,6 +372,9 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     # config that runs them must then fit its largest task (else the tiles are re-chosen).
     worker_limit = cluster[2] if cluster else 0
     local_configs = _configs(cores, options.workers, options.threads)
+    if cuda_devices(stages, options.stage_options) and options.workers is None:
+        # one process holds the GPU, its tasks taking turns on it (not a model per worker process)
+        local_configs = [(w, t) for w, t in local_configs if w <= 1]
     if options.workers is None and options.threads is None:
         local_configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
     if cluster:

@@ -30,12 +30,14 @@ from typing import Any, Protocol
 from pcstream import __version__
 from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, ProcessingError
+from pcstream.extras import cuda_problem
 from pcstream.engine.plan import CLIENT_MIB, MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm, vm_rss
 
 log = logging.getLogger("pcstream")
 
-__all__ = ["Executor", "TaskMapper", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S"]
+__all__ = ["Executor", "TaskMapper", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S",
+           "check_devices", "task_resources", "in_process_limit", "GPU_RESOURCE"]
 
 CONNECT_TIMEOUT_S = 5
 
@@ -83,8 +85,36 @@ def _probe_store(client: Any, address: str, store: Path) -> None:
 class TaskMapper(Protocol):
     """What a pass over the tasks needs of an :class:`Executor`: ``map``."""
 
-    def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any,
-            keys: Sequence[str]) -> Iterator[tuple[Any, Any]]: ...
+    def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str],
+            resources: dict[str, float] | None = None) -> Iterator[tuple[Any, Any]]: ...
+
+
+GPU_RESOURCE = "GPU"  # the Dask worker resource a GPU task holds: dask worker --resources GPU=1
+
+
+def check_devices(devices: Sequence[str], client: Any = None) -> None:
+    """:class:`InputError` unless every CUDA device of ``devices`` can be used where the tasks
+    run: in this process, or on every worker of ``client``'s cluster."""
+    for device in devices:
+        if client is None:
+            problem = cuda_problem(device)
+            problems = {} if problem is None else {"here": problem}
+        else:
+            problems = {w: p for w, p in client.run(cuda_problem, device).items() if p is not None}
+        if problems:
+            listed = "; ".join(f"{where}: {why}" for where, why in sorted(problems.items()))
+            raise InputError(f"device {device}: asked for, but {listed}; run the stage on the CPU (device cpu) or "
+                             "let it choose (device auto)")
+
+
+def task_resources(client: Any, devices: Sequence[str]) -> dict[str, float] | None:
+    """The Dask resources each task asks for on ``client``'s cluster: one ``GPU`` when the run
+    uses a CUDA device and the workers declare GPUs (so that tasks take turns on each, not
+    one per thread), else None."""
+    if client is None or not devices:
+        return None
+    workers = client.scheduler_info(n_workers=-1)["workers"].values()
+    return {GPU_RESOURCE: 1} if any(GPU_RESOURCE in (w.get("resources") or {}) for w in workers) else None
 
 
 class NoWorkers(ProcessingError):
@@ -113,7 +143,10 @@ class Executor:
         self.threads = threads
         self._seen: set[str] = set()  # every worker address seen while tasks ran
 
-    def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str]) -> Iterator[tuple[Any, Any]]:
+    def map(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any, keys: Sequence[str],
+            resources: dict[str, float] | None = None) -> Iterator[tuple[Any, Any]]:
+        """``resources``: what each task holds of its worker's Dask resources while it runs
+        (e.g. ``{"GPU": 1}``; on a cluster only)."""
         if self.client is None and self.threads > 1 and len(items) > 1:
             yield from _map_on_threads(fn, items, args, self.threads, self.memory_limit)
             return
@@ -128,7 +161,8 @@ class Executor:
             return
         from distributed import CancelledError, KilledWorker, as_completed
 
-        futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False): item
+        futures = {self.client.submit(fn, *args, item, key=key, retries=self.retries, pure=False,
+                                      resources=resources): item
                    for item, key in zip(items, keys)}
         watch = _WorkerWatch(self.client, list(futures), self.worker_timeout, self._seen)
         def no_workers() -> NoWorkers:
@@ -366,20 +400,21 @@ def user_client(client: Any, opts: Any, *, explicit: bool) -> tuple[Any, Any]:
     return (default, opts) if default.status == "running" else (None, opts)
 
 
-def remote_shape(address: str, store: Path, client: Any = None) -> tuple[int, int, int]:
+def remote_shape(address: str, store: Path, client: Any = None,
+                 devices: Sequence[str] = ()) -> tuple[int, int, int]:
     """(workers, threads per worker, memory limit per worker in bytes, 0: none) of the
-    cluster at ``address`` (or of ``client``'s, left open), after checking it can run us;
-    the smallest worker's figures, which every task must fit."""
+    cluster at ``address`` (or of ``client``'s, left open), after checking it can run us
+    (and use the CUDA ``devices``); the smallest worker's figures, which every task must fit."""
     if client is not None:
-        return _check_remote(client, str(client.scheduler.address), store)
+        return _check_remote(client, str(client.scheduler.address), store, devices)
     client = _connect(address)
     try:
-        return _check_remote(client, address, store)
+        return _check_remote(client, address, store, devices)
     finally:
         client.close()
 
 
-def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int, int]:
+def _check_remote(client: Any, address: str, store: Path, devices: Sequence[str] = ()) -> tuple[int, int, int]:
     workers = client.scheduler_info(n_workers=-1)["workers"]
     if not workers:
         raise InputError(f"scheduler: {address} has no workers")
@@ -388,6 +423,7 @@ def _check_remote(client: Any, address: str, store: Path) -> tuple[int, int, int
     if wrong:
         raise InputError(f"scheduler: workers at {address} run another pcstream version than {__version__}: {wrong}")
     _probe_store(client, address, store)
+    check_devices(devices, client)
     threads = min(int(w["nthreads"]) for w in workers.values())
     limits = [int(w.get("memory_limit") or 0) for w in workers.values()]
     return len(workers), threads, min(limits) if all(limits) else 0

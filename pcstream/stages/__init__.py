@@ -12,7 +12,7 @@ actually runs it.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, NamedTuple, TypeVar
@@ -23,6 +23,7 @@ from pcstream._typing import BoolArray, FloatArray
 from pcstream.errors import InputError
 
 __all__ = ["Stage", "StageOption", "GlobalStat", "Partial", "StageContext", "StageResult", "STAGE_MODULES",
+           "cuda_devices",
            "get_stage", "stage_names", "require", "declare_options"]
 
 S = TypeVar("S")
@@ -154,6 +155,9 @@ class Stage:
     check(options): raises :class:`InputError` for a bad option value, before the run (not
     in a tile task, after the tiling pass).
     scores: its results carry per-point scores (what ``--scores`` writes).
+    device(options) -> the device its options ask it to run on ('cpu', 'auto', 'cuda' or
+    'cuda:N'), or None: a CPU-only stage. A CUDA device is checked before the run where the
+    tasks will run, and tasks of one process take turns on it.
     """
 
     name: str
@@ -170,6 +174,7 @@ class Stage:
     aliases: Mapping[str, str] = field(default_factory=dict)
     check: Callable[[Mapping[str, Any]], None] = _no_check
     scores: bool = False
+    device: Callable[[Mapping[str, Any]], str] | None = None
 
 
 def _identity(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> StageResult:
@@ -193,6 +198,13 @@ STAGE_MODULES: dict[str, str] = {
     "smooth": "pcstream.denoising.stage:SMOOTH",
     "punet": "pcstream.upsampling.stage:PUNET",
 }
+
+
+def cuda_devices(stages: Sequence[Stage], options: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The CUDA devices ('cuda', 'cuda:N') that ``stages`` ask for under their ``options``
+    (stage name → options), in stage order, once each."""
+    asked = [stage.device(options.get(stage.name, {})) for stage in stages if stage.device is not None]
+    return list(dict.fromkeys(d for d in asked if d.startswith("cuda")))
 
 
 def stage_names() -> list[str]:

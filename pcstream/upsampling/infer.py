@@ -14,17 +14,20 @@ N points, so a kept cell gets the same patch as without ``region``, and the coun
 from __future__ import annotations
 
 import math
+import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from functools import lru_cache, partial
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from pcstream._typing import BoolArray, FloatArray, PathLikeStr, as_points
 from pcstream.errors import InputError, ProcessingError
+from pcstream.extras import cuda_problem
 from pcstream.upsampling.checkpoint import load_state_dict
 from pcstream.upsampling.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsampling.registry import Upsampler, build_model, get_upsampler
@@ -33,7 +36,7 @@ from pcstream.upsampling.surface import project_to_surface
 if TYPE_CHECKING:
     from torch import nn
 
-__all__ = ["upsample", "generate", "load_model", "default_weights", "BYTES_PER_PATCH_POINT", "BATCH_PATCHES",
+__all__ = ["upsample", "generate", "load_model", "default_weights", "device_turn", "BYTES_PER_PATCH_POINT", "BATCH_PATCHES",
            "batch_size"]
 
 # Peak inference memory per patch input point (the activations of one forward): the
@@ -110,10 +113,23 @@ def batch_size(k: int, *, workers: int, memory_mb: float, device: str) -> int:
     return min(BATCH_PATCHES, budget) if device == "cpu" else budget
 
 
+_TURNS: dict[str, threading.Lock] = {}  # one per accelerator: this process's tasks take turns on it
+_TURNS_GUARD = threading.Lock()
+
+
+def device_turn(device: str) -> AbstractContextManager[Any]:
+    """Held while a batch runs on ``device``: tasks on threads of one process take turns on an
+    accelerator (each batch already fills its memory budget); nothing to hold on the CPU."""
+    if device == "cpu":
+        return nullcontext()
+    with _TURNS_GUARD:
+        return _TURNS.setdefault(device, threading.Lock())
+
+
 def _forward(model: nn.Module, device: str, chunk: np.ndarray) -> np.ndarray:
     import torch
 
-    with torch.inference_mode():  # thread-local: entered in the worker thread
+    with device_turn(device), torch.inference_mode():  # inference mode is thread-local: entered in this thread
         return model(torch.from_numpy(chunk).to(device)).cpu().numpy()
 
 
@@ -184,6 +200,8 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
         torch.set_num_threads(threads)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    elif device.startswith("cuda") and (problem := cuda_problem(device)) is not None:
+        raise InputError(f"device {device}: {problem}; use device cpu, or auto")
     net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
     merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
                                  patch_size=up.patch_size)

@@ -116,4 +116,5 @@ PUNET = Stage(
         "refine": "move the new points onto the input's local surface (true/false)",
         "spread": "with refine: even the new points out over that surface first (true/false)"}),
     check=_check,
+    device=lambda options: str({**DEFAULTS, **options}["device"]),
 )
