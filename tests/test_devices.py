@@ -83,10 +83,35 @@ def test_tasks_of_one_process_take_turns_on_an_accelerator() -> None:
     assert most[0] == 1
 
 
-def _busy(n: int) -> tuple[float, float]:
-    start = time.monotonic()
-    time.sleep(0.3)
-    return start, time.monotonic()
+class _Counter:
+    """How many tasks of this process are inside :meth:`hold` at once, at most."""
+
+    def __init__(self) -> None:
+        self.lock, self.inside, self.most = threading.Lock(), 0, 0
+
+    def hold(self, n: int) -> int:
+        with self.lock:
+            self.inside += 1
+            self.most = max(self.most, self.inside)
+        time.sleep(0.2)
+        with self.lock:
+            self.inside -= 1
+        return n
+
+
+_COUNTER = _Counter()  # the in-process cluster's tasks reach it by the function's module
+
+
+def _hold(n: int) -> int:
+    return _COUNTER.hold(n)
+
+
+_BARRIER = threading.Barrier(2, timeout=30)
+
+
+def _meet(n: int) -> int:
+    _BARRIER.wait()  # returns only once another task waits too: they run at once
+    return n
 
 
 def test_cluster_tasks_hold_one_declared_gpu_each() -> None:
@@ -97,11 +122,9 @@ def test_cluster_tasks_hold_one_declared_gpu_each() -> None:
         assert task_resources(client, []) is None and task_resources(None, ["cuda"]) is None
         resources = task_resources(client, ["cuda"])
         assert resources == {GPU_RESOURCE: 1}
-        spans = sorted(span for _, span in Executor(client).map(_busy, [0, 1, 2], keys=["a", "b", "c"],
-                                                                  resources=resources))
-        assert all(later[0] >= earlier[1] - 0.01 for earlier, later in zip(spans, spans[1:]))  # one at a time
-        free = sorted(span for _, span in Executor(client).map(_busy, [0, 1], keys=["d", "e"]))
-        assert free[1][0] < free[0][1]  # without the resource, both threads at once
+        done = dict(Executor(client).map(_hold, [0, 1, 2, 3], keys=list("abcd"), resources=resources))
+        assert sorted(done) == [0, 1, 2, 3] and _COUNTER.most == 1  # the worker's two threads take turns
+        assert sorted(dict(Executor(client).map(_meet, [0, 1], keys=["e", "f"]))) == [0, 1]  # without: both at once
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
             Client(cluster, set_as_default=False) as client:
         assert task_resources(client, ["cuda"]) is None  # no worker declares a GPU

@@ -230,20 +230,18 @@ def test_the_reported_client_peak_is_the_runs_not_the_callers(tmp_path: Path, sh
     assert client < 600 * 2**20
 
 
-def _where(seconds: float, n: int) -> tuple[int, str]:
-    time.sleep(seconds)
+def _meet(barrier: threading.Barrier, n: int) -> tuple[int, str]:
+    barrier.wait()  # returns only once another task waits too: they run at once
     return n, threading.current_thread().name
 
 
 def test_a_threaded_executor_runs_its_tasks_at_once_on_threads_of_this_process() -> None:
+    barrier = threading.Barrier(2, timeout=30)
     with executor("threads", workers=1, threads=2, memory_limit=0, retries=0, store=Path(".")) as ex:
         assert ex.client is None
-        start = time.perf_counter()
-        results = dict(ex.map(_where, list(range(4)), 0.3, keys=[str(i) for i in range(4)]))
-        took = time.perf_counter() - start
-    assert sorted(results) == [0, 1, 2, 3] and [n for n, _ in results.values()] == [0, 1, 2, 3]
+        results = dict(ex.map(_meet, list(range(4)), barrier, keys=[str(i) for i in range(4)]))
+    assert sorted(results) == [0, 1, 2, 3] and all(results[n][0] == n for n in results)
     assert {name for _, name in results.values()} == {"pcstream-task-0", "pcstream-task-1"}
-    assert took < 1.0  # two at a time: about 0.6 s, not 1.2
 
 
 def _fail_one(n: int) -> int:
