@@ -37,6 +37,8 @@ from _common import require_quiet_machine, run_process, save, table
 from _peers import available, lidar_cloud, median_spacing, pcl_factor, write_pcd
 
 PAIRS = ("sor", "tpdn", "radius", "mls")
+PCL_LABELS = {"sor": "pcl_outlier_removal -method statistical", "tpdn": "pcl_outlier_removal -method statistical",
+              "radius": "pcl_outlier_removal -method radius", "mls": "pcl_mls_smoothing"}
 SOR_PCL = ["pcl_outlier_removal", "{src}", "{dst}", "-method", "statistical", "-mean_k", "20", "-std_dev_mul", "2.0"]
 
 
@@ -74,7 +76,7 @@ def measure(pair: str, points: int, src: Path, spacing: float, repeat: int, work
         ours.append(timed(ours_cmd, src, work))
         theirs.append(timed(theirs_cmd, src, work))
     row: dict[str, Any] = {"pair": pair, "points": points,
-                           "pcstream": " ".join(ours_cmd[2:4] + ours_cmd[-2:]), "pcl": " ".join(theirs_cmd[:1] + theirs_cmd[3:5]),
+                           "pcstream": " ".join(["pcstream", ours_cmd[3], *ours_cmd[-2:]]), "pcl": PCL_LABELS[pair],
                            "pcstream_s": median(r["seconds"] for r in ours), "pcl_s": median(r["seconds"] for r in theirs),
                            "pcstream_peak_mib": median(r.get("job_peak_mib", r["peak_mib"]) for r in ours),
                            "pcl_peak_mib": median(r["peak_mib"] for r in theirs),
