@@ -11,7 +11,9 @@ that only imports the CLI and the engine.
 
 Commands (``--commands``): ``tpdn`` (``denoise --method tpdn``), ``sor`` (``denoise
 --method sor``), ``denoise`` (its default, TPDn then smoothing) and ``run`` (TPDn,
-smoothing, PU-Net ×4). JSON to ``benchmarks/results/phase_profile.json``.
+smoothing, PU-Net ×4). JSON to ``benchmarks/results/phase_profile.json``, where a row
+(command, size) replaces the same row of an earlier invocation and the others stay, each
+with its own date and load.
 
     python benchmarks/phase_profile.py [--sizes 1000000] [--commands tpdn,sor,run] [--repeat 1] [--force]
 """
@@ -19,15 +21,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
 import tempfile
 from pathlib import Path
 from statistics import median
 from typing import Any
 
-from _common import require_quiet_machine, run_process, save, table
+from _common import RESULTS, require_quiet_machine, run_process, save, table
 from _peers import lidar_cloud, write_pcd
 
+RECORD = RESULTS / "phase_profile.json"
 ORDER = ("survey", "planning", "tiling", "cluster start", "spacing", "tpdn statistic", "sor statistic",
          "smooth statistic", "tiles", "cluster stop", "stitching", "start-up, clean-up and exit")
 COMMANDS = {"tpdn": ["denoise", "--method", "tpdn"], "sor": ["denoise", "--method", "sor"],
@@ -73,10 +78,16 @@ def main() -> None:
             src = work / f"cloud_{points}.pcd"
             write_pcd(src, lidar_cloud(points))
             for command in commands:
-                row = {"points": points, **profile(command, src, args.memory, args.repeat, work)}
+                row = {"points": points, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                       "load_average_at_start": os.getloadavg()[0],
+                       **profile(command, src, args.memory, args.repeat, work)}
                 rows.append(row)
                 print(f"{command} at {points:,} points: {row['wall_s']:.1f} s", flush=True)
             src.unlink()
+    # rows of other commands or sizes from earlier invocations stay (each row has its date)
+    earlier = json.loads(RECORD.read_text())["rows"] if RECORD.exists() else []
+    fresh = {(r["command"], r["points"]) for r in rows}
+    rows = [r for r in earlier if (r["command"], r["points"]) not in fresh] + rows
     path = save("phase_profile", rows, load, {"repeat": args.repeat, "memory": args.memory, "imports_s": imports,
                                               "source": "autzen_trim.laz, offset copies"})
     named = {k for r in rows for k in r["phases"]}  # the report's JSON sorts its keys: put them in run order

@@ -50,7 +50,8 @@ class RunOptions:
         "--stage-option", fingerprint=True, factory=True)  # CLI: STAGE.KEY=VALUE, see pcstream stages
     memory: str | int = _opt("4GiB", "memory budget for the whole job (client, scheduler and workers), "
                              "bytes or e.g. 4GiB", "--memory", fingerprint=True)
-    workers: int | None = _opt(None, "worker processes (default: planned from --memory and the cores)",
+    workers: int | None = _opt(None, "worker processes (default: planned from --memory and the cores; a plan of one "
+                                     "runs its tasks on threads of this process)",
                                "--workers", fingerprint=True)
     threads: int | None = _opt(None, "threads per worker (default: planned)", "--threads", fingerprint=True)
     tile_points: int | None = _opt(None, "target points per tile (default: planned from --memory)",
