@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pcstream.denoising.outliers import radius_outlier, sor, sor_means
 from pcstream.denoising.stage import RADIUS, SOR
@@ -68,6 +70,20 @@ def test_radius_is_strict_and_excludes_self_like_open3d():
     for n in (1, 2, 3):
         for r in (0.5, 0.6, 1.0, 1.01):
             assert np.array_equal(radius_outlier(xyz, radius=r, min_points=n), open3d_radius(xyz, n, r)), (n, r)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 300), st.integers(0, 2**31), st.integers(1, 12), st.sampled_from([1, 2, 3, 4, 5, 8, 9]),
+       st.sampled_from([1.0, 0.1, 1e3]))
+def test_radius_equals_open3d_on_lattices_with_neighbours_at_the_radius(n: int, seed: int, least: int, cells: int,
+                                                                         step: float) -> None:
+    """Lattice points (with duplicates) at a radius of a lattice distance, √cells steps: many
+    neighbours lie at the radius, where the k-d tree's distances and Open3D's strict d² < r²
+    must agree."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.integers(0, 6, (n, 3)).astype(np.float64) * step
+    r = step * float(np.sqrt(cells))
+    assert np.array_equal(radius_outlier(xyz, radius=r, min_points=least), open3d_radius(xyz, least, r))
 
 
 def test_sor_means_match_a_loop():

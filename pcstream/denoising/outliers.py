@@ -66,14 +66,17 @@ def radius_outlier(xyz: FloatArray, *, radius: float, min_points: int, workers: 
     if len(pts) == 0:
         return np.zeros(0, dtype=bool)
     tree = cKDTree(pts)
-    # cKDTree counts d <= r, Open3D d² < r²: they can differ only for a neighbour within
-    # 1e-9 of the radius, so only those few points are recounted exactly.
-    upper = tree.query_ball_point(pts, r=radius * (1 + 1e-9), workers=workers, return_length=True)
-    lower = tree.query_ball_point(pts, r=radius * (1 - 1e-9), workers=workers, return_length=True)
-    keep = lower > min_points  # the counts include the point itself
-    unsure = np.flatnonzero((upper != lower) & (upper > min_points) & ~keep)
+    # A point is kept when its (min_points + 1)-th nearest point, itself the first, lies
+    # within the radius. cKDTree's distances and Open3D's test d² < r² can disagree only for
+    # a neighbour within 1e-9 of the radius, so only the points whose that neighbour lies
+    # in that band are recounted exactly.
+    upper, lower = radius * (1 + 1e-9), radius * (1 - 1e-9)
+    dist, _ = tree.query(pts, k=[min_points + 1], distance_upper_bound=upper, workers=workers)
+    nearest = dist[:, 0]  # inf where fewer than min_points + 1 points lie within ``upper``
+    keep = nearest <= lower
+    unsure = np.flatnonzero(~keep & (nearest <= upper))
     if len(unsure):
-        lists = tree.query_ball_point(pts[unsure], r=radius * (1 + 1e-9))
+        lists = tree.query_ball_point(pts[unsure], r=upper)
         owner = np.repeat(unsure, [len(c) for c in lists])
         diff = pts[owner] - pts[np.concatenate([np.asarray(c, dtype=np.int64) for c in lists])]
         sq = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
