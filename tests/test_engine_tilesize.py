@@ -95,3 +95,26 @@ def test_the_bundled_example_plan_counts_halo_rows_and_fits_its_memory() -> None
     assert plan.halo_fraction < 1.0  # was +1007 % with 145 tasks
     assert 1 <= len(plan.tasks) <= 16
     assert int(plan.counts.sum()) == 102_500
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31), st.integers(0, 2))
+def test_corner_sums_equal_the_counts_summed_over_each_cut_box(seed: int, axis: int) -> None:
+    from pcstream.engine.tilesize import _corner_sum
+
+    rng = np.random.default_rng(seed)
+    shape = rng.integers(1, 7, 3)
+    grid = cubic_grid(np.zeros(3), shape.astype(np.float64), cells=int(np.prod(shape)))
+    counts = rng.integers(0, 5, grid.count)
+    cube = counts.reshape(grid.shape)  # the prefix sums' cell order
+    prefix = prefix_sums(grid, counts)
+    cells = np.asarray(grid.shape)
+    lo = np.array([rng.integers(0, n) for n in cells])
+    hi = np.array([rng.integers(a + 1, n + 1) for a, n in zip(lo, cells)])
+    cuts = np.arange(lo[axis] + 1, hi[axis])
+    want = []
+    for cut in cuts:
+        top = hi.copy()
+        top[axis] = cut
+        want.append(int(cube[lo[0]:top[0], lo[1]:top[1], lo[2]:top[2]].sum()))
+    assert _corner_sum(prefix, lo, hi, axis, cuts).tolist() == want

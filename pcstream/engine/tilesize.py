@@ -116,14 +116,15 @@ def _corner_sum(prefix: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int, c
     """Points of the boxes ``lo <= cell < hi`` with the upper bound on ``axis`` replaced by each
     of ``cuts`` ((K,) cell indices), from the prefix sums: (K,) int64."""
     b, c = [a for a in range(3) if a != axis]
-    at = np.append(cuts, lo[axis])  # each cut, then the box's own lower bound
-
-    def plane(i: int, j: int) -> np.ndarray:
-        index: list[Any] = [None] * 3
-        index[axis], index[b], index[c] = at, i, j
-        return prefix[tuple(index)]
-
-    below = plane(hi[b], hi[c]) - plane(lo[b], hi[c]) - plane(hi[b], lo[c]) + plane(lo[b], lo[c])
+    at = np.empty(len(cuts) + 1, np.int64)
+    at[:-1], at[-1] = cuts, lo[axis]  # each cut, then the box's own lower bound
+    index: list[Any] = [None] * 3
+    # the four corners of each cut's plane, in one gather: (K + 1, 4)
+    index[axis] = at[:, None]
+    index[b] = np.array([[hi[b], lo[b], hi[b], lo[b]]])
+    index[c] = np.array([[hi[c], hi[c], lo[c], lo[c]]])
+    corners = prefix[tuple(index)]
+    below = corners[:, 0] - corners[:, 1] - corners[:, 2] + corners[:, 3]
     return below[:-1] - below[-1]
 
 
