@@ -296,8 +296,8 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
                               peaks=peaks, plan_text=plan.describe(), spacing=cfg.spacing, halo=plan.halo,
                               tasks=len(plan.tasks), resumed=resumed, retries=retries, workers_lost=workers_lost,
                               deduplicated=counts.deduplicated, surplus=counts.surplus,
-                              seconds=phases.seconds, client_peak_by_phase=phases.client_peak, config=opts.as_dict(), sensor=plan.sensor,
-                              angular_spacing=cfg.angular_spacing)
+                              seconds=phases.seconds, client_peak_by_phase=phases.client_peak,
+                              config=opts.as_dict(), sensor=plan.sensor, angular_spacing=cfg.angular_spacing)
         report.update(side)
         _warn_unjudged(report, opts, dst)
         if opts.report:

@@ -200,15 +200,14 @@ class Plan:
             f"(+{self.halo_fraction:.0%} halo; largest task {self.est_rows:,} rows with its halo)",
         ] + ([
             f"workers: none, the tasks run in this process one at a time, {self.task_threads} compute "
-            f"thread(s) each (that saves a worker process's {WORKER_MIB} MiB for bigger tiles)",
-            f"memory of this process: estimated {self.client_bytes / MIB:,.0f} MiB with its tasks, stopped past "
-            f"{self.memory_limit * TERMINATE_FRACTION / MIB:,.0f} MiB",
-        ] if self.workers == 0 else [
+            f"thread(s) each (that saves a worker process's {WORKER_MIB} MiB for bigger tiles)"
+            if self.workers == 0 else
             f"workers: none, the tasks run in this process, {self.threads} at a time on threads of its own, "
             f"{self.task_threads} compute thread(s) each",
+            # est_total: the client's bytes (with its tasks) when no worker is planned
             f"memory of this process: estimated {self.est_total / MIB:,.0f} MiB with its tasks, stopped past "
             f"{self.memory_limit * TERMINATE_FRACTION / MIB:,.0f} MiB",
-        ] if self.threaded else [
+        ] if self.workers == 0 or self.threaded else [
             f"workers: {self.workers} process(es) x {self.threads} thread(s), {self.task_threads} "
             f"compute thread(s) per task",
             f"memory per worker: estimated {self.est_worker / MIB:,.0f} MiB (fixed {self.worker_fixed / MIB:,.0f}"
