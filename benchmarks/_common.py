@@ -64,6 +64,28 @@ def run_process(command: list[str], cwd: Path | None = None) -> dict[str, float]
     return {"seconds": seconds, "peak_mib": usage.ru_maxrss / 1024}
 
 
+def comma_choices(text: str, allowed: Any, flag: str) -> list[str]:
+    """The comma-separated names of ``text``, each one of ``allowed``; exits naming the others."""
+    names = [n for n in text.split(",") if n]
+    if unknown := set(names) - set(allowed):
+        sys.exit(f"{flag}: unknown {', '.join(sorted(unknown))}; expected some of {', '.join(allowed)}")
+    return names
+
+
+def stamp() -> dict[str, Any]:
+    """When a row of a record was measured, and the load then."""
+    return {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "load_average_at_start": os.getloadavg()[0]}
+
+
+def with_earlier_rows(name: str, rows: list[dict[str, Any]], key: Any) -> list[dict[str, Any]]:
+    """``rows`` after the rows of the record ``results/<name>.json`` whose ``key(row)`` none of
+    ``rows`` has: a benchmark run for some rows replaces those and keeps the others."""
+    path = RESULTS / f"{name}.json"
+    earlier = json.loads(path.read_text())["rows"] if path.exists() else []
+    fresh = {key(r) for r in rows}
+    return [r for r in earlier if key(r) not in fresh] + rows
+
+
 def save(name: str, rows: list[dict[str, Any]], load: float, extra: dict[str, Any] | None = None) -> Path:
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / f"{name}.json"

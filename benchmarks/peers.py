@@ -28,18 +28,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import time
 import tempfile
 from pathlib import Path
 from statistics import median
 from typing import Any
 
-from _common import RESULTS, require_quiet_machine, run_process, save, table
+from _common import comma_choices, require_quiet_machine, run_process, save, stamp, table, with_earlier_rows
 from _peers import available, lidar_cloud, median_spacing, pcl_factor, write_pcd
 
-RECORD = RESULTS / "peers.json"
 PAIRS = ("sor", "tpdn", "radius", "mls")
 PCL_LABELS = {"sor": "pcl_outlier_removal -method statistical", "tpdn": "pcl_outlier_removal -method statistical",
               "radius": "pcl_outlier_removal -method radius", "mls": "pcl_mls_smoothing"}
@@ -79,8 +76,7 @@ def measure(pair: str, points: int, src: Path, spacing: float, repeat: int, work
     for _ in range(repeat):  # interleaved: both see the same machine
         ours.append(timed(ours_cmd, src, work))
         theirs.append(timed(theirs_cmd, src, work))
-    row: dict[str, Any] = {"pair": pair, "points": points, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                           "load_average_at_start": os.getloadavg()[0],
+    row: dict[str, Any] = {"pair": pair, "points": points, **stamp(),
                            "pcstream": " ".join(["pcstream", ours_cmd[3], *ours_cmd[-2:]]), "pcl": PCL_LABELS[pair],
                            "pcstream_s": median(r["seconds"] for r in ours), "pcl_s": median(r["seconds"] for r in theirs),
                            "pcstream_peak_mib": median(r.get("job_peak_mib", r["peak_mib"]) for r in ours),
@@ -97,9 +93,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--force", action="store_true", help="record even on a busy machine")
     args = parser.parse_args()
-    pairs = [p for p in args.pairs.split(",") if p]
-    if unknown := set(pairs) - set(PAIRS):
-        sys.exit(f"--pairs: unknown {', '.join(sorted(unknown))}; expected some of {', '.join(PAIRS)}")
+    pairs = comma_choices(args.pairs, PAIRS, "--pairs")
     missing = [p for p in ("pcl_outlier_removal", "pcl_mls_smoothing") if not available(p)]
     if missing:
         sys.exit(f"{', '.join(missing)} not installed (apt-get install pcl-tools)")
@@ -117,10 +111,7 @@ def main() -> None:
                 rows.append(measure(pair, points, src, spacing, args.repeat, work))
                 print(table(rows[-1:], ["pair", "points", "pcstream_s", "pcl_s", "ratio"]), flush=True)
             src.unlink()
-    # rows of other pairs or sizes from earlier invocations stay (each row has its date)
-    earlier = json.loads(RECORD.read_text())["rows"] if RECORD.exists() else []
-    fresh = {(r["pair"], r["points"]) for r in rows}
-    rows = [r for r in earlier if (r["pair"], r["points"]) not in fresh] + rows
+    rows = with_earlier_rows("peers", rows, key=lambda r: (r["pair"], r["points"]))
     rows.sort(key=lambda r: (r["points"], PAIRS.index(r["pair"])))
     path = save("peers", rows, load, {"repeat": args.repeat, "source": "autzen_trim.laz, offset copies"})
     print(table(rows, ["pair", "points", "pcstream", "pcl", "pcstream_s", "pcl_s", "ratio", "pcstream_peak_mib",

@@ -21,18 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import time
 import tempfile
 from pathlib import Path
 from statistics import median
 from typing import Any
 
-from _common import RESULTS, require_quiet_machine, run_process, save, table
+from _common import comma_choices, require_quiet_machine, run_process, save, stamp, table, with_earlier_rows
 from _peers import lidar_cloud, write_pcd
 
-RECORD = RESULTS / "phase_profile.json"
 ORDER = ("survey", "planning", "tiling", "cluster start", "spacing", "tpdn statistic", "sor statistic",
          "smooth statistic", "tiles", "cluster stop", "stitching", "start-up, clean-up and exit")
 COMMANDS = {"tpdn": ["denoise", "--method", "tpdn"], "sor": ["denoise", "--method", "sor"],
@@ -65,9 +62,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--force", action="store_true", help="record even on a busy machine")
     args = parser.parse_args()
-    commands = [c for c in args.commands.split(",") if c]
-    if unknown := set(commands) - set(COMMANDS):
-        sys.exit(f"--commands: unknown {', '.join(sorted(unknown))}; expected some of {', '.join(COMMANDS)}")
+    commands = comma_choices(args.commands, COMMANDS, "--commands")
     load = require_quiet_machine(args.force)
     imports = median(run_process([sys.executable, "-c", "import pcstream.cli, pcstream.engine"])["seconds"]
                      for _ in range(3))
@@ -78,16 +73,12 @@ def main() -> None:
             src = work / f"cloud_{points}.pcd"
             write_pcd(src, lidar_cloud(points))
             for command in commands:
-                row = {"points": points, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                       "load_average_at_start": os.getloadavg()[0],
+                row = {"points": points, **stamp(),
                        **profile(command, src, args.memory, args.repeat, work)}
                 rows.append(row)
                 print(f"{command} at {points:,} points: {row['wall_s']:.1f} s", flush=True)
             src.unlink()
-    # rows of other commands or sizes from earlier invocations stay (each row has its date)
-    earlier = json.loads(RECORD.read_text())["rows"] if RECORD.exists() else []
-    fresh = {(r["command"], r["points"]) for r in rows}
-    rows = [r for r in earlier if (r["command"], r["points"]) not in fresh] + rows
+    rows = with_earlier_rows("phase_profile", rows, key=lambda r: (r["command"], r["points"]))
     path = save("phase_profile", rows, load, {"repeat": args.repeat, "memory": args.memory, "imports_s": imports,
                                               "source": "autzen_trim.laz, offset copies"})
     named = {k for r in rows for k in r["phases"]}  # the report's JSON sorts its keys: put them in run order
