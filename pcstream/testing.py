@@ -1,10 +1,17 @@
-"""Helpers for tests and benchmarks: large inputs built from real files, raw LAS records."""
+"""Helpers for tests and benchmarks: large inputs built from real files, raw LAS records,
+a real Dask cluster on loopback."""
 from __future__ import annotations
 
 import math
 import os
 import signal
+import socket
 import struct
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +19,7 @@ import numpy as np
 from pcstream.io import DEFAULT_CHUNK_POINTS, open_reader, open_writer
 from pcstream.io.las_meta import parse_records
 
-__all__ = ["replicate", "crop", "las_records", "default_sigint"]
+__all__ = ["replicate", "crop", "las_records", "default_sigint", "free_port", "dask_cluster"]
 
 Records = list[tuple[str, int, bytes]]
 
@@ -86,3 +93,40 @@ def default_sigint() -> None:
     jobs (``cmd &``) with SIGINT ignored, children inherit that, and Python then installs no
     KeyboardInterrupt handler; this restores the default before the child starts."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def dask_cluster(directory: Path, *worker_flags: str, workers: int = 2,
+                 cwd: Path | None = None) -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
+    """A ``dask scheduler`` and ``workers`` one-thread ``dask worker`` processes on 127.0.0.1
+    (``worker_flags`` added to each; ``cwd``: the workers' working directory; their logs in
+    ``directory/dask.log``): (address, [scheduler, worker, ...]); all stopped on exit, those a
+    caller killed already included."""
+    dask = Path(sys.executable).with_name("dask")
+    address = f"tcp://127.0.0.1:{free_port()}"
+    with open(directory / "dask.log", "w") as logs:
+        procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
+                                   "--no-dashboard"], stdout=logs, stderr=logs)]
+        try:
+            time.sleep(1.5)
+            procs += [subprocess.Popen([str(dask), "worker", address, "--nthreads", "1", "--no-dashboard",
+                                        "--local-directory", str(directory / f"w{i}"), *worker_flags],
+                                       stdout=logs, stderr=logs, cwd=cwd)
+                      for i in range(workers)]
+            from distributed import Client
+
+            with Client(address, timeout="20s", set_as_default=False) as client:
+                client.wait_for_workers(workers, timeout=30)
+            yield address, procs
+        finally:
+            for proc in reversed(procs):
+                proc.terminate()
+            for proc in procs:
+                proc.wait(timeout=30)

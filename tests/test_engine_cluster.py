@@ -19,9 +19,9 @@ import pytest
 
 from pcstream.engine import run
 from pcstream.errors import InputError
-from pcstream.testing import default_sigint
+from pcstream.testing import dask_cluster as start_cluster
+from pcstream.testing import default_sigint, free_port
 
-DASK = Path(sys.executable).with_name("dask")
 COMMON = dict(stages=("none",), tile_points=11_000, quiet=True)
 
 
@@ -64,48 +64,11 @@ def test_local_cluster_stays_under_the_budget_and_matches_sync(tmp_path: Path, s
     assert sorted(p.name for p in tmp_path.iterdir()) == ["local.laz", "report.json", "sync.laz"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _start_cluster(tmp_path: Path, *extra: str, cwd: Path | None = None) -> tuple[str, list[subprocess.Popen], object]:
-    """A `dask scheduler` and two one-thread `dask worker` processes (``extra`` worker flags;
-    ``cwd``: the workers' working directory)."""
-    port = _free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    logs = open(tmp_path / "dask.log", "w")
-    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=logs, stderr=logs)]
-    time.sleep(1.5)
-    procs += [subprocess.Popen([str(DASK), "worker", address, "--nthreads", "1", "--no-dashboard",
-                                "--local-directory", str(tmp_path / f"w{i}"), *extra], stdout=logs, stderr=logs,
-                               cwd=cwd)
-              for i in range(2)]
-    from distributed import Client
-
-    with Client(address, timeout="20s", set_as_default=False) as client:
-        client.wait_for_workers(2, timeout=30)
-    return address, procs, logs
-
-
-def _stop_cluster(procs: list[subprocess.Popen], logs: object) -> None:
-    for proc in reversed(procs):
-        proc.terminate()
-    for proc in procs:
-        proc.wait(timeout=30)
-    logs.close()  # type: ignore[attr-defined]
-
-
 @pytest.fixture
 def dask_cluster(tmp_path: Path) -> Iterator[str]:
     """A `dask scheduler` and two one-thread `dask worker` processes; their address."""
-    address, procs, logs = _start_cluster(tmp_path)
-    try:
+    with start_cluster(tmp_path) as (address, _):
         yield address
-    finally:
-        _stop_cluster(procs, logs)
 
 
 @pytest.mark.slow
@@ -119,7 +82,7 @@ def test_remote_scheduler_with_two_workers_matches_sync(tmp_path: Path, shared, 
 def test_a_dead_scheduler_address_fails_within_10_s(tmp_path: Path, shared) -> None:
     start = time.monotonic()
     with pytest.raises(InputError, match="cannot reach tcp://127.0.0.1"):
-        run(shared("las", "simple.las"), tmp_path / "o.las", scheduler=f"tcp://127.0.0.1:{_free_port()}", **COMMON)
+        run(shared("las", "simple.las"), tmp_path / "o.las", scheduler=f"tcp://127.0.0.1:{free_port()}", **COMMON)
     assert time.monotonic() - start < 10
     assert list(tmp_path.iterdir()) == []
 
@@ -182,8 +145,7 @@ def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
     pcstream.stages.STAGE_MODULES["slow"] = "pcstream.stages:SLOW"
     src = shared("las", "autzen_trim.laz")
     options = dict(stages=("slow",), tile_points=5_000, quiet=True, memory="1GiB")
-    address, procs, logs = _start_cluster(tmp_path, "--preload", str(preload))
-    try:
+    with start_cluster(tmp_path, "--preload", str(preload)) as (address, procs):
         from distributed import Client
 
         with Client(address, timeout="20s", set_as_default=False) as client:
@@ -201,8 +163,6 @@ def test_a_worker_killed_mid_run_does_not_fail_the_job(tmp_path: Path, shared,
         done_at_kill = len(list(store.glob("results/tile-*/*.done.json")))
         worker.join(timeout=120)
         assert not worker.is_alive() and "report" in outcome
-    finally:
-        _stop_cluster(procs, logs)
     report = outcome["report"]
     assert isinstance(report, dict) and report["tiles"]["tasks"] >= 16
     assert done_at_kill < report["tiles"]["tasks"]  # killed mid-run, with tasks left to do
@@ -286,13 +246,10 @@ def test_relative_paths_work_on_workers_running_elsewhere(tmp_path: Path, shared
     here.mkdir()
     elsewhere.mkdir()
     (here / "in.laz").write_bytes(shared("las", "autzen_trim.laz").read_bytes())
-    address, procs, logs = _start_cluster(tmp_path, cwd=elsewhere)
-    try:
+    with start_cluster(tmp_path, cwd=elsewhere) as (address, procs):
         done = subprocess.run([sys.executable, "-m", "pcstream", "run", "in.laz", "-o", "out.laz", "--scheduler", address,
                                "--memory", "1GiB", "--stages", "none", "--tile-points", str(COMMON["tile_points"]), "-q"],
                               cwd=here, capture_output=True, text=True, timeout=600)
-    finally:
-        _stop_cluster(procs, logs)
     assert done.returncode == 0, done.stderr
     assert (here / "out.laz").read_bytes() == _sync_output(here / "in.laz", tmp_path / "sync.laz")
     assert sorted(p.name for p in here.iterdir()) == ["in.laz", "out.laz"]  # no store, no probe left
@@ -315,9 +272,10 @@ class _FakeClient:
 ])
 def test_the_store_probe_names_workers_that_do_not_share_it(tmp_path: Path, answer: str, needle: str) -> None:
     from pcstream.engine.schedule import _probe_store
+    from pcstream.tiling.location import Location
 
     with pytest.raises(InputError, match=needle) as caught:
-        _probe_store(_FakeClient(answer), "tcp://10.0.0.1:8786", tmp_path / ".out.laz.tiles")
+        _probe_store(_FakeClient(answer), "tcp://10.0.0.1:8786", Location(tmp_path / ".out.laz.tiles"))
     assert "tcp://10.0.0.9:4000" in str(caught.value) and str(tmp_path) in str(caught.value)
 
 
@@ -363,10 +321,9 @@ def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_pat
 
 def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_path: Path, shared) -> None:
     src = shared("las", "autzen_trim.laz")  # before any process starts: a skip leaves none behind
-    address, procs, logs = _start_cluster(tmp_path, "--no-nanny")
-    out = tmp_path / "out.laz"
-    store = tmp_path / ".out.laz.tiles"
-    try:
+    with start_cluster(tmp_path, "--no-nanny") as (address, procs):
+        out = tmp_path / "out.laz"
+        store = tmp_path / ".out.laz.tiles"
         run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(src), "-o",
                                 str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
                                 "--tile-points", "20000", "--worker-timeout", "3", "-q"],
@@ -381,8 +338,6 @@ def test_a_cluster_without_workers_stops_in_one_line_and_keeps_the_store(tmp_pat
         started = time.monotonic()
         _, err = run.communicate(timeout=120)
         waited = time.monotonic() - started
-    finally:
-        _stop_cluster(procs, logs)  # the killed workers are reaped already
     assert run.returncode == 1, err
     assert "no worker for 3 s (--worker-timeout)" in err and "tasks cancelled" in err
     assert f"rm -r '{store}'" in err and "rerun the same command to resume" in err
@@ -394,10 +349,9 @@ def test_ctrl_c_on_the_client_cancels_its_tasks_on_a_remote_cluster(tmp_path: Pa
     from distributed import Client
 
     src = shared("las", "autzen_trim.laz")  # before any process starts: a skip leaves none behind
-    address, procs, logs = _start_cluster(tmp_path)
-    out = tmp_path / "out.laz"
-    store = tmp_path / ".out.laz.tiles"
-    try:
+    with start_cluster(tmp_path) as (address, procs):
+        out = tmp_path / "out.laz"
+        store = tmp_path / ".out.laz.tiles"
         run = subprocess.Popen([sys.executable, "-m", "pcstream", "run", str(src),
                                 "-o", str(out), "--scheduler", address, "--stages", "tpdn", "--memory", "2GiB",
                                 "--tile-points", "20000", "-q"], stderr=subprocess.PIPE, text=True,
@@ -415,11 +369,20 @@ def test_ctrl_c_on_the_client_cancels_its_tasks_on_a_remote_cluster(tmp_path: Pa
                     busy = time.monotonic()
                     break
                 time.sleep(0.2)
-    finally:
-        _stop_cluster(procs, logs)
     assert run.returncode == 130, err
     assert busy < deadline, "tasks still on the scheduler 10 s after Ctrl-C"
     assert f"rm -r '{store}'" in err and "MiB) is kept" in err
+
+
+def test_workers_and_threads_choose_who_runs_the_tasks_not_the_tiles(tmp_path: Path, shared) -> None:
+    src = shared("las", "autzen_trim.laz")
+    outputs = {}
+    for shape in ({}, {"workers": 2}, {"workers": 2, "threads": 1}, {"threads": 2}):
+        out = tmp_path / f"{len(outputs)}.laz"
+        report = run(src, out, stages=("tpdn", "smooth"), memory="4GiB", quiet=True, **shape)
+        outputs[str(shape)] = (out.read_bytes(), report["tiles"]["tasks"])
+    assert len({data for data, _ in outputs.values()}) == 1
+    assert len({tasks for _, tasks in outputs.values()}) == 1
 
 
 def test_denoise_writes_the_same_bytes_on_sync_a_local_cluster_and_a_remote_one(tmp_path: Path, shared,

@@ -11,7 +11,7 @@ import os
 import time
 import uuid
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from pcstream.io.formats import format_of
 from pcstream.io.points import CloudHeader
 from pcstream.progress import progress_bar
 from pcstream.stages import Stage, cuda_devices, get_stage
+from pcstream.tiling.location import Location
 from pcstream.tiling.store import (TileStore, count_started, create_store, is_store, is_tiled, las_packing,
                                    read_marker, remove_store, stored_bytes, write_points)
 
@@ -115,7 +116,7 @@ def _header_attrs(header: CloudHeader) -> dict[str, Any]:
             "scale": plain(header.scale), "offset": plain(header.offset), "crs_wkt": header.crs_wkt, "meta": meta}
 
 
-def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None:
+def _tile(store: Location, plan: Plan, fp: dict[str, Any], opts: RunOptions, dst: Path) -> None:
     sv = plan.survey
     packing = las_packing(sv.headers, sv.dims)
     create_store(store, grid=plan.grid, dims=sv.dims,
@@ -128,8 +129,10 @@ def _tile(store: Path, plan: Plan, fp: dict[str, Any], opts: RunOptions) -> None
             with sv.open(path) as reader:
                 yield number, reader.chunks(plan.chunk_points, packed=packing is not None)
 
+    # a local store holds its spill; a store at a URL spills beside the output
+    spill = None if store.local else dst.parent / f".{dst.name}.spill-{uuid.uuid4().hex[:12]}"
     with progress_bar("tiling", sv.count, quiet=opts.quiet) as bar:
-        owned = write_points(store, sources(), on_points=bar.advance)
+        owned = write_points(store, sources(), spill=spill, on_points=bar.advance)
     if (owned != plan.counts).any():
         raise ProcessingError(f"{sv.paths[0]}: tiling owned {int(owned.sum()):,} points, the counting pass "
                               f"{int(plan.counts.sum()):,}: did an input change during the run?")
@@ -201,7 +204,7 @@ class _Tracked:
 
 
 def _done(cfg: TaskConfig, task: Any) -> bool:
-    return read_marker(Path(cfg.store), task.tile, task.part) is not None
+    return read_marker(cfg.store, task.tile, task.part) is not None
 
 
 def run(src: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], dst: str | os.PathLike[str], *,
@@ -223,19 +226,20 @@ def run(src: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], dst: str
     for stage in stages:
         for module in stage.imports:
             require(module, f"the {stage.name} stage")
-    # absolute: a worker of a user's cluster runs in a directory of its own
-    store = (Path(opts.tile_store) if opts.tile_store else default_store(dst)).absolute()
+    # a local path made absolute: a worker of a user's cluster runs in a directory of its own
+    store = Location(opts.tile_store or default_store(dst))
     check_targets(opts, dst, store, paths)
     if opts.dry_run:
         plan = _plan(paths, stages, opts, dst, store, client)[0]
         print(plan.describe())
         return {"dry_run": True, "plan": plan.describe(), "config": opts.as_dict()}
-    with Lock(dst, "output"), Lock(store, "tile store"):  # one run at a time on each
+    # one run at a time on each (an object store has no lock: see docs/cluster.md)
+    with Lock(dst, "output"), Lock(store.local, "tile store") if store.local else nullcontext():
         return _run(paths, stages, opts, dst, store, client)
 
 
 def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
-          store: Path, client: Any = None, phases: Phases | None = None) -> tuple[Plan, Survey]:
+          store: Location, client: Any = None, phases: Phases | None = None) -> tuple[Plan, Survey]:
     phases = phases or Phases()
     remote = client is not None or opts.scheduler.startswith("tcp://")
     devices = cuda_devices(stages, opts.stage_options)
@@ -250,7 +254,7 @@ def _plan(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path,
     return plan, sv
 
 
-def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Path,
+def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, store: Location,
          client: Any = None) -> dict[str, Any]:
     reset_peak()  # the report's client peak is this run's, not the caller's history
     held_before = vm_rss()  # a caller's own memory, which in-process tasks' limit leaves aside
@@ -261,9 +265,9 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
         log.warning("%s", plan.advice)
     fp = {**fingerprint(paths, opts), "grid": plan.grid.as_dict()}
     resuming = open_for_resume(store, fp, restart=opts.restart)
-    with _store_lifetime(store, plan, opts):
+    with _store_lifetime(store, plan, opts, dst):
         if not resuming:
-            _tile(store, plan, fp, opts)
+            _tile(store, plan, fp, opts, dst)
         phases.done("tiling")
         cfg = TaskConfig(str(store), opts.stages, stage_options, plan.spacing,
                          plan.task_threads, opts.noise_action, opts.high_noise, opts.classes,
@@ -306,7 +310,7 @@ def _run(paths: list[str], stages: list[Stage], opts: RunOptions, dst: Path, sto
 
 
 @contextmanager
-def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]:
+def _store_lifetime(store: Location, plan: Plan, opts: RunOptions, dst: Path) -> Iterator[None]:
     """The tile store outlives the block only where a rerun can use it: after an interrupt
     once tiled (the rerun resumes), or with ``keep_tiles``. A failure removes it too (a full
     disk becomes a :class:`ProcessingError` saying what the store needed)."""
@@ -315,19 +319,20 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
     except (KeyboardInterrupt, NoWorkers) as stopped:
         if is_store(store) and is_tiled(store):
             how = "interrupted" if isinstance(stopped, KeyboardInterrupt) else "stopped"
+            remove = f"rm -r '{store}'" if store.local else f"delete everything under {store}"
             log.warning("%s: the tile store %s (%s MiB) is kept: rerun the same command to resume, or remove it "
-                        "with rm -r '%s' (or rerun with --restart)", how, store, f"{stored_bytes(store) / MIB:,.0f}",
-                        store)
+                        "with %s (or rerun with --restart)", how, store, f"{stored_bytes(store) / MIB:,.0f}", remove)
         elif is_store(store):
             _remove(store)
         raise
     except BaseException as error:
-        full = is_disk_full(error, store.parent)
+        disk = store.local.parent if store.local else dst.parent  # where the store, or the spill, was written
+        full = is_disk_full(error, disk)
         if is_store(store) and not opts.keep_tiles:
             _remove(store)
         if full:
             raise ProcessingError(f"{store}: disk full while the run wrote its tile store, results or output "
-                                  f"({describe_os_error(error, store.parent)}); the run needs up to "
+                                  f"({describe_os_error(error, disk)}); the run needs up to "
                                   f"{plan.est_disk / MIB:,.0f} MiB of temporary disk beside its output: free space, "
                                   "or put the tile store on a larger disk with --tile-store"
                                   + ("" if opts.keep_tiles else "; the tile store was removed")) from None
@@ -336,7 +341,7 @@ def _store_lifetime(store: Path, plan: Plan, opts: RunOptions) -> Iterator[None]
         _remove(store)
 
 
-def _remove(store: Path) -> None:
+def _remove(store: Location) -> None:
     kept = remove_store(store)
     if kept:
         log.warning("%s: files that are not the tile store's were left there: %s", store, ", ".join(kept))
@@ -355,7 +360,7 @@ def _warn_unjudged(report: dict[str, Any], opts: RunOptions, dst: Path) -> None:
                     f"{report['input_points']:,}", removed, dst)
 
 
-def _side_outputs(store: Path, plan: Plan, cfg: TaskConfig, opts: RunOptions) -> dict[str, Any]:
+def _side_outputs(store: Location, plan: Plan, cfg: TaskConfig, opts: RunOptions) -> dict[str, Any]:
     """The scores file and the explanations, when asked for; their paths for the report."""
     out: dict[str, Any] = {}
     if opts.scores:
@@ -398,7 +403,7 @@ def _kept_inputs(infos: list[dict[str, Any]]) -> int:
     return sum(info["points"] - sum(int(s["generated"]) for s in info["stages"]) for info in infos)
 
 
-def _stitch(store: Path, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions,
+def _stitch(store: Location, plan: Plan, infos: list[dict[str, Any]], dst: Path, opts: RunOptions,
             generated_total: int | None) -> StitchCounts:
     """Stream the tasks' results into the output; seam tolerance from the output spacing."""
     out_count = sum(info["points"] for info in infos)

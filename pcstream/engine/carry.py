@@ -8,15 +8,16 @@ A task deletes its carries once its result is written.
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import zipfile
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pcstream.engine.plan import TaskSpec
+from pcstream.tiling.location import Location, as_location
 
 __all__ = ["input_digest", "save_carry", "load_carry", "drop_carries"]
 
@@ -33,28 +34,26 @@ def input_digest(xyz: np.ndarray, core: np.ndarray, attrs: Mapping[str, np.ndarr
     return digest.hexdigest()
 
 
-def _path(store: str | os.PathLike[str], spec: TaskSpec, stage_index: int) -> Path:
-    return Path(store) / "carry" / f"tile-{spec.tile:06d}-part-{spec.part:03d}-stage-{stage_index}.npz"
+def _path(store: str | os.PathLike[str], spec: TaskSpec, stage_index: int) -> Location:
+    return as_location(store) / "carry" / f"tile-{spec.tile:06d}-part-{spec.part:03d}-stage-{stage_index}.npz"
 
 
 def save_carry(store: str | os.PathLike[str], spec: TaskSpec, stage_index: int, digest: str,
                carry: Mapping[str, np.ndarray]) -> None:
     """Store ``carry`` (name → array) of stage ``stage_index`` for task ``spec``."""
-    path = _path(store, spec, stage_index)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     arrays: dict[str, Any] = {_DIGEST: np.array(digest), **carry}
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    path = _path(store, spec, stage_index)
+    path.parent.makedirs()
+    path.write_bytes(buffer.getvalue())
 
 
 def load_carry(store: str | os.PathLike[str], spec: TaskSpec, stage_index: int,
                digest: str) -> dict[str, np.ndarray] | None:
     """The stored carry of that stage and task when it was made from input ``digest``, else None."""
-    path = _path(store, spec, stage_index)
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with _path(store, spec, stage_index).open("rb") as fh, np.load(fh, allow_pickle=False) as data:
             if str(data[_DIGEST]) != digest:
                 return None
             return {name: data[name] for name in data.files if name != _DIGEST}
@@ -64,5 +63,5 @@ def load_carry(store: str | os.PathLike[str], spec: TaskSpec, stage_index: int,
 
 def drop_carries(store: str | os.PathLike[str], spec: TaskSpec) -> None:
     """Delete every stage's carry of task ``spec``."""
-    for path in (Path(store) / "carry").glob(f"tile-{spec.tile:06d}-part-{spec.part:03d}-stage-*.npz"):
-        path.unlink(missing_ok=True)
+    for path in (as_location(store) / "carry").glob(f"tile-{spec.tile:06d}-part-{spec.part:03d}-stage-*.npz"):
+        path.remove()

@@ -52,8 +52,8 @@ class RunOptions:
                              "bytes or e.g. 4GiB", "--memory", fingerprint=True)
     workers: int | None = _opt(None, "worker processes (default: planned from --memory and the cores; a plan of one "
                                      "runs its tasks on threads of this process)",
-                               "--workers", fingerprint=True)
-    threads: int | None = _opt(None, "threads per worker (default: planned)", "--threads", fingerprint=True)
+                               "--workers", fingerprint=False)
+    threads: int | None = _opt(None, "threads per worker (default: planned)", "--threads", fingerprint=False)
     tile_points: int | None = _opt(None, "target points per tile (default: planned from --memory)",
                                    "--tile-points", fingerprint=True)
     # 2**18: tiling runs as fast as with 1 M-point chunks (16 M LAS points: 2.9-3.2 s either
@@ -63,8 +63,9 @@ class RunOptions:
     scheduler: str = _opt("local", "'local' (a LocalCluster, or this process when the plan finds that "
                           "faster), 'sync' (always this process, one task at a time) "
                           "or tcp://HOST:PORT of a running Dask scheduler", "--scheduler", fingerprint=False)
-    tile_store: str | None = _opt(None, "tile store directory (default: .<output>.tiles beside the output, "
-                                  "removed on success)", "--tile-store", fingerprint=False)
+    tile_store: str | None = _opt(None, "tile store directory, or an fsspec URL such as s3://bucket/prefix "
+                                  "(default: .<output>.tiles beside the output, removed on success)", "--tile-store",
+                                  fingerprint=False)
     keep_tiles: bool = _opt(False, "keep the tile store after a successful run", "--keep-tiles",
                             fingerprint=False)
     restart: bool = _opt(False, "discard an existing tile store instead of resuming it", "--restart",

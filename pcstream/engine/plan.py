@@ -366,16 +366,18 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     chunk_points = int(min(options.chunk_points, max(sv.count, 1), max(free * 0.2 / chunk_cost, 1)))
     client_work = max(int(chunk_points * chunk_cost), SORT_BYTES)
     # (worker processes, threads each); 0 processes: the tasks run in this process, one at a time.
-    # The tiling is chosen for this machine's own configs whatever runs the tasks (sync, a
-    # LocalCluster, a remote cluster), so that every scheduler writes the same bytes; the
-    # config that runs them must then fit its largest task (else the tiles are re-chosen).
+    # The tiling is chosen for this machine's default configs whatever runs the tasks (sync,
+    # a LocalCluster of --workers and --threads, a remote cluster), so that every scheduler
+    # writes the same bytes; the config that runs them must then fit its largest task (else
+    # the tiles are re-chosen).
     worker_limit = cluster[2] if cluster else 0
-    local_configs = _configs(cores, options.workers, options.threads)
-    if cuda_devices(stages, options.stage_options) and options.workers is None:
+    default_configs = _configs(cores, None, None)
+    if cuda_devices(stages, options.stage_options):
         # one process holds the GPU, its tasks taking turns on it (not a model per worker process)
-        local_configs = [(w, t) for w, t in local_configs if w <= 1]
-    if options.workers is None and options.threads is None:
-        local_configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
+        default_configs = [(w, t) for w, t in default_configs if w <= 1]
+    default_configs.append((0, 1))  # saves a worker process's fixed cost: bigger tiles on a small budget
+    local_configs = (default_configs if options.workers is None and options.threads is None
+                     else _configs(cores, options.workers, options.threads))
     if cluster:
         configs = [cluster[:2]]
         if worker_limit and cluster[0] * worker_limit > budget:
@@ -422,7 +424,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         raise InputError(f"memory: {options.memory} is too small for one minimal tile of {MIN_TILE_POINTS:,} "
                          f"points (+ halo) with stages {', '.join(s.name for s in stages)}; "
                          f"needs at least {math.ceil(need / MIB):,} MiB")
-    canonical = fits if configs is local_configs else (fitting(local_configs, remote=False) or fits)
+    canonical = fits if configs is default_configs else (fitting(default_configs, remote=False) or fits)
     if options.tile_points is not None:
         workers, threads, rows_max = fits[0]
         core_max = _core_points(rows_max, halo, density)

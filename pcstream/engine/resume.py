@@ -15,6 +15,7 @@ import zarr
 
 from pcstream import __version__
 from pcstream.errors import InputError
+from pcstream.tiling.location import Location
 from pcstream.tiling.store import STORE_MARKER, is_store, remove_store, strangers
 
 __all__ = ["fingerprint", "fingerprint_key", "changes", "open_for_resume", "default_store", "WEIGHTS_DIR"]
@@ -88,7 +89,7 @@ def default_store(dst: Path) -> Path:
     return dst.parent / f".{dst.name}.tiles"
 
 
-def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
+def open_for_resume(store: Location, fp: dict[str, Any], *, restart: bool) -> bool:
     """True when ``store`` is a fully tiled store of this fingerprint (resume it).
 
     A store of another fingerprint is refused (:class:`InputError` naming what changed)
@@ -98,7 +99,7 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
     if not store.exists():
         return False
     if not is_store(store):
-        if store.is_dir() and not any(store.iterdir()):
+        if (store.local is None or store.local.is_dir()) and not store.names():
             return False
         raise InputError(f"{store}: exists and is not a pcstream tile store (it has no {STORE_MARKER}); "
                          "nothing was deleted: choose another tile_store (--tile-store) or remove it yourself")
@@ -107,7 +108,7 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
         remove_store(store)
         return False
     try:
-        attrs: dict[str, Any] = dict(zarr.open_group(str(store), mode="r").attrs)
+        attrs: dict[str, Any] = dict(zarr.open_group(store.zarr_store(read_only=True), mode="r").attrs)
     except (FileNotFoundError, ValueError, OSError) as exc:
         raise InputError(f"{store}: exists and is not a pcstream tile store; remove it or choose "
                          f"another tile_store") from exc
@@ -124,7 +125,7 @@ def open_for_resume(store: Path, fp: dict[str, Any], *, restart: bool) -> bool:
     return bool(attrs.get("tiled"))
 
 
-def _refuse_strangers(store: Path) -> None:
+def _refuse_strangers(store: Location) -> None:
     """:class:`InputError` when ``store``, about to be removed or rebuilt, holds files that are not its own."""
     others = strangers(store)
     if others:

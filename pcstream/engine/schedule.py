@@ -24,7 +24,6 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any, Protocol
 
 from pcstream import __version__
@@ -33,6 +32,7 @@ from pcstream.errors import InputError, ProcessingError
 from pcstream.extras import cuda_problem
 from pcstream.engine.plan import CLIENT_MIB, MIB, TERMINATE_FRACTION
 from pcstream.engine.tasks import vm_hwm, vm_rss
+from pcstream.tiling.location import Location
 
 log = logging.getLogger("pcstream")
 
@@ -49,29 +49,31 @@ def _version() -> str:
 
 
 def _write_probe(directory: str, token: str) -> str:
-    """On a worker: write ``token`` to a new file in ``directory``; its path, or why not."""
-    path = os.path.join(directory, f".pcstream-probe-{token}-{uuid.uuid4().hex[:12]}")  # one per worker
+    """On a worker: write ``token`` to a new file in ``directory`` (a path or URL); its
+    location, or why not."""
+    probe = Location(directory) / f".pcstream-probe-{token}-{uuid.uuid4().hex[:12]}"  # one per worker
     try:
-        with open(path, "x") as probe:
-            probe.write(token)
-    except OSError as error:
-        return f"error: {error.strerror or error}"
-    return path
+        probe.write_bytes(token.encode())
+    except (OSError, ImportError, ValueError) as error:  # ImportError: no fsspec driver for the URL there
+        return f"error: {getattr(error, 'strerror', None) or error}"
+    return probe.url
 
 
-def _probe_store(client: Any, address: str, store: Path) -> None:
+def _probe_store(client: Any, address: str, store: Location) -> None:
     """:class:`InputError` unless every worker can write a file in the tile store's directory
-    that this process then reads back: the same filesystem, seen at the same path."""
+    that this process then reads back: the same filesystem (or object store), seen at the
+    same path."""
     token = uuid.uuid4().hex
-    written = client.run(_write_probe, str(store.parent), token)
+    written = client.run(_write_probe, store.parent.url, token)
     problems = {}
     for worker, path in written.items():
         if path.startswith("error: "):
             problems[worker] = f"cannot write in {store.parent} ({path[7:]})"
             continue
         try:
-            seen = Path(path).read_text() == token
-            Path(path).unlink()
+            probe = Location(path)
+            seen = probe.read_bytes() == token.encode()
+            probe.remove()
         except OSError:
             seen = False
         if not seen:
@@ -400,7 +402,7 @@ def user_client(client: Any, opts: Any, *, explicit: bool) -> tuple[Any, Any]:
     return (default, opts) if default.status == "running" else (None, opts)
 
 
-def remote_shape(address: str, store: Path, client: Any = None,
+def remote_shape(address: str, store: Location, client: Any = None,
                  devices: Sequence[str] = ()) -> tuple[int, int, int]:
     """(workers, threads per worker, memory limit per worker in bytes, 0: none) of the
     cluster at ``address`` (or of ``client``'s, left open), after checking it can run us
@@ -414,7 +416,7 @@ def remote_shape(address: str, store: Path, client: Any = None,
         client.close()
 
 
-def _check_remote(client: Any, address: str, store: Path, devices: Sequence[str] = ()) -> tuple[int, int, int]:
+def _check_remote(client: Any, address: str, store: Location, devices: Sequence[str] = ()) -> tuple[int, int, int]:
     workers = client.scheduler_info(n_workers=-1)["workers"]
     if not workers:
         raise InputError(f"scheduler: {address} has no workers")
@@ -477,7 +479,7 @@ def in_process_limit(memory_limit: int, held_before: int) -> int:
 
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
-             store: Path, client: Any = None, worker_timeout: float = 60.0,
+             store: Location, client: Any = None, worker_timeout: float = 60.0,
              held_before: int = 0) -> Iterator[Executor]:
     """An :class:`Executor` for ``scheduler`` ('sync': in this process, one task at a time;
     'threads': in this process, ``threads`` tasks at a time; 'local' or tcp://HOST:PORT),
@@ -514,14 +516,15 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     # PU-Net 176 task-s with it, 88 without)
     with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ(),
                           "distributed.worker.profile.enabled": False}):
-        # the workers' scratch space lives in the tile store, so it goes when the store does. No
+        # the workers' scratch space lives in a local tile store, so it goes when the store does
+        # (beside a store at a URL: Dask's own temporary directory). No
         # dashboard; the scheduler's HTTP routes (health, metrics) on a free loopback port, not
         # 8787: a second run or a user's own cluster holds that one
         with _workers_deaf_to_ctrl_c():
             cluster = LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                                    memory_limit=memory_limit, dashboard_address=None, silence_logs=logging.CRITICAL,
                                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                                   local_directory=str(store / "dask-worker-space"))
+                                   local_directory=str(store.local / "dask-worker-space") if store.local else None)
         try:
             with Client(cluster, set_as_default=False) as client:
                 client.register_plugin(WorkerSetup())

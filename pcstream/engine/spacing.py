@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
-from pathlib import Path
+
 import numpy as np
 import zarr
 from scipy.spatial import cKDTree
@@ -28,15 +28,16 @@ from pcstream.denoising.tpdn import distinct_rows, spacing_over_range
 from pcstream.engine.plan import TaskSpec
 from pcstream.engine.schedule import TaskMapper
 from pcstream.engine.tasks import TaskConfig, eligible, load_task
+from pcstream.tiling.location import Location
 
 __all__ = ["nearest_distances", "spacing_task", "reference_spacing", "dataset_spacing", "BINS_PER_OCTAVE"]
 
 BINS_PER_OCTAVE = 4096  # a bin spans a ratio of 1.00017: the middle bins hold few values
 
 
-def _file(cfg: TaskConfig, spec: TaskSpec, angular: bool) -> Path:
+def _file(cfg: TaskConfig, spec: TaskSpec, angular: bool) -> Location:
     kind = "angular" if angular else "metric"
-    return Path(cfg.store) / "spacing" / f"{kind}-tile-{spec.tile:06d}-part-{spec.part:03d}.npy"
+    return Location(cfg.store) / "spacing" / f"{kind}-tile-{spec.tile:06d}-part-{spec.part:03d}.npy"
 
 
 def _bins(dist: np.ndarray) -> np.ndarray:
@@ -65,8 +66,8 @@ def spacing_task(cfg: TaskConfig, angular: bool, spec: TaskSpec) -> tuple[np.nda
     sensor = np.asarray(cfg.sensor, np.float64) - origin if angular and cfg.sensor is not None else None
     dist = nearest_distances(points.local[rows], points.core[rows], sensor)
     path = _file(cfg, spec, angular)
-    path.parent.mkdir(exist_ok=True)
-    np.save(path, dist)
+    path.parent.makedirs()
+    path.save_array(dist)
     bins, counts = np.unique(_bins(dist), return_counts=True)
     return bins, counts
 
@@ -89,8 +90,7 @@ def reference_spacing(ex: TaskMapper, cfg: TaskConfig, tasks: Sequence[TaskSpec]
     cumulative = np.cumsum([merged[b] for b in order])
     wanted = {order[int(np.searchsorted(cumulative, r, side="right"))] for r in ranks}
     below = int(sum(merged[b] for b in order if b < min(wanted)))
-    values = np.sort(np.concatenate([_in_bins(np.load(_file(cfg, t, angular), allow_pickle=False), wanted)
-                                     for t in tasks]))
+    values = np.sort(np.concatenate([_in_bins(_file(cfg, t, angular).load_array(), wanted) for t in tasks]))
     return float(np.mean([values[r - below] for r in ranks]))
 
 
@@ -104,7 +104,7 @@ def dataset_spacing(ex: TaskMapper, cfg: TaskConfig, tasks: Sequence[TaskSpec], 
     sample, when there is nothing to measure) and, with a sensor, the angular spacing (None
     when there is nothing to measure), each measured once per tile store (kept in its attrs
     for resumes)."""
-    group = zarr.open_group(cfg.store, mode="r+")
+    group = zarr.open_group(Location(cfg.store).zarr_store(read_only=False), mode="r+")
     if "reference_spacing" not in group.attrs:
         group.attrs["reference_spacing"] = reference_spacing(ex, cfg, tasks, key) or cfg.spacing
     if cfg.sensor is not None and "angular_spacing" not in group.attrs:

@@ -4,17 +4,20 @@ A run writes its output (a file, or a directory with ``split_by_source``), the s
 the report, the explanations (a directory) and the tile store. Each is refused up front,
 naming the path, when it could not be written at the end: it is one of the inputs, an
 existing directory where a file goes (or a file where a directory goes), under a
-directory that does not exist, or in a directory this process cannot write.
+directory that does not exist, or in a directory this process cannot write. A tile store
+at a URL is checked by writing, reading back and removing a probe object beside it.
 """
 from __future__ import annotations
 
 import os
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
 from pcstream.engine.options import RunOptions
 from pcstream.errors import InputError
 from pcstream.files import check_output_file, check_parent, refuse_input
+from pcstream.tiling.location import Location
 
 __all__ = ["check_targets"]
 
@@ -29,7 +32,24 @@ def _directory_target(path: Path, what: str) -> None:
         raise InputError(f"{path}: cannot write the {what} in {ancestor} (permission denied)")
 
 
-def check_targets(opts: RunOptions, dst: Path, store: Path, inputs: Sequence[str]) -> None:
+def _url_target(store: Location) -> None:
+    """:class:`InputError` unless this process can write, read back and delete an object
+    beside the tile store at a URL."""
+    probe = store.parent / f".pcstream-probe-{uuid.uuid4().hex}"
+    try:
+        probe.write_bytes(b"pcstream")
+        seen = probe.read_bytes() == b"pcstream"
+        probe.remove()
+    except ImportError as error:  # fsspec names the package its protocol needs
+        raise InputError(f"{store}: the tile store's URL needs a filesystem package: {error}") from None
+    except (OSError, ValueError) as error:
+        raise InputError(f"{store}: cannot write the tile store there ({type(error).__name__}: {error}); "
+                         "check the URL and its credentials (fsspec's configuration)") from None
+    if not seen:
+        raise InputError(f"{store}: an object written beside the tile store read back different")
+
+
+def check_targets(opts: RunOptions, dst: Path, store: Location, inputs: Sequence[str]) -> None:
     """:class:`InputError` naming the first path the run could not write (see the module doc)."""
     if opts.split_by_source:
         _directory_target(dst, "output (--split-by-source)")
@@ -42,7 +62,10 @@ def check_targets(opts: RunOptions, dst: Path, store: Path, inputs: Sequence[str
             check_output_file(Path(side), what, inputs)
     if opts.explain is not None:
         _directory_target(Path(opts.explain), "explanations (--explain)")
-    refuse_input(store, "tile store", inputs)
-    if store.exists() and not store.is_dir():
+    if store.local is None:
+        _url_target(store)
+        return
+    refuse_input(store.local, "tile store", inputs)
+    if store.local.exists() and not store.local.is_dir():
         raise InputError(f"{store}: is a file; the tile store is a directory: choose another (--tile-store)")
-    check_parent(store, "tile store")
+    check_parent(store.local, "tile store")

@@ -302,10 +302,10 @@ def partial_task(cfg: TaskConfig, stage_index: int, spec: TaskSpec) -> tuple[Any
 
 def run_task(cfg: TaskConfig, spec: TaskSpec) -> dict[str, Any]:
     """Process one task and write its result (skipped when its marker exists); its info."""
-    done = read_marker(Path(cfg.store), spec.tile, spec.part)
+    done = read_marker(cfg.store, spec.tile, spec.part)
     if done is not None:
         return {**done, "skipped": True}
-    mark_started(Path(cfg.store), spec.tile, spec.part, cfg.run)
+    mark_started(cfg.store, spec.tile, spec.part, cfg.run)
     store, points, origin, owns = load_task(cfg, spec)
     log: list[dict[str, Any]] = []
     scored: list[np.ndarray] | None = [] if cfg.scores else None

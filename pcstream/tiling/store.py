@@ -21,6 +21,9 @@ Layout of the store directory (a Zarr v3 group)::
                            directory holding it is ever removed, and then only the entries
                            above (and the engine's carry/, spacing/ and dask-worker-space/)
 
+The store may be a local directory or a prefix at an fsspec URL (:mod:`pcstream.tiling.location`);
+only the spill file is always local.
+
 The store is built by an external sort in two sequential passes. Pass 1 packs each read
 chunk (owners plus halo copies) into records, sorts them by tile and appends them to one
 spill file as a single write (in a background thread, while the next chunk is sorted), noting
@@ -35,7 +38,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -49,6 +51,7 @@ import zarr
 from pcstream._typing import BoolArray, FloatArray, IntArray
 from pcstream.io.points import CloudHeader, Columns, PointChunk
 from pcstream.tiling.boxes import Tiling, tiling_from_dict
+from pcstream.tiling.location import Location, as_location
 
 if TYPE_CHECKING:
     from pcstream.io.las_points import RecordDecoder
@@ -132,23 +135,24 @@ def las_packing(headers: Sequence[CloudHeader], dims: dict[str, np.dtype]) -> di
 class TileStore:
     """An opened, fully tiled store (read side, used by tasks and the stitcher)."""
 
-    path: Path
+    path: Location
     grid: Tiling
     offsets: IntArray
     names: tuple[str, ...]
     attrs: dict[str, Any]
 
     @staticmethod
-    def open(path: str | os.PathLike[str]) -> "TileStore":
-        group = zarr.open_group(str(path), mode="r")
+    def open(path: Location | str | os.PathLike[str]) -> "TileStore":
+        where = as_location(path)
+        group = zarr.open_group(where.zarr_store(read_only=True), mode="r")
         attrs = _attrs(group)
         offsets = np.asarray(_array(group, "index/offsets")[:], dtype=np.int64)
-        return TileStore(Path(path), tiling_from_dict(attrs["grid"]), offsets, tuple(c[0] for c in attrs["columns"]),
+        return TileStore(where, tiling_from_dict(attrs["grid"]), offsets, tuple(c[0] for c in attrs["columns"]),
                          attrs)
 
     def load(self, tile: int) -> TileData:
         """All rows (core and halo) of ``tile``."""
-        group = zarr.open_group(str(self.path), mode="r")
+        group = zarr.open_group(self.path.zarr_store(read_only=True), mode="r")
         a, b = int(self.offsets[tile]), int(self.offsets[tile + 1])
         packing = self.attrs.get("packing")
         dtype = _record_dtype(self.attrs["columns"], packing)
@@ -185,57 +189,56 @@ class TileStore:
         return xyz, attrs
 
 
-def is_store(path: Path) -> bool:
+def is_store(path: Location | str | os.PathLike[str]) -> bool:
     """Whether ``path`` is a directory holding a tile store's marker."""
-    return (path / STORE_MARKER).is_file()
+    return (as_location(path) / STORE_MARKER).is_file()
 
 
-def is_tiled(path: Path) -> bool:
+def is_tiled(path: Location | str | os.PathLike[str]) -> bool:
     """Whether the store at ``path`` holds every point (its tiling pass finished)."""
     try:
-        return bool(zarr.open_group(str(path), mode="r").attrs.get("tiled"))
+        return bool(zarr.open_group(as_location(path).zarr_store(read_only=True), mode="r").attrs.get("tiled"))
     except (OSError, ValueError, KeyError):
         return False
 
 
-def strangers(path: Path) -> list[str]:
+def strangers(path: Location | str | os.PathLike[str]) -> list[str]:
     """The names in the directory ``path`` that no tile store holds (:data:`STORE_ENTRIES`)."""
-    return sorted(e.name for e in os.scandir(path) if e.name not in STORE_ENTRIES)
+    return [name for name in as_location(path).names() if name not in STORE_ENTRIES]
 
 
-def remove_store(path: Path) -> list[str]:
+def remove_store(path: Location | str | os.PathLike[str]) -> list[str]:
     """Delete the tile store at ``path``: only the entries a store holds (:data:`STORE_ENTRIES`),
     then the directory once empty. Returns the names of what else was there, kept (with the
     directory and its marker). ``ValueError`` when ``path`` holds no store marker: nothing is deleted."""
-    if not is_store(path):
-        raise ValueError(f"{path}: not a pcstream tile store (no {STORE_MARKER}): nothing removed")
-    kept = strangers(path)
-    for entry in os.scandir(path):
-        if entry.name in kept or entry.name == STORE_MARKER:
-            continue
-        if entry.is_dir(follow_symlinks=False):
-            shutil.rmtree(entry.path)
-        else:
-            os.unlink(entry.path)
+    where = as_location(path)
+    if not is_store(where):
+        raise ValueError(f"{where}: not a pcstream tile store (no {STORE_MARKER}): nothing removed")
+    kept = strangers(where)
+    for name in where.names():
+        if name not in kept and name != STORE_MARKER:
+            (where / name).remove()
     if not kept:
-        (path / STORE_MARKER).unlink()
-        path.rmdir()
+        (where / STORE_MARKER).remove()
+        if where.local is not None:
+            where.local.rmdir()
     return kept
 
 
-def create_store(path: Path, *, grid: Tiling, dims: dict[str, np.dtype], attrs: dict[str, Any],
-                 packing: dict[str, Any] | None = None) -> None:
+def create_store(path: Location | str | os.PathLike[str], *, grid: Tiling, dims: dict[str, np.dtype],
+                 attrs: dict[str, Any], packing: dict[str, Any] | None = None) -> None:
     """Create an empty store at ``path`` (an old store there is removed first; an empty
     directory is used) recording ``grid``, columns, ``attrs`` and the rows' ``packing`` (see
     :func:`las_packing`; None: decoded columns). ``ValueError`` when ``path`` holds other files."""
-    if is_store(path):
-        remove_store(path)
-    if path.exists() and (not path.is_dir() or any(os.scandir(path))):
-        raise ValueError(f"{path}: exists and is not an empty directory or a pcstream tile store")
-    path.mkdir(exist_ok=True)
-    (path / STORE_MARKER).write_text(json.dumps({"pcstream_tile_store": 1}) + "\n")
+    where = as_location(path)
+    if is_store(where):
+        remove_store(where)
+    if (where.local is not None and where.local.exists() and not where.local.is_dir()) or where.names():
+        raise ValueError(f"{where}: exists and is not an empty directory or a pcstream tile store")
+    where.makedirs()
+    (where / STORE_MARKER).write_bytes(json.dumps({"pcstream_tile_store": 1}).encode() + b"\n")
     # mode "a" creates the group in the empty directory (mode "w" would clear whatever is there)
-    zarr.open_group(str(path), mode="a",  # the attributes in one write of zarr.json, not one per key
+    zarr.open_group(where.zarr_store(read_only=False), mode="a",  # the attributes in one write of zarr.json
                     attributes={**attrs, "grid": grid.as_dict(), "columns": _columns(dims), "packing": packing,
                                 "tiled": False})
 
@@ -306,20 +309,39 @@ def _sorted_records(grid: Tiling, chunk: PointChunk, source: int, first: int, dt
     return rec, np.bincount(tiles, minlength=grid.count), np.bincount(owner, minlength=grid.count)
 
 
-def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]], *,
-                 on_points: Callable[[int], None] = lambda n: None, slab_bytes: int = SLAB_BYTES) -> IntArray:
+def write_points(path: Location | str | os.PathLike[str], sources: Iterable[tuple[int, Iterator[PointChunk]]], *,
+                 spill: Path | None = None, on_points: Callable[[int], None] = lambda n: None,
+                 slab_bytes: int = SLAB_BYTES) -> IntArray:
     """Fill the store at ``path`` from ``sources`` ((file number, chunk iterator) pairs).
 
     Returns the (T,) int64 owned point count per tile. Marks the store tiled when done.
-    ``slab_bytes``: pass 2's write buffer (tests make it tiny to cross slab boundaries).
+    ``spill``: the local file of pass 1 (default: ``spill.bin`` in a local store; a store at
+    a URL must be given one), removed at the end. ``slab_bytes``: pass 2's write buffer
+    (tests make it tiny to cross slab boundaries).
     """
-    group = zarr.open_group(str(path), mode="r+")
+    where = as_location(path)
+    if spill is None:
+        if where.local is None:
+            raise ValueError(f"{where}: a tile store at a URL needs a local spill file (spill=...)")
+        spill = where.local / "spill.bin"
+    group = zarr.open_group(where.zarr_store(read_only=False), mode="r+")
     attrs = _attrs(group)
     tgrid = tiling_from_dict(attrs["grid"])
     names = [c[0] for c in attrs["columns"]]
     packing = attrs.get("packing")
     dtype = _record_dtype(attrs["columns"], packing)
-    spill = path / "spill.bin"
+    try:
+        owned = _spill_and_sort(group, sources, spill, tgrid, dtype, names, packing, on_points, slab_bytes)
+    finally:
+        spill.unlink(missing_ok=True)
+    group.attrs["tiled"] = True
+    return owned
+
+
+def _spill_and_sort(group: zarr.Group, sources: Iterable[tuple[int, Iterator[PointChunk]]], spill: Path,
+                    tgrid: Tiling, dtype: np.dtype, names: list[str], packing: dict[str, Any] | None,
+                    on_points: Callable[[int], None], slab_bytes: int) -> IntArray:
+    """Passes 1 and 2 into ``group``; the (T,) int64 owned point count per tile."""
     rows = np.zeros(tgrid.count, np.int64)
     owned = np.zeros(tgrid.count, np.int64)
     runs = _Runs()
@@ -340,8 +362,6 @@ def write_points(path: Path, sources: Iterable[tuple[int, Iterator[PointChunk]]]
                 on_points(len(chunk))
         written.result()
     _write_sorted(spill, group, rows, runs, dtype.itemsize, slab_bytes)
-    group.attrs["tiled"] = True
-    spill.unlink()
     return owned
 
 
@@ -407,11 +427,11 @@ def prefetched(items: Iterable[_Item], *, decode: bool = True) -> Iterator[_Item
 
 # --- per-tile results -------------------------------------------------------------------
 
-def _tile_dir(path: Path, tile: int) -> Path:
+def _tile_dir(path: Location, tile: int) -> Location:
     return path / "results" / f"tile-{tile:06d}"
 
 
-def _marker(path: Path, tile: int, part: int) -> Path:
+def _marker(path: Location, tile: int, part: int) -> Location:
     return _tile_dir(path, tile) / f"part-{part:03d}.done.json"
 
 
@@ -421,57 +441,54 @@ def _result_dtype(data: TileData) -> np.dtype:
     return np.dtype(fields)
 
 
-def write_result(path: Path, tile: int, part: int, data: TileData, info: dict[str, Any], *,
-                 extra: dict[str, np.ndarray] | None = None) -> str:
+def write_result(path: Location | str | os.PathLike[str], tile: int, part: int, data: TileData,
+                 info: dict[str, Any], *, extra: dict[str, np.ndarray] | None = None) -> str:
     """Write a task's result under a fresh attempt key, then its completion marker (last).
 
     The result is one ``.npy`` file of records (xyz, source, index, attributes); each
     ``extra`` array goes beside it as ``<attempt>.<name>.npy`` (see :func:`read_extra`).
     Returns the attempt key. A concurrent attempt of the same task writes its own key; the
-    marker (an atomic rename) names whichever finished last, both being complete.
+    marker (written atomically) names whichever finished last, both being complete.
     """
     attempt = f"part-{part:03d}-attempt-{uuid.uuid4().hex}.npy"
-    directory = _tile_dir(path, tile)
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = _tile_dir(as_location(path), tile)
+    directory.makedirs()
     for name, values in (extra or {}).items():
-        np.save(directory / f"{attempt[:-4]}.{name}.npy", values)
+        (directory / f"{attempt[:-4]}.{name}.npy").save_array(values)
     rec = np.empty(len(data.xyz), _result_dtype(data))
     rec["xyz"], rec["source"], rec["index"] = data.xyz, data.source, data.source_index
     for i, values in enumerate(data.attrs.values()):
         rec[f"c{i:03d}"] = values
-    with open(directory / attempt, "wb") as fh:
-        np.save(fh, rec)
-    marker = _marker(path, tile, part)
-    tmp = marker.with_name(f".{marker.name}.{attempt}")
-    tmp.write_text(json.dumps({**info, "attempt": attempt, "points": len(rec)}))
-    os.replace(tmp, marker)
+    (directory / attempt).save_array(rec)
+    _marker(as_location(path), tile, part).write_bytes(json.dumps({**info, "attempt": attempt,
+                                                                   "points": len(rec)}).encode())
     return attempt
 
 
-def stored_bytes(path: Path) -> int:
+def stored_bytes(path: Location | str | os.PathLike[str]) -> int:
     """Bytes of the files under the tile store ``path``."""
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return as_location(path).size()
 
 
-def mark_started(path: Path, tile: int, part: int, run: str) -> None:
+def mark_started(path: Location | str | os.PathLike[str], tile: int, part: int, run: str) -> None:
     """Record that run ``run`` started (tile, part): an empty ``part-PPP.started-RUN-ID``
     file per attempt, so that attempts which never finished (a lost worker) are counted."""
-    directory = _tile_dir(path, tile)
-    directory.mkdir(parents=True, exist_ok=True)
+    directory = _tile_dir(as_location(path), tile)
+    directory.makedirs()
     (directory / f"part-{part:03d}.started-{run}-{uuid.uuid4().hex[:8]}").touch()
 
 
-def count_started(path: Path, run: str) -> int:
+def count_started(path: Location | str | os.PathLike[str], run: str) -> int:
     """How many task attempts run ``run`` started (see :func:`mark_started`)."""
-    return sum(1 for _ in path.glob(f"results/tile-*/part-*.started-{run}-*"))
+    return len(as_location(path).glob(f"results/tile-*/part-*.started-{run}-*"))
 
 
-def read_marker(path: Path, tile: int, part: int) -> dict[str, Any] | None:
+def read_marker(path: Location | str | os.PathLike[str], tile: int, part: int) -> dict[str, Any] | None:
     """The completion marker of (tile, part), or None when the task is not done."""
-    marker = _marker(path, tile, part)
-    if not marker.exists():
+    try:
+        info: dict[str, Any] = json.loads(_marker(as_location(path), tile, part).read_bytes())
+    except FileNotFoundError:
         return None
-    info: dict[str, Any] = json.loads(marker.read_text())
     return info
 
 
@@ -480,7 +497,7 @@ def read_result(store: TileStore, tile: int, part: int) -> TileData:
     info = read_marker(store.path, tile, part)
     if info is None:
         raise KeyError(f"tile {tile} part {part} has no completion marker")
-    rec = np.load(_tile_dir(store.path, tile) / info["attempt"], allow_pickle=False)
+    rec = (_tile_dir(store.path, tile) / info["attempt"]).load_array()
     attrs = {name: rec[f"c{i:03d}"] for i, name in enumerate(store.names)}
     return TileData(rec["xyz"], attrs, np.zeros(len(rec), bool), rec["source"], rec["index"])
 
@@ -490,4 +507,4 @@ def read_extra(store: TileStore, tile: int, part: int, name: str) -> np.ndarray:
     info = read_marker(store.path, tile, part)
     if info is None:
         raise KeyError(f"tile {tile} part {part} has no completion marker")
-    return np.load(_tile_dir(store.path, tile) / f"{info['attempt'][:-4]}.{name}.npy", allow_pickle=False)
+    return (_tile_dir(store.path, tile) / f"{info['attempt'][:-4]}.{name}.npy").load_array()

@@ -122,6 +122,7 @@ def test_cached_training_patches_and_tile_results_are_read_without_pickles(adver
                                                                             tmp_path: Path) -> None:
     import hashlib
 
+    from pcstream.tiling.location import Location
     from pcstream.tiling.store import TileStore, read_result
     from pcstream.upsampling.data import load_or_build
 
@@ -135,7 +136,7 @@ def test_cached_training_patches_and_tile_results_are_read_without_pickles(adver
     result.mkdir(parents=True)
     np.save(result / "part-000-attempt-x.npy", np.array([payload], dtype=object), allow_pickle=True)
     (result / "part-000.done.json").write_text(json.dumps({"attempt": "part-000-attempt-x.npy"}))
-    store = TileStore(tmp_path / "store", None, np.zeros(2, np.int64), (), {})  # type: ignore[arg-type]
+    store = TileStore(Location(tmp_path / "store"), None, np.zeros(2, np.int64), (), {})  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="allow_pickle"):
         read_result(store, 0, 0)
     assert not (tmp_path / adversarial.PAYLOAD_MARK).exists()
