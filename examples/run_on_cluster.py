@@ -1,5 +1,7 @@
 """Run the engine on a Dask cluster: here a LocalCluster started by this script; on a real
-cluster pass the address of its scheduler instead (its workers must see the output folder).
+cluster pass the address of its scheduler instead (workers started with ``pcstream worker
+tcp://HOST:PORT``, seeing the output folder or given ``tile_store="s3://..."``; see
+docs/cluster.md).
 
     python examples/run_on_cluster.py ../shared/data/las/autzen_trim.laz out.laz [--workers 2]
 """

@@ -167,6 +167,18 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
     train.option("-v", "--verbose", action="count", default=0, help="more log output")
     train.option("--log-file", help="also write the log to this file")
     parsers["train"] = train
+
+    worker = sub.add_parser("worker", help="start a Dask worker with pcstream's settings (dask worker, tuned)",
+                            description="Start 'dask worker SCHEDULER [OPTIONS]' in this environment with the "
+                                        "settings of pcstream's own LocalCluster workers: no spilling or pausing "
+                                        "(the tasks keep their data in the tile store), no statistical profiler, one "
+                                        "malloc arena. Variables already set in the environment win.")
+    worker.add_argument("scheduler", help="the scheduler's address, tcp://HOST:PORT")
+    worker.add_argument("dask_options", nargs=argparse.REMAINDER,
+                        help="options passed on to dask worker (--nthreads, --memory-limit, --resources GPU=1, ...)")
+    worker.option("-q", "--quiet", action="store_true", default=False, help="no line before the worker starts")
+    worker.option("-v", "--verbose", action="count", default=0, help=argparse.SUPPRESS)
+    parsers["worker"] = worker
     return top, parsers
 
 
@@ -503,9 +515,22 @@ def _cmd_train(config: dict[str, Any]) -> int:
     return 0
 
 
+def _cmd_worker(config: dict[str, Any]) -> int:
+    from pcstream.engine.options import SCHEDULER_ADDRESS
+    from pcstream.engine.schedule import worker_config_environ
+
+    scheduler = config["scheduler"]
+    if not SCHEDULER_ADDRESS.fullmatch(scheduler):
+        raise InputError(f"scheduler: expected tcp://HOST:PORT, got {scheduler!r}")
+    settings = worker_config_environ()
+    log.info("dask worker %s with %s", scheduler, " ".join(f"{k}={v}" for k, v in settings.items() if k not in os.environ))
+    command = [sys.executable, "-m", "distributed.cli.dask_worker", scheduler, *config.get("dask_options", [])]
+    os.execve(sys.executable, command, {**settings, **os.environ})  # the user's own variables win
+
+
 HANDLERS: dict[str, Handler] = {"eval": _cmd_eval, "mesh": _cmd_mesh, "train": _cmd_train, "info": _cmd_info,
                                 "convert": _cmd_convert, "run": _cmd_run, "denoise": _cmd_denoise,
-                                "upsample": _cmd_upsample, "stages": _cmd_stages}
+                                "upsample": _cmd_upsample, "stages": _cmd_stages, "worker": _cmd_worker}
 
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)

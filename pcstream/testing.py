@@ -103,20 +103,21 @@ def free_port() -> int:
 
 
 @contextmanager
-def dask_cluster(directory: Path, *worker_flags: str, workers: int = 2,
-                 cwd: Path | None = None) -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
+def dask_cluster(directory: Path, *worker_flags: str, workers: int = 2, cwd: Path | None = None,
+                 tuned: bool = False) -> Iterator[tuple[str, list[subprocess.Popen[bytes]]]]:
     """A ``dask scheduler`` and ``workers`` one-thread ``dask worker`` processes on 127.0.0.1
-    (``worker_flags`` added to each; ``cwd``: the workers' working directory; their logs in
-    ``directory/dask.log``): (address, [scheduler, worker, ...]); all stopped on exit, those a
-    caller killed already included."""
+    (``tuned``: started by ``pcstream worker``; ``worker_flags`` added to each; ``cwd``: the
+    workers' working directory; their logs in ``directory/dask.log``): (address, [scheduler,
+    worker, ...]); all stopped on exit, those a caller killed already included."""
     dask = Path(sys.executable).with_name("dask")
+    worker = [sys.executable, "-m", "pcstream", "worker", "-q"] if tuned else [str(dask), "worker"]
     address = f"tcp://127.0.0.1:{free_port()}"
     with open(directory / "dask.log", "w") as logs:
         procs = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port", address.rsplit(":", 1)[1],
                                    "--no-dashboard"], stdout=logs, stderr=logs)]
         try:
             time.sleep(1.5)
-            procs += [subprocess.Popen([str(dask), "worker", address, "--nthreads", "1", "--no-dashboard",
+            procs += [subprocess.Popen([*worker, address, "--nthreads", "1", "--no-dashboard",
                                         "--local-directory", str(directory / f"w{i}"), *worker_flags],
                                        stdout=logs, stderr=logs, cwd=cwd)
                       for i in range(workers)]

@@ -298,6 +298,20 @@ def test_workers_too_small_for_one_tile_are_refused_in_one_line(tmp_path: Path, 
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("pause, fill", [(0.8, 0.70), (0.5, 0.40), (False, 0.85)])
+def test_tasks_are_sized_below_the_workers_pause_threshold(tmp_path: Path, pause: object, fill: float) -> None:
+    import dask
+
+    from pcstream.engine.schedule import remote_shape
+    from pcstream.tiling.location import Location
+
+    with dask.config.set({"distributed.worker.memory.pause": pause}):  # the in-process workers' config
+        for client in _cluster_client("1GiB"):
+            shape = remote_shape("", Location(tmp_path / "store"), client)
+    assert (shape.workers, shape.threads, shape.memory_limit) == (2, 1, 2**30)
+    assert shape.fill == pytest.approx(fill)  # 10 % below the pause, as below the nanny's kill at 95 %
+
+
 def test_worker_limits_above_the_budget_are_warned_and_shown_in_the_plan(tmp_path: Path, shared) -> None:
     import logging
 
@@ -383,6 +397,31 @@ def test_workers_and_threads_choose_who_runs_the_tasks_not_the_tiles(tmp_path: P
         outputs[str(shape)] = (out.read_bytes(), report["tiles"]["tasks"])
     assert len({data for data, _ in outputs.values()}) == 1
     assert len({tasks for _, tasks in outputs.values()}) == 1
+
+
+def _worker_settings() -> dict[str, object]:
+    import dask
+
+    return {"pause": dask.config.get("distributed.worker.memory.pause"),
+            "spill": dask.config.get("distributed.worker.memory.spill"),
+            "profiler": dask.config.get("distributed.worker.profile.enabled"),
+            "arenas": os.environ.get("MALLOC_ARENA_MAX"), "trim": os.environ.get("MALLOC_TRIM_THRESHOLD_")}
+
+
+def test_pcstream_worker_starts_a_dask_worker_with_the_local_clusters_settings(tmp_path: Path, shared) -> None:
+    from distributed import Client
+
+    src = shared("las", "autzen_trim.laz")
+    with start_cluster(tmp_path, "--memory-limit", "1GiB", tuned=True) as (address, _):
+        with Client(address, timeout="20s", set_as_default=False) as client:
+            settings = client.run(_worker_settings)
+            limits = {w["memory_limit"] for w in client.scheduler_info(n_workers=-1)["workers"].values()}
+        report = run(src, tmp_path / "remote.laz", scheduler=address, memory="2GiB", **COMMON)
+    assert len(settings) == 2 and limits == {2**30}  # the dask worker options passed on
+    assert all(s == {"pause": False, "spill": False, "profiler": False, "arenas": "1", "trim": None}
+               for s in settings.values()), settings
+    assert report["tiles"]["tasks"] >= 8
+    assert (tmp_path / "remote.laz").read_bytes() == _sync_output(src, tmp_path / "sync.laz")
 
 
 def test_denoise_writes_the_same_bytes_on_sync_a_local_cluster_and_a_remote_one(tmp_path: Path, shared,

@@ -24,9 +24,10 @@ from pcstream.errors import InputError
 from pcstream.stages import get_stage, stage_names
 
 __all__ = ["RunOptions", "NOISE_ACTIONS", "THRESHOLD_SCOPES", "option_fields", "option_types", "conform",
-           "schema_message", "is_list_hint"]
+           "schema_message", "is_list_hint", "SCHEDULER_ADDRESS"]
 
 NOISE_ACTIONS = ("drop", "classify", "withhold")
+SCHEDULER_ADDRESS = re.compile(r"tcp://[^:/]+:\d+")  # a running Dask scheduler
 THRESHOLD_SCOPES = ("global", "tile")
 
 
@@ -148,7 +149,7 @@ class RunOptions:
                 raise InputError(f"{name}: expected a positive integer, got {value!r}")
         if not is_whole(self.chunk_points) or self.chunk_points < 1:
             raise InputError(f"chunk_points: expected a positive integer, got {self.chunk_points!r}")
-        if self.scheduler not in ("local", "sync") and not re.fullmatch(r"tcp://[^:/]+:\d+", self.scheduler):
+        if self.scheduler not in ("local", "sync") and not SCHEDULER_ADDRESS.fullmatch(self.scheduler):
             raise InputError(f"scheduler: expected 'local', 'sync' or tcp://HOST:PORT, got {self.scheduler!r}")
         if self.noise_action not in NOISE_ACTIONS:
             raise InputError(f"noise_action: expected one of {', '.join(NOISE_ACTIONS)}, got {self.noise_action!r}")

@@ -46,7 +46,7 @@ from pcstream.tiling.store import SLAB_BYTES, prefetched
 
 log = logging.getLogger("pcstream")
 
-__all__ = ["Survey", "Plan", "TaskSpec", "survey", "make_plan", "MIB"]
+__all__ = ["Survey", "Plan", "TaskSpec", "ClusterShape", "survey", "make_plan", "MIB"]
 
 MIB = 2**20
 HALO_ADVICE = 2.0  # past this many halo rows per owned point, the plan says that memory is short
@@ -104,6 +104,17 @@ class Survey:
     def row_bytes(self) -> int:
         """Bytes of one stored row: xyz, every attribute, halo flag, source, index."""
         return 24 + sum(np.dtype(dt).itemsize for dt in self.dims.values()) + 11
+
+
+class ClusterShape(NamedTuple):
+    """What the planner needs of a running cluster's workers: the smallest worker's threads,
+    memory limit (bytes, 0: none) and ``fill``, the fraction of that limit its tasks may fill
+    (:data:`SAFETY`, less where the workers pause before the nanny's kill)."""
+
+    workers: int
+    threads: int
+    memory_limit: int
+    fill: float = SAFETY
 
 
 class TaskSpec(NamedTuple):
@@ -328,7 +339,7 @@ def _configs(cores: int, workers: int | None, threads: int | None) -> list[tuple
 
 
 def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | None = None,
-              cluster: tuple[int, int, int] | None = None) -> Plan:
+              cluster: ClusterShape | None = None) -> Plan:
     """Plan a run of ``stages`` over the surveyed inputs under ``options.memory``.
 
     The counting pass fills a fine histogram (a ``HIST_CELLS`` cubic grid, or with
@@ -338,9 +349,8 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     threads) are then chosen together by :func:`pcstream.engine.tilesize.choose`: the least
     estimated makespan whose largest tile, halo rows included, fits a task's memory.
 
-    cluster: (workers, threads, memory limit per worker or 0) of a remote cluster: its
-    processes are not ours to size, but each task must fit its worker's limit as well as
-    the budget (a warning when the workers' limits add up to more than the budget).
+    cluster: the shape of a remote cluster: its processes are not ours to size, but each
+    task must fit its worker's limit (the part of it ``cluster.fill`` says) as well as the budget (a warning when the workers' limits add up to more than the budget).
     Reads the inputs once to count points per fine grid cell. Raises :class:`InputError`
     when the budget cannot hold one minimal tile.
     """
@@ -370,7 +380,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     # a LocalCluster of --workers and --threads, a remote cluster), so that every scheduler
     # writes the same bytes; the config that runs them must then fit its largest task (else
     # the tiles are re-chosen).
-    worker_limit = cluster[2] if cluster else 0
+    worker_limit, fill = (cluster.memory_limit, cluster.fill) if cluster else (0, SAFETY)
     default_configs = _configs(cores, None, None)
     if cuda_devices(stages, options.stage_options):
         # one process holds the GPU, its tasks taking turns on it (not a model per worker process)
@@ -379,11 +389,11 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
     local_configs = (default_configs if options.workers is None and options.threads is None
                      else _configs(cores, options.workers, options.threads))
     if cluster:
-        configs = [cluster[:2]]
-        if worker_limit and cluster[0] * worker_limit > budget:
+        configs = [(cluster.workers, cluster.threads)]
+        if worker_limit and cluster.workers * worker_limit > budget:
             log.warning("memory: the cluster's %d workers may use %s MiB each, %s MiB in all, more than --memory %s: "
-                        "tasks are sized to the budget, which the workers' own limits do not enforce", cluster[0],
-                        f"{worker_limit // MIB:,}", f"{cluster[0] * worker_limit // MIB:,}", options.memory)
+                        "tasks are sized to the budget, which the workers' own limits do not enforce", cluster.workers,
+                        f"{worker_limit // MIB:,}", f"{cluster.workers * worker_limit // MIB:,}", options.memory)
     elif sync:
         configs = [(0, 1)]
     else:
@@ -406,7 +416,7 @@ def make_plan(sv: Survey, stages: list[Stage], options: Any, *, cores: int | Non
         for w, t in candidates:
             per_task = (free - client_work - fixed(w, remote)) / task_slots(w, t)
             if remote and worker_limit:  # a remote worker's own limit holds its tasks and its fixed cost
-                per_task = min(per_task, (worker_limit * SAFETY - worker_fixed) / t)
+                per_task = min(per_task, (worker_limit * fill - worker_fixed) / t)
             rows_fit = min((per_task - per_thread * task_threads(w, t)) / per_row for per_row, per_thread in costs)
             if rows_fit >= min_rows:
                 out.append((w, t, rows_fit))

@@ -30,13 +30,14 @@ from pcstream import __version__
 from pcstream._children import stop_resource_tracker
 from pcstream.errors import InputError, ProcessingError
 from pcstream.extras import cuda_problem
-from pcstream.engine.plan import CLIENT_MIB, MIB, TERMINATE_FRACTION
+from pcstream.engine.plan import CLIENT_MIB, MIB, SAFETY, TERMINATE_FRACTION, ClusterShape
 from pcstream.engine.tasks import vm_hwm, vm_rss
 from pcstream.tiling.location import Location
 
 log = logging.getLogger("pcstream")
 
-__all__ = ["Executor", "TaskMapper", "NoWorkers", "executor", "remote_shape", "worker_environ", "CONNECT_TIMEOUT_S",
+__all__ = ["Executor", "TaskMapper", "NoWorkers", "executor", "remote_shape", "worker_environ", "worker_config",
+           "worker_config_environ", "CONNECT_TIMEOUT_S",
            "check_devices", "task_resources", "in_process_limit", "GPU_RESOURCE"]
 
 CONNECT_TIMEOUT_S = 5
@@ -403,10 +404,10 @@ def user_client(client: Any, opts: Any, *, explicit: bool) -> tuple[Any, Any]:
 
 
 def remote_shape(address: str, store: Location, client: Any = None,
-                 devices: Sequence[str] = ()) -> tuple[int, int, int]:
-    """(workers, threads per worker, memory limit per worker in bytes, 0: none) of the
-    cluster at ``address`` (or of ``client``'s, left open), after checking it can run us
-    (and use the CUDA ``devices``); the smallest worker's figures, which every task must fit."""
+                 devices: Sequence[str] = ()) -> ClusterShape:
+    """The shape of the cluster at ``address`` (or of ``client``'s, left open), after
+    checking it can run us (and use the CUDA ``devices``): the smallest worker's figures,
+    which every task must fit."""
     if client is not None:
         return _check_remote(client, str(client.scheduler.address), store, devices)
     client = _connect(address)
@@ -416,7 +417,16 @@ def remote_shape(address: str, store: Location, client: Any = None,
         client.close()
 
 
-def _check_remote(client: Any, address: str, store: Location, devices: Sequence[str] = ()) -> tuple[int, int, int]:
+def _memory_stop() -> float:
+    """On a worker: the fraction of its memory limit where it stops running tasks, the
+    lower of its pause (when enabled) and its nanny's kill."""
+    import dask
+
+    fractions = [dask.config.get(f"distributed.worker.memory.{key}") for key in ("pause", "terminate")]
+    return min([float(f) for f in fractions if f] or [1.0])
+
+
+def _check_remote(client: Any, address: str, store: Location, devices: Sequence[str] = ()) -> ClusterShape:
     workers = client.scheduler_info(n_workers=-1)["workers"]
     if not workers:
         raise InputError(f"scheduler: {address} has no workers")
@@ -428,12 +438,16 @@ def _check_remote(client: Any, address: str, store: Location, devices: Sequence[
     check_devices(devices, client)
     threads = min(int(w["nthreads"]) for w in workers.values())
     limits = [int(w.get("memory_limit") or 0) for w in workers.values()]
-    return len(workers), threads, min(limits) if all(limits) else 0
+    # the same margin below a worker's stop as below the nanny's kill of our own workers:
+    # plain `dask worker`s pause at 80 % of their limit, and a paused worker may wait for ever
+    stop = min(client.run(_memory_stop).values())
+    fill = min(SAFETY, stop - (TERMINATE_FRACTION - SAFETY))
+    return ClusterShape(len(workers), threads, min(limits) if all(limits) else 0, fill)
 
 
 def worker_environ() -> dict[str, Any]:
-    """The environment the nannies give LocalCluster workers: distributed's default with
-    ``MALLOC_ARENA_MAX=1`` in place of ``MALLOC_TRIM_THRESHOLD_``.
+    """The environment the nannies give pcstream's workers: distributed's default with
+    ``MALLOC_ARENA_MAX=1`` in place of ``MALLOC_TRIM_THRESHOLD_`` (None: unset).
 
     Setting any glibc malloc threshold turns off its adaptive mmap threshold, so every large
     temporary (PU-Net's activations, TPDn's neighbour arrays) is mmapped and page-faulted
@@ -446,8 +460,29 @@ def worker_environ() -> dict[str, Any]:
     import dask
 
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
-    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
-    return {**environ, "MALLOC_ARENA_MAX": 1}
+    return {**environ, "MALLOC_TRIM_THRESHOLD_": None, "MALLOC_ARENA_MAX": 1}
+
+
+def worker_config() -> dict[str, Any]:
+    """The Dask settings of pcstream's workers (a LocalCluster's, and ``pcstream worker``'s).
+
+    No spill, target or pause: a task's results go to the tile store, so there is nothing to
+    spill, and a paused worker would wait for memory that fragmentation never gives back; the
+    nanny's kill at ``TERMINATE_FRACTION`` of the limit is the one memory action. The
+    nannies' environment of :func:`worker_environ`. No statistical profiler: it samples every
+    thread's stack every 10 ms holding the GIL, and PU-Net's inference threads wait on it
+    (extra-byte file, 250 k points, 4 tasks of 2 threads: PU-Net 176 task-s with it, 88 without).
+    """
+    return {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+            "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION,
+            "distributed.nanny.pre-spawn-environ": worker_environ(), "distributed.worker.profile.enabled": False}
+
+
+def worker_config_environ() -> dict[str, str]:
+    """:func:`worker_config` as the ``DASK_...`` environment variables that set it in a
+    ``dask worker`` process (and its nanny's worker)."""
+    return {"DASK_" + key.upper().replace(".", "__").replace("-", "_"): repr(value)
+            for key, value in worker_config().items()}
 
 
 @contextmanager
@@ -509,13 +544,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
 
     from pcstream.engine.worker_plugin import WorkerSetup
 
-    memory = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
-              "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": TERMINATE_FRACTION}
-    # no statistical profiler: it samples every thread's stack every 10 ms holding the GIL, and
-    # PU-Net's inference threads wait on it (extra-byte file, 250 k points, 4 tasks of 2 threads:
-    # PU-Net 176 task-s with it, 88 without)
-    with dask.config.set({**memory, "distributed.nanny.pre-spawn-environ": worker_environ(),
-                          "distributed.worker.profile.enabled": False}):
+    with dask.config.set(worker_config()):
         # the workers' scratch space lives in a local tile store, so it goes when the store does
         # (beside a store at a URL: Dask's own temporary directory). No
         # dashboard; the scheduler's HTTP routes (health, metrics) on a free loopback port, not
