@@ -76,7 +76,7 @@ def _sha(path: Path) -> str:
 
 
 def test_a_location_reads_writes_lists_and_removes_on_s3_as_on_a_local_disk(tmp_path: Path, s3: Location) -> None:
-    for root in (Location(tmp_path / "store"), s3 / "store"):
+    for root in (Location(tmp_path / "data[1]" / "store"), s3 / "store"):  # a name that is not a pattern
         root.makedirs()
         (root / "a").makedirs()
         (root / "a" / "x.bin").write_bytes(b"12345")

@@ -13,6 +13,7 @@ on an object store. Listings are never cached: other processes write the store m
 """
 from __future__ import annotations
 
+import fnmatch
 import functools
 import os
 import re
@@ -146,10 +147,16 @@ class Location:
         return sorted({str(e).rstrip("/").rsplit("/", 1)[-1] for e in entries} - {""})
 
     def glob(self, pattern: str) -> list["Location"]:
-        """The files under this directory matching ``pattern`` (``*`` within a name)."""
+        """The files under this directory whose path below it matches ``pattern`` (fnmatch
+        style, sorted); this directory's own name is never read as a pattern."""
+        if self.local is not None:
+            return [Location(p) for p in sorted(self.local.glob(pattern))]
         root = self.path.rstrip("/")
-        found = self.fs.glob(f"{root}/{pattern}")
-        return [self / str(p)[len(root) + 1:] for p in sorted(found)]
+        try:
+            below = sorted(str(p)[len(root) + 1:] for p in self.fs.find(root))
+        except FileNotFoundError:
+            return []
+        return [self / name for name in below if fnmatch.fnmatchcase(name, pattern)]
 
     def remove(self) -> None:
         """Delete this file, or this directory and everything under it; nothing when absent.
