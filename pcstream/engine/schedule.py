@@ -32,7 +32,7 @@ from pcstream.errors import InputError, ProcessingError
 from pcstream.extras import cuda_problem
 from pcstream.engine.plan import CLIENT_MIB, MIB, SAFETY, TERMINATE_FRACTION, ClusterShape
 from pcstream.engine.tasks import vm_hwm, vm_rss
-from pcstream.tiling.location import Location
+from pcstream.tiling.location import Location, as_location
 
 log = logging.getLogger("pcstream")
 
@@ -514,7 +514,7 @@ def in_process_limit(memory_limit: int, held_before: int) -> int:
 
 @contextmanager
 def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, retries: int,
-             store: Location, client: Any = None, worker_timeout: float = 60.0,
+             store: Location | str | os.PathLike[str], client: Any = None, worker_timeout: float = 60.0,
              held_before: int = 0) -> Iterator[Executor]:
     """An :class:`Executor` for ``scheduler`` ('sync': in this process, one task at a time;
     'threads': in this process, ``threads`` tasks at a time; 'local' or tcp://HOST:PORT),
@@ -524,6 +524,7 @@ def executor(scheduler: str, *, workers: int, threads: int, memory_limit: int, r
     Leaving the block (also by KeyboardInterrupt) closes the client and stops every worker
     process this call started.
     """
+    store = as_location(store)
     if client is not None:  # checked by remote_shape when the run was planned
         yield Executor(client, retries, worker_timeout=worker_timeout)
         return
