@@ -18,6 +18,9 @@ output = 8 192 points. ``--ratio 16``: ground truth and output 32 768 points (wr
   kept inside the hull of that input's 32 nearest in its tangent plane, moved along the
   normal onto that input's MLS quadric (``refine``, the move clipped to s/2) and last
   settled onto a quadric fitted about the point itself (the move clipped to s/20);
+- ``punet-even``: ``even=True``: 1.25 × as many of the model's points, thinned to the count by
+  weighted sample elimination before and after spreading
+  (:func:`pcstream.upsampling.surface.even_out`);
 - ``punet-unspread``: the same without ``spread`` (and its settling): the model's
   tangential placement;
 - ``punet-raw``: the same without ``refine``: the model's own points;
@@ -103,6 +106,8 @@ def methods(weights: Path, threads: int, seed: int) -> dict[str, Method]:
             "naive": lambda xyz, count: naive_interpolate(xyz, count, seed=seed),
             "mls": lambda xyz, count: mls_upsample(xyz, count, seed=seed),
             "punet": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads, seed=seed),
+            "punet-even": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
+                                                      seed=seed, even=True),
             "punet-unspread": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
                                                           seed=seed, spread=False),
             "punet-raw": lambda xyz, count: upsample(xyz, target_count=count, weights=weights, threads=threads,
@@ -205,12 +210,21 @@ def main() -> None:
     if args.methods:
         fns = {name: fns[name] for name in args.methods.split(",")}
     rows = [row for path in paths for row in evaluate(path, args.modes.split(","), fns, args.seed, n_gt)]
+    earlier = json.loads(out_path.read_text()) if out_path.exists() else None
+    if earlier is not None and args.methods and not args.meshes and not args.quick and args.modes == "poisson,random":
+        # a run of some methods over the whole protocol replaces their rows and keeps the others'
+        fresh = {(r["mesh"], r["mode"], r["method"]) for r in rows}
+        rows = [r for r in earlier["rows"] if (r["mesh"], r["mode"], r["method"]) not in fresh] + rows
     summary = summarise(rows, published=args.ratio == 4)
     print_tables(summary, published=args.ratio == 4)
     print_nnd_cv(rows)
     card = weights.with_suffix(".json")
     saved = torch.load(weights, map_location="cpu", weights_only=True)
-    meta = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "weights": str(weights),
+    now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    dates = earlier["meta"].get("method_dates", {}) if earlier else {}
+    dates = {m: dates.get(m, earlier["meta"]["when"] if earlier else now) for m in sorted({r["method"] for r in rows})}
+    meta = {"when": now, "method_dates": dates | {m: now for m in fns},
+            "weights": str(weights),
             "weights_card": json.loads(card.read_text()) if card.exists() else None,
             "checkpoint": {k: saved[k] for k in ("step", "wall_s") if k in saved} if "model" in saved else None,
             "seed": args.seed,

@@ -7,7 +7,8 @@ patches, inference, merge, thinning), each run in a fresh process after a warm-u
 loads the model; reported as the median and the best over ``--repeats``, with the peak RSS.
 ``--compare-with DIR`` times another pcstream package tree (e.g. the last commit's:
 ``git archive HEAD pcstream | tar -x -C /tmp/before``) interleaved with this one (a, b, a,
-b, …), so that a changing background load hits both alike.
+b, …), so that a changing background load hits both alike; ``--even`` times this one with
+``even=True`` the same way.
 
 GMAC: multiply-accumulates of one forward, counted by ``torch.utils.flop_counter`` (every
 GEMM, including the inner product inside ``cdist``) on the actual patches, per input point.
@@ -131,17 +132,20 @@ torch.set_num_threads({threads})
 xyz = np.load({cloud!r})
 generate(xyz[:5000], 4.0, threads={threads})  # load the model, warm the allocator
 start = time.perf_counter()
-generate(xyz, 4.0, threads={threads})
+generate(xyz, 4.0, threads={threads}{options})
 RESULT = {{"seconds": time.perf_counter() - start, "package": pcstream.__file__}}
 """
 
 
-def timed_runs(cloud_file: Path, trees: dict[str, str], threads: int, repeats: int) -> dict[str, list[dict[str, Any]]]:
-    """Each tree's runs, each in a fresh process, interleaved (a, b, a, b, …)."""
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in trees}
+def timed_runs(cloud_file: Path, variants: dict[str, tuple[str, str]], threads: int,
+               repeats: int) -> dict[str, list[dict[str, Any]]]:
+    """Each variant's runs ((package tree, extra ``generate`` arguments) by name), each in a
+    fresh process, interleaved (a, b, a, b, …)."""
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
     for _ in range(repeats):
-        for name, tree in trees.items():
-            runs[name].append(run_measured(CHILD.format(tree=tree, threads=threads, cloud=str(cloud_file))))
+        for name, (tree, options) in variants.items():
+            runs[name].append(run_measured(CHILD.format(tree=tree, threads=threads, cloud=str(cloud_file),
+                                                        options=options)))
     return runs
 
 
@@ -152,6 +156,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--compare-with", default="", help="a directory holding another pcstream package "
                         "(e.g. from git archive), timed interleaved with this one")
+    parser.add_argument("--even", action="store_true", help="also time this package with even=True, interleaved")
     parser.add_argument("--profile", action="store_true", help="one more run with per-phase timers")
     parser.add_argument("--force", action="store_true", help="record even on a loaded machine")
     parser.add_argument("--label", default="", help="a note stored with the result")
@@ -160,14 +165,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     xyz = cloud(args.points)
     macs, patches = forward_macs(xyz)
-    trees = {"this": ""} | ({"compare-with": args.compare_with} if args.compare_with else {})
+    variants = ({"this": ("", "")} | ({"this, even=True": ("", ", even=True")} if args.even else {})
+                | ({"compare-with": (args.compare_with, "")} if args.compare_with else {}))
     with tempfile.TemporaryDirectory() as tmp:
         np.save(Path(tmp) / "cloud.npy", xyz)
-        runs = timed_runs(Path(tmp) / "cloud.npy", trees, args.threads, args.repeats)
+        runs = timed_runs(Path(tmp) / "cloud.npy", variants, args.threads, args.repeats)
     rows = []
     for name, results in runs.items():
         seconds = [r["seconds"] for r in results]
-        rows.append({"package": name, "tree": trees[name] or str(ROOT), "seconds": seconds,
+        rows.append({"package": name, "tree": variants[name][0] or str(ROOT), "seconds": seconds,
                      "median_s": float(np.median(seconds)), "input_points_per_s": args.points / float(np.median(seconds)),
                      "best_points_per_s": args.points / min(seconds),
                      "peak_rss_mib": max(r["peak_rss_mib"] for r in results)})

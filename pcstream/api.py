@@ -71,14 +71,14 @@ def smooth(points: Any, *, noise: float | None = None, spacing: float | None = N
 @overload
 def upsample(points: str | os.PathLike[str], ratio: float = ..., *, target_count: int | None = ...,
              device: str = ..., weights: PathLikeStr | None = ..., threads: int | None = ..., seed: int = ...,
-             model: str = ..., refine: bool = ..., spread: bool = ...) -> FloatArray: ...
+             model: str = ..., refine: bool = ..., spread: bool = ..., even: bool = ...) -> FloatArray: ...
 @overload
 def upsample(points: PointsT, ratio: float = ..., *, target_count: int | None = ..., device: str = ...,
              weights: PathLikeStr | None = ..., threads: int | None = ..., seed: int = ..., model: str = ...,
-             refine: bool = ..., spread: bool = ...) -> PointsT: ...
+             refine: bool = ..., spread: bool = ..., even: bool = ...) -> PointsT: ...
 def upsample(points: Any, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
              weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0, model: str = "punet",
-             refine: bool = True, spread: bool = True) -> Any:
+             refine: bool = True, spread: bool = True, even: bool = False) -> Any:
     """PU-Net upsampling: the inputs, then the new points (round(ratio·N) in all, or
     ``target_count``); each new point takes its nearest input's attributes. Needs the
     ``upsample`` extra (torch). Options as in :func:`pcstream.upsampling.generate`."""
@@ -89,7 +89,7 @@ def upsample(points: Any, ratio: float = 4.0, *, target_count: int | None = None
 
     given = points_of("points", points)
     dense = upsample_xyz(given.xyz, ratio, target_count=target_count, device=device, weights=weights,
-                         threads=threads, seed=seed, model=model, refine=refine, spread=spread)
+                         threads=threads, seed=seed, model=model, refine=refine, spread=spread, even=even)
     return given.extended(dense)
 
 

@@ -179,6 +179,7 @@ def test_identical_points_are_split_by_index(tmp_path: Path, monkeypatch: pytest
     (dict(stages=("punet",), stage_options={"punet": {"ratio": float("nan")}}), "punet.ratio"),
     (dict(stages=("punet",), stage_options={"punet": {"refine": "maybe"}}), "punet.refine: expected true or false"),
     (dict(stages=("punet",), stage_options={"punet": {"spread": 1}}), "punet.spread: expected true or false"),
+    (dict(stages=("punet",), stage_options={"punet": {"even": "yes"}}), "punet.even: expected true or false"),
     (dict(stages=("punet",), stage_options={"punet": {"seed": "abc"}}), "punet.seed"),
     (dict(stages=("punet",), stage_options={"punet": {"device": "tpu"}}), "punet.device"),
     (dict(stages=("punet",), stage_options={"punet": {"memory_mb": 0}}), "punet.memory_mb"),

@@ -312,16 +312,20 @@ def test_run_target_count_counts_the_whole_output_after_removals(tmp_path, share
     assert int(np.asarray(after.synthetic, bool).sum()) == 4500 - kept
 
 
-def test_every_generated_point_on_real_lidar_lies_within_two_dataset_spacings_of_an_input(tmp_path, shared):
+@pytest.mark.parametrize("even", [False, True])
+def test_every_generated_point_on_real_lidar_lies_within_two_dataset_spacings_of_an_input(tmp_path, shared, even):
     """autzen_trim's isolated returns (walls seen edge-on, wires: six nearest neighbours tens
     of feet away) used to let refinement place points 12.8 ft from every input, 6.4 ft under
-    the lowest; the bound is REACH·GAP = 2 times the dataset spacing the report gives."""
+    the lowest; the bound is REACH·GAP = 2 times the dataset spacing the report gives. The
+    even thinning (punet.even) picks among points that each keep that bound."""
     from pcstream.cli import main
     from pcstream.upsampling.surface import GAP, REACH
 
     laspy = pytest.importorskip("laspy")
     src, out, report = shared("las", "autzen_trim.laz"), tmp_path / "out.laz", tmp_path / "r.json"
-    assert main(["upsample", str(src), "-o", str(out), "--scheduler", "sync", "--report", str(report), "-q"]) == 0
+    even_option = ["--stage-option", "punet.even=true"] if even else []
+    assert main(["upsample", str(src), "-o", str(out), "--scheduler", "sync", "--report", str(report), "-q",
+                 *even_option]) == 0
     before, after = laspy.read(src), laspy.read(out)
     spacing = json.loads(report.read_text())["spacing"]
     inputs = np.column_stack([before.x, before.y, before.z])

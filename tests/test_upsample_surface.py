@@ -340,3 +340,84 @@ def test_settled_spread_points_lie_closer_to_the_mesh():
     assert metrics.p2f(settled, mesh).mean < 0.9 * metrics.p2f(spread_only, mesh).mean
     gt = synth.poisson_disk(mesh, 8192, seed=0)
     assert metrics.cd(np.concatenate([xyz, settled]), gt) <= metrics.cd(np.concatenate([xyz, spread_only]), gt)
+
+
+def test_thinning_keeps_exactly_the_count_a_subset_in_order_the_same_on_any_thread_count():
+    xyz = plane(800, 20)
+    new = plane(3000, 21)
+    out = surface.thin_evenly(xyz, new, 2000)
+    assert out.shape == (2000, 3)
+    rows = cKDTree(new).query(out)[1]
+    np.testing.assert_array_equal(new[rows], out)
+    assert (np.diff(rows) > 0).all()
+    np.testing.assert_array_equal(surface.thin_evenly(xyz, new, 2000, workers=2), out)
+    np.testing.assert_array_equal(surface.thin_evenly(xyz, new, 3000), new)
+    assert surface.thin_evenly(xyz, new, 0).shape == (0, 3)
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(0, 10_000))
+def test_thinning_random_points_spaces_them_more_evenly_than_a_random_subset(seed):
+    xyz = plane(500, seed)
+    new = plane(2400, seed + 1)
+    thinned = np.concatenate([xyz, surface.thin_evenly(xyz, new, 1500)])
+    subset = np.concatenate([xyz, new[np.random.default_rng(seed).choice(2400, 1500, replace=False)]])
+    assert metrics.nnd_cv(thinned) < 0.75 * metrics.nnd_cv(subset)
+
+
+def test_thinning_does_not_count_the_far_face_of_a_thin_wall_as_crowding():
+    # a sheet whose left half has a second face 0.006 above it (0.6 target spacings): the
+    # bottom sheet keeps as many points on the left as on the right (counting the far face,
+    # the left loses 5 % more than the right)
+    face = plane(900, 30)
+    xyz = np.concatenate([face, face[face[:, 0] < 0.5] + [0.0, 0.0, 0.006]])
+    spacing = float(np.median(cKDTree(face).query(face, k=2)[0][:, 1]))
+    top = plane(2000, 31)
+    new = np.concatenate([plane(2000, 32), top[top[:, 0] < 0.5] + [0.0, 0.0, 0.006]])
+    out = surface.thin_evenly(xyz, new, round(0.75 * len(new)), spacing=spacing)
+    bottom = out[out[:, 2] < 0.003]
+    assert (bottom[:, 0] < 0.5).sum() >= (bottom[:, 0] >= 0.5).sum()
+
+
+def test_thinning_removes_twins_first_without_a_warning():
+    xyz = plane(400, 40)
+    new = plane(600, 41)
+    new = np.concatenate([new, new[:100]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = surface.thin_evenly(xyz, new, 600)
+    assert np.isfinite(out).all() and len(np.unique(out, axis=0)) == 600
+    with pytest.raises(ValueError, match="keep"):
+        surface.thin_evenly(xyz, new, 701)
+
+
+@pytest.mark.skipif(not MESHES.is_dir(), reason="../shared/data/meshes/pugan-test not present")
+@pytest.mark.parametrize("method", ["poisson", "random"])
+def test_even_punet_points_are_more_even_keep_the_inputs_and_the_reach(method):
+    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "fandisk.off")).mesh
+    xyz = synth.sample_input(mesh, 2048, method=method, seed=1)
+    spread_out = upsample(xyz, target_count=8192, threads=2)
+    even = upsample(xyz, target_count=8192, threads=2, even=True)
+    assert even.shape == (8192, 3)
+    np.testing.assert_array_equal(even[:2048], xyz)
+    assert metrics.nnd_cv(even) < 0.85 * metrics.nnd_cv(spread_out)
+    gt = synth.poisson_disk(mesh, 8192, seed=0)
+    assert metrics.cd(even, gt) < metrics.cd(spread_out, gt)
+    spacing = float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1]))
+    assert cKDTree(xyz).query(even[2048:])[0].max() <= REACH * GAP * spacing * (1 + 1e-9)
+
+
+def test_too_few_inputs_to_fit_keep_the_first_candidates():
+    xyz, new = plane(16, 50), plane(40, 51)
+    np.testing.assert_array_equal(surface.thin_evenly(xyz, new, 10), new[:10])
+    np.testing.assert_array_equal(surface.even_out(xyz, new, 10), new[:10])
+
+
+@pytest.mark.parametrize("ratio", [2.5, 4.0, 10.0])
+def test_even_upsampling_gives_the_exact_count_at_any_ratio_and_keeps_the_inputs(ratio):
+    xyz = even_sphere(600, 60)
+    out = upsample(xyz, ratio, threads=1, even=True)
+    assert out.shape == (round(ratio * 600), 3)
+    np.testing.assert_array_equal(out[:600], xyz)
+    assert np.abs(np.linalg.norm(out, axis=1) - 1).max() < 0.01
+    np.testing.assert_array_equal(upsample(xyz, ratio, threads=2, even=True), out)

@@ -31,7 +31,7 @@ from pcstream.extras import cuda_problem
 from pcstream.upsampling.checkpoint import load_state_dict
 from pcstream.upsampling.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsampling.registry import Upsampler, build_model, get_upsampler
-from pcstream.upsampling.surface import project_to_surface
+from pcstream.upsampling.surface import EVEN_OVERSAMPLE, even_out, project_to_surface
 
 if TYPE_CHECKING:
     from torch import nn
@@ -171,7 +171,8 @@ def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, 
 def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = None,
              target_count: int | None = None, device: str = "cpu", weights: PathLikeStr | None = None,
              threads: int | None = None, seed: int = 0, memory_mb: float = 512.0, model: str = "punet",
-             refine: bool = True, spread: bool = True, spacing: float | FloatArray | None = None) -> FloatArray:
+             refine: bool = True, spread: bool = True, even: bool = False,
+             spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (target_count − N, 3) float64 NEW points, same units.
 
     target_count defaults to round(ratio·N). region: (N,) bool, the points whose
@@ -187,6 +188,10 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     refine): first relax the new points over that surface into the gaps between the inputs
     (:func:`pcstream.upsampling.surface.spread`) and last settle each onto a quadric fitted
     about itself; False keeps the model's tangential placement and the anchors' quadrics.
+    even (with refine and spread): take ``EVEN_OVERSAMPLE`` × as many of the model's points
+    from the first pass and thin them to the count by weighted sample elimination, before
+    and after spreading (:func:`pcstream.upsampling.surface.even_out`): a more even spacing
+    (NND-CV) for a slightly larger distance to the surface.
     spacing: the spacing the inputs may expect (a number, or (N,) per point), default the
     median nearest-neighbour distance of their distinct points.
     """
@@ -206,35 +211,41 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
                                  patch_size=up.patch_size)
     want = total - len(xyz) if region is None else round((ratio - 1) * served)
+    even = even and refine and spread
+    wanted, share = (round(EVEN_OVERSAMPLE * want), EVEN_OVERSAMPLE) if even else (want, 1.0)
     # fewer outputs than (ratio - 1) per served point when a cell outgrows its patch (e.g. a
     # cloud of one repeated point: one seed, one 256-point patch): the next pass tops up
-    new = pick(merged, min(want, (up.ratio - 1) * served, len(merged.own) + len(merged.spare)), seed=seed)
+    new = pick(merged, min(wanted, round(share * (up.ratio - 1) * served), len(merged.own) + len(merged.spare)),
+               seed=seed)
     del merged  # all the model's outputs: their memory goes before the next pass or the refinement
-    if len(new) < want:
+    if len(new) < wanted:
         grown = np.concatenate([xyz, new])
         again = partial(generate, device=device, weights=weights, seed=seed + 1, memory_mb=memory_mb, model=model,
                         refine=False)
         if region is None:
-            rest = again(grown, target_count=total)
+            rest = again(grown, target_count=len(xyz) + wanted)
         else:  # a new point is in the region when its nearest input point is
             _, nearest = cKDTree(xyz).query(new)
-            rest = again(grown, max(1.0, ratio * served / (served + len(new))),
-                         region=np.concatenate([region, region[nearest]]))
+            top = served + wanted if even else ratio * served
+            rest = again(grown, max(1.0, top / (served + len(new))), region=np.concatenate([region, region[nearest]]))
         new = np.concatenate([new, rest])
     if not refine:
         return new
+    if len(new) > want:
+        return even_out(xyz, new, want, spacing=spacing, workers=torch.get_num_threads())
     return project_to_surface(xyz, new, spacing=spacing, spread=spread, workers=torch.get_num_threads())
 
 
 def upsample(xyz: FloatArray, ratio: float = 4.0, *, target_count: int | None = None, device: str = "cpu",
              weights: PathLikeStr | None = None, threads: int | None = None, seed: int = 0,
              memory_mb: float = 512.0, model: str = "punet", refine: bool = True, spread: bool = True,
-             spacing: float | FloatArray | None = None) -> FloatArray:
+             even: bool = False, spacing: float | FloatArray | None = None) -> FloatArray:
     """xyz: (N, 3) float64, any units → (M, 3) float64: the N inputs, then M − N generated.
 
     M = target_count, or round(ratio·N) for a real ratio ≥ 1 (ratio 1: the input itself).
     See :func:`generate` for the options.
     """
     new = generate(xyz, ratio, target_count=target_count, device=device, weights=weights, threads=threads,
-                   seed=seed, memory_mb=memory_mb, model=model, refine=refine, spread=spread, spacing=spacing)
+                   seed=seed, memory_mb=memory_mb, model=model, refine=refine, spread=spread, even=even,
+                   spacing=spacing)
     return np.concatenate([as_points("xyz", xyz), new])

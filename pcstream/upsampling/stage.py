@@ -8,7 +8,9 @@ the inference batches in flight, default 512), seed (0), model (a registered ups
 two dataset spacings of an input point, see :func:`pcstream.upsampling.generate`; false: the
 model's raw points), spread (true: with refine, the new points are first relaxed over that
 surface into the gaps between the inputs, and last settled onto quadrics fitted about
-each; false: the model's placement on its anchor's quadric). The tile's thread
+each; false: the model's placement on its anchor's quadric), even (false; true, with spread:
+1.25 × as many candidates thinned to the count by weighted sample elimination, a more even
+spacing, see :func:`pcstream.upsampling.surface.even_out`). The tile's thread
 share is the number of inference workers. torch is imported only when a tile actually runs.
 Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
 not core + halo.
@@ -42,7 +44,7 @@ DEVICES = ("auto", "cpu", "cuda")
 # The stage's options and their defaults (target_count: met by the engine, never read here).
 DEFAULTS: dict[str, Any] = {"ratio": 4.0, "target_count": None, "weights": None, "device": "cpu", "memory_mb": 512.0,
                             "seed": 0, "model": "punet", "refine": True,
-                            "spread": True}
+                            "spread": True, "even": False}
 
 HALO_SPACINGS = 16.0
 # Per tile point: ~3 patch copies (float32), 12 outputs as float32 and as float64 world
@@ -65,6 +67,7 @@ def _check(options: Mapping[str, Any]) -> None:
         raise InputError("punet: give ratio or target_count, not both")
     require(isinstance(o["refine"], bool), "punet", "refine", "true or false", o["refine"])
     require(isinstance(o["spread"], bool), "punet", "spread", "true or false", o["spread"])
+    require(isinstance(o["even"], bool), "punet", "even", "true or false", o["even"])
     require(is_whole(o["seed"]), "punet", "seed", "a whole number", o["seed"])
     device = o["device"]
     require(device in DEVICES or (isinstance(device, str) and device.startswith("cuda:")), "punet", "device",
@@ -91,7 +94,7 @@ def _run(xyz: FloatArray, attrs: dict[str, np.ndarray], ctx: StageContext) -> St
         return StageResult(generated=np.empty((0, 3), dtype=np.float64))
     new = generate(xyz, float(o["ratio"]), region=ctx.core, device=str(o["device"]), weights=o["weights"],
                    threads=ctx.threads, seed=int(o["seed"]), memory_mb=float(o["memory_mb"]), model=up.name,
-                   refine=o["refine"], spread=o["spread"], spacing=ctx.expected_spacing(xyz))
+                   refine=o["refine"], spread=o["spread"], even=o["even"], spacing=ctx.expected_spacing(xyz))
     return StageResult(generated=new)
 
 
@@ -114,7 +117,8 @@ PUNET = Stage(
         "seed": "seed of the patch sampling (a whole number)",
         "model": "the registered upsampler to use",
         "refine": "move the new points onto the input's local surface (true/false)",
-        "spread": "with refine: even the new points out over that surface first (true/false)"}),
+        "spread": "with refine: even the new points out over that surface first (true/false)",
+        "even": "with spread: thin 1.25 × as many candidates to an even spacing (true/false)"}),
     check=_check,
     device=lambda options: str({**DEFAULTS, **options}["device"]),
 )

@@ -24,8 +24,8 @@ from pcstream._typing import BoolArray, FloatArray, as_points
 
 T = TypeVar("T")
 
-__all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "REACH", "SUPPORT", "GAP",
-           "SPREAD_STEPS", "BLOCK_BYTES"]
+__all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "thin_evenly", "fit_normals", "even_out", "REACH",
+           "SUPPORT", "GAP", "SPREAD_STEPS", "BLOCK_BYTES", "EVEN_OVERSAMPLE"]
 
 # New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
 # (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
@@ -85,6 +85,29 @@ _SPREAD_STEP = 1.5
 _SETTLE_WIDTH = 1.0
 _SETTLE_RESIDUAL = 0.1
 _SETTLE_CLIP = 0.05
+# even_out: candidates per wanted new point, and the share of the count kept by the first
+# thinning (before spread). Weighted sample elimination (Yuksel 2015) over the surface:
+# weight (1 − d/r)^8 of the neighbours within r = 2 target spacings that lie near the
+# point's tangent plane (|n·e| ≤ 0.5 |e| at either end: the far side of a thin part or wall
+# is no neighbour; without that test camel's legs lost 10 % of their points). Chosen on
+# benchmarks/upsample_reach.py's selection shapes (8 procedural parts and the 3 training
+# meshes, 2 048 → 8 192; the spread output there: NND-CV 0.170, P2F 1.198 ×1e-3 with Poisson
+# inputs): thinning the spread points themselves evens them most but raises P2F by ~5 %
+# (spreading a denser set puts more points midway between inputs), thinning before spread
+# alone leaves NND-CV at 0.15; thinning, spreading, thinning again is the trade between.
+# Candidates × first share (Poisson: CD/CD_naive + HD/HD_naive, P2F, NND-CV):
+# 1.2 × 1.0: 1.328, 1.202, 0.152; 1.15 × 1.05: 1.319, 1.211, 0.133; 1.2 × 1.05: 1.320,
+# 1.212, 0.131; 1.25 × 1.05: 1.315, 1.213, 0.130; 1.2 × 1.1: 1.310, 1.222, 0.124;
+# 4/3 × 1.1: 1.302, 1.221, 0.119; 4/3 × 1.2: 1.294, 1.244, 0.113. Kept: the least score of
+# those within 1.5 % of the spread output's P2F (the margin the default upsampler's P2F
+# target leaves it: 1.10 against 1.08 ×1e-3 on the test meshes).
+EVEN_OVERSAMPLE = 1.25
+_EVEN_FIRST = 1.05
+_EVEN_K = 12
+_FIT_K = 16  # mls_fit's neighbours: fewer inputs than that + 1 fit no surface
+_EVEN_RADIUS = 2.0
+_EVEN_POWER = 8.0
+_EVEN_TANGENT = 0.5
 
 
 class LocalFit(NamedTuple):
@@ -300,6 +323,117 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
         return anchor + moved
 
     return np.concatenate(_in_blocks(project_block, len(new), workers))
+
+
+def thin_evenly(xyz: FloatArray, new: FloatArray, keep: int, *, spacing: float | FloatArray | None = None,
+                normals: FloatArray | None = None, workers: int = 1) -> FloatArray:
+    """new: (M, 3) float64 near the surface of ``xyz`` ((N, 3)) → (keep, 3) float64, the
+    rows of ``new`` (in their order) left by removing the most crowded ones.
+
+    Weighted sample elimination (Yuksel 2015) in rounds: a point's weight sums
+    (1 − d/r)^8 over its 12 nearest points (inputs and new) within r = 2 × the spacing the
+    N + keep points will have (``spacing``, the inputs' expected spacing as in
+    :func:`project_to_surface`, × sqrt(N / (N + keep))), counting only neighbours near its
+    tangent plane (the normal of its nearest input's MLS fit; ``normals``: (N, 3) those of
+    every input, when at hand, see :func:`fit_normals`). Each round removes, among
+    the ``M − keep`` heaviest remaining points, those heavier than every remaining new
+    neighbour (ties: the lower row), and takes their weight off their neighbours. Inputs
+    are never removed. Deterministic; ``workers`` threads run the searches.
+    """
+    xyz, new = as_points("xyz", xyz), as_points("new", new)
+    if not 0 <= keep <= len(new):
+        raise ValueError(f"keep: expected 0..{len(new)}, got {keep}")
+    if keep == len(new) or len(xyz) <= _FIT_K:  # too few inputs to fit a surface: the first rows
+        return new[:keep].copy()
+    if spacing is None:
+        from pcstream.denoising.tpdn import reference_spacing
+
+        spacing = reference_spacing(xyz)
+    n = len(xyz)
+    expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (n,))
+    inputs = cKDTree(xyz)
+    _, anchor = inputs.query(new, workers=workers)
+    if normals is None:
+        normals = fit_normals(xyz, rows=np.unique(anchor), tree=inputs, workers=workers)
+    everything = np.concatenate([xyz, new])
+    normals = np.concatenate([normals, normals[anchor]])
+    radius = _EVEN_RADIUS * expected[anchor] * np.sqrt(n / (n + keep))
+    tree = cKDTree(everything)
+    m = len(new)
+    near = np.empty((m, _EVEN_K + 1), dtype=np.int64)
+    weight = np.empty((m, _EVEN_K + 1))
+
+    def weigh_block(start: int) -> None:
+        block = slice(start, start + _BLOCK)
+        dist, idx = tree.query(new[block], k=_EVEN_K + 1)
+        own = idx == n + np.arange(start, start + len(idx))[:, None]  # itself (a twin may come first)
+        offset = everything[idx] - new[block][:, None]
+        across = np.maximum(np.abs(np.einsum("nkd,nd->nk", offset, normals[n + block.start:n + block.start + len(idx)])),
+                            np.abs(np.einsum("nkd,nkd->nk", offset, normals[idx])))
+        r = radius[block][:, None]
+        keep_w = (dist < r) & ~own & (across <= _EVEN_TANGENT * dist)  # a twin (0 <= 0) is the most crowded
+        weight[block] = np.where(keep_w, (1.0 - np.minimum(dist, r) / r) ** _EVEN_POWER, 0.0)
+        near[block] = idx - n  # < 0: an input
+
+    _in_blocks(weigh_block, m, workers)
+    is_new = (near >= 0) & (weight > 0)
+    near = np.where(is_new, near, m)  # m: no new neighbour
+    load = weight.sum(axis=1)
+    alive = np.ones(m + 1, dtype=bool)
+    alive[m] = False
+    heavy = np.append(load, -np.inf)
+    remove = m - keep
+    while remove > 0:
+        live = np.flatnonzero(alive[:m])
+        threshold = np.partition(heavy[live], len(live) - remove)[len(live) - remove]
+        candidates = live[heavy[live] >= threshold]
+        rival = near[candidates]
+        rival_load = np.where(alive[rival], heavy[rival], -np.inf)
+        beats = (heavy[candidates, None] > rival_load) | ((heavy[candidates, None] == rival_load)
+                                                          & (candidates[:, None] < rival))
+        gone = candidates[beats.all(axis=1)]
+        if len(gone) > remove:
+            gone = gone[np.lexsort((gone, -heavy[gone]))[:remove]]
+        alive[gone] = False
+        remove -= len(gone)
+        dropped = np.zeros(m + 1, dtype=bool)
+        dropped[gone] = True
+        heavy[:m] -= np.where(dropped[near], weight, 0.0).sum(axis=1)
+    return new[alive[:m]]
+
+
+def fit_normals(xyz: FloatArray, *, rows: np.ndarray | None = None, tree: cKDTree | None = None,
+                workers: int = 1) -> FloatArray:
+    """(N, 3) float64 unit normals of the MLS fits (:func:`mls_fit`) of the points ``rows``
+    of ``xyz`` (default all); the other rows 0."""
+    tree = cKDTree(xyz) if tree is None else tree
+    rows = np.arange(len(xyz)) if rows is None else rows
+    normals = np.zeros((len(xyz), 3))
+
+    def fit_block(start: int) -> None:  # one block's fits at a time: their temporaries are large
+        block = rows[start:start + _BLOCK]
+        normals[block] = mls_fit(xyz, centres=block, tree=tree).normal
+
+    _in_blocks(fit_block, len(rows), workers)
+    return normals
+
+
+def even_out(xyz: FloatArray, candidates: FloatArray, count: int, *, spacing: float | FloatArray | None = None,
+             workers: int = 1) -> FloatArray:
+    """candidates: (M, 3) float64 new points (the model's, M > ``count``) → (count, 3)
+    float64 on the surface of ``xyz``, evenly spaced: the candidates projected
+    (:func:`project_to_surface`, no spread), thinned (:func:`thin_evenly`) to
+    1.1 × ``count``, spread and settled, and thinned to ``count``. Each point keeps the
+    bounds of :func:`project_to_surface`. See ``EVEN_OVERSAMPLE`` for the choice."""
+    xyz = as_points("xyz", xyz)
+    if len(xyz) <= _FIT_K:
+        return project_to_surface(xyz, candidates[:count], spacing=spacing, spread=True, workers=workers)
+    normals = fit_normals(xyz, workers=workers)
+    projected = project_to_surface(xyz, candidates, spacing=spacing, spread=False, workers=workers)
+    first = thin_evenly(xyz, projected, min(len(projected), round(_EVEN_FIRST * count)), spacing=spacing,
+                        normals=normals, workers=workers)
+    spread_out = project_to_surface(xyz, first, spacing=spacing, spread=True, workers=workers)
+    return thin_evenly(xyz, spread_out, count, spacing=spacing, normals=normals, workers=workers)
 
 
 def _in_blocks(fn: Callable[[int], T], count: int, workers: int) -> list[T]:
