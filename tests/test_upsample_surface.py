@@ -421,3 +421,28 @@ def test_even_upsampling_gives_the_exact_count_at_any_ratio_and_keeps_the_inputs
     np.testing.assert_array_equal(out[:600], xyz)
     assert np.abs(np.linalg.norm(out, axis=1) - 1).max() < 0.01
     np.testing.assert_array_equal(upsample(xyz, ratio, threads=2, even=True), out)
+
+
+def test_fill_sparse_tops_up_only_where_the_candidates_are_too_few():
+    xyz = plane(800, 70)
+    rng = np.random.default_rng(71)
+    candidates = np.repeat(xyz, 4, axis=0) + rng.normal(scale=1e-4, size=(3200, 3))
+    candidates = candidates[candidates[:, 0] > 0.3]  # a hole: no candidates left of x = 0.3
+    filled = surface.fill_sparse(xyz, candidates, 4.0, seed=1)
+    np.testing.assert_array_equal(filled[:len(candidates)], candidates)
+    extra = filled[len(candidates):]
+    assert len(extra) > 0.8 * 4 * (xyz[:, 0] < 0.25).sum()
+    assert (extra[:, 0] < 0.4).all()  # nothing where the candidates suffice
+    reach = cKDTree(xyz).query(xyz, k=9)[0][:, -1].max()  # at most half way to one of the 8 nearest
+    assert cKDTree(xyz).query(extra)[0].max() <= 0.5 * reach
+    np.testing.assert_array_equal(surface.fill_sparse(xyz, candidates, 4.0, seed=1), filled)
+
+
+def test_fill_sparse_leaves_inputs_outside_the_served_cells_alone():
+    xyz = plane(800, 72)
+    served = xyz[:, 0] > 0.5
+    rng = np.random.default_rng(73)
+    candidates = np.repeat(xyz[served], 4, axis=0) + rng.normal(scale=1e-4, size=(4 * int(served.sum()), 3))
+    filled = surface.fill_sparse(xyz, candidates, 4.0, served=served)
+    assert len(filled) - len(candidates) < 0.02 * len(candidates)
+    assert surface.fill_sparse(xyz, np.empty((0, 3)), 4.0).shape == (0, 3)

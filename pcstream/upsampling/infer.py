@@ -31,7 +31,7 @@ from pcstream.extras import cuda_problem
 from pcstream.upsampling.checkpoint import load_state_dict
 from pcstream.upsampling.patches import SEEDS_PER_POINT, Merged, make_patches, merge, pick, region_cells, voxel_seeds
 from pcstream.upsampling.registry import Upsampler, build_model, get_upsampler
-from pcstream.upsampling.surface import EVEN_OVERSAMPLE, even_out, project_to_surface
+from pcstream.upsampling.surface import EVEN_OVERSAMPLE, even_out, fill_sparse, project_to_surface
 
 if TYPE_CHECKING:
     from torch import nn
@@ -134,9 +134,9 @@ def _forward(model: nn.Module, device: str, chunk: np.ndarray) -> np.ndarray:
 
 
 def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, device: str, memory_mb: float,
-                patch_size: int) -> tuple[Merged, int]:
+                patch_size: int) -> tuple[Merged, BoolArray]:
     """One ×r pass: the merged outputs of the patches of the cells serving ``region`` (all
-    cells when None; see :func:`patches.merge`), and the number of points in those cells.
+    cells when None; see :func:`patches.merge`), and (N,) bool, the points in those cells.
 
     On the CPU, the torch thread count becomes that many worker threads, each running
     batches of at most ``BATCH_PATCHES`` patches with single-threaded ops (see there); the
@@ -149,10 +149,10 @@ def _model_pass(xyz: FloatArray, region: BoolArray | None, *, model: nn.Module, 
     threads = torch.get_num_threads()
     workers = threads if device == "cpu" else 1
     if region is None:
-        kept, served = np.arange(len(seeds)), len(xyz)
+        kept, served = np.arange(len(seeds)), np.ones(len(xyz), dtype=bool)
     else:
         cells = region_cells(xyz, seeds, region, workers=threads)
-        kept, served = cells.kept, int(cells.served.sum())
+        kept, served = cells.kept, cells.served
     patches = make_patches(xyz, seeds[kept], k=k, tree=cKDTree(xyz), workers=threads)
     batch = batch_size(k, workers=workers, memory_mb=memory_mb, device=device)
     chunks = [patches.points[start:start + batch] for start in range(0, len(kept), batch)]
@@ -189,9 +189,10 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     (:func:`pcstream.upsampling.surface.spread`) and last settle each onto a quadric fitted
     about itself; False keeps the model's tangential placement and the anchors' quadrics.
     even (with refine and spread): take ``EVEN_OVERSAMPLE`` × as many of the model's points
-    from the first pass and thin them to the count by weighted sample elimination, before
-    and after spreading (:func:`pcstream.upsampling.surface.even_out`): a more even spacing
-    (NND-CV) for a slightly larger distance to the surface.
+    from the first pass, add interpolated ones where the model left fewer than that per
+    input point (:func:`pcstream.upsampling.surface.fill_sparse`), and thin them to the
+    count by weighted sample elimination, before and after spreading
+    (:func:`pcstream.upsampling.surface.even_out`): a more even spacing (NND-CV).
     spacing: the spacing the inputs may expect (a number, or (N,) per point), default the
     median nearest-neighbour distance of their distinct points.
     """
@@ -208,8 +209,9 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     elif device.startswith("cuda") and (problem := cuda_problem(device)) is not None:
         raise InputError(f"device {device}: {problem}; use device cpu, or auto")
     net = load_model(str(weights if weights is not None else default_weights(model)), name=model, device=device)
-    merged, served = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
-                                 patch_size=up.patch_size)
+    merged, in_cells = _model_pass(xyz, region, model=net, device=device, memory_mb=memory_mb,
+                                   patch_size=up.patch_size)
+    served = int(in_cells.sum())
     want = total - len(xyz) if region is None else round((ratio - 1) * served)
     even = even and refine and spread
     wanted, share = (round(EVEN_OVERSAMPLE * want), EVEN_OVERSAMPLE) if even else (want, 1.0)
@@ -232,6 +234,7 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
     if not refine:
         return new
     if len(new) > want:
+        new = fill_sparse(xyz, new, len(new) / served, served=in_cells, seed=seed)
         return even_out(xyz, new, want, spacing=spacing, workers=torch.get_num_threads())
     return project_to_surface(xyz, new, spacing=spacing, spread=spread, workers=torch.get_num_threads())
 

@@ -9,8 +9,9 @@ two dataset spacings of an input point, see :func:`pcstream.upsampling.generate`
 model's raw points), spread (true: with refine, the new points are first relaxed over that
 surface into the gaps between the inputs, and last settled onto quadrics fitted about
 each; false: the model's placement on its anchor's quadric), even (false; true, with spread:
-1.25 × as many candidates thinned to the count by weighted sample elimination, a more even
-spacing, see :func:`pcstream.upsampling.surface.even_out`). The tile's thread
+1.25 × as many candidates, topped up where the model left too few, thinned to the count
+by weighted sample elimination: a more even spacing, see
+:func:`pcstream.upsampling.surface.even_out`). The tile's thread
 share is the number of inference workers. torch is imported only when a tile actually runs.
 Only the patches serving the core run (``region=ctx.core``): PU-Net's work follows the core,
 not core + halo.
