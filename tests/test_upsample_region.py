@@ -91,11 +91,12 @@ def grid_counts(xyz: np.ndarray, half: float, cell: float) -> np.ndarray:
     return np.bincount(keys[:, 0] * side + keys[:, 1], minlength=side * side)
 
 
+@pytest.mark.parametrize("even", [False, True])
 @pytest.mark.parametrize("ratio", [4.0, 2.5, 10.0])
-def test_core_box_gets_the_same_points_with_region(ratio, counting):
+def test_core_box_gets_the_same_points_with_region(ratio, even, counting):
     cloud, core = plane(0.6, 1), 0.3
-    full = generate(cloud, ratio, **counting)
-    part = generate(cloud, ratio, region=in_box(cloud, core), **counting)
+    full = generate(cloud, ratio, even=even, **counting)
+    part = generate(cloud, ratio, region=in_box(cloud, core), even=even, **counting)
     a, b = full[in_box(full, core)], part[in_box(part, core)]
     assert abs(len(b) - len(a)) <= 0.02 * len(a)
     ca, cb = grid_counts(a, core, 0.05), grid_counts(b, core, 0.05)

@@ -228,14 +228,21 @@ def generate(xyz: FloatArray, ratio: float = 4.0, *, region: BoolArray | None = 
             rest = again(grown, target_count=len(xyz) + wanted)
         else:  # a new point is in the region when its nearest input point is
             _, nearest = cKDTree(xyz).query(new)
+            # even: the top-up serves every cell of this pass, whose candidates are thinned together
+            covered = in_cells if even else region
             top = served + wanted if even else ratio * served
-            rest = again(grown, max(1.0, top / (served + len(new))), region=np.concatenate([region, region[nearest]]))
+            rest = again(grown, max(1.0, top / (served + len(new))), region=np.concatenate([covered, covered[nearest]]))
         new = np.concatenate([new, rest])
     if not refine:
         return new
-    if len(new) > want:
+    if even:
+        keep = want
+        if region is not None:  # the top-up's cells reach past this pass's: only this pass's cells are thinned
+            _, nearest = cKDTree(xyz).query(new)
+            new = new[in_cells[nearest]]
+            keep = min(len(new), round(len(new) * want / max(wanted, 1)))
         new = fill_sparse(xyz, new, len(new) / served, served=in_cells, seed=seed)
-        return even_out(xyz, new, want, spacing=spacing, workers=torch.get_num_threads())
+        return even_out(xyz, new, keep, spacing=spacing, workers=torch.get_num_threads())
     return project_to_surface(xyz, new, spacing=spacing, spread=spread, workers=torch.get_num_threads())
 
 
