@@ -52,7 +52,9 @@ HALO_SPACINGS = 16.0
 # coordinates, owner indices and masks, the k-d trees: ≈ 0.7 kB; then spreading the 3 new
 # points over the surface (each one's anchor frame and quadric, neighbour rows, the tree
 # of inputs and new points, the fits of the inputs): ≈ 0.95 kB (peak RSS of 100 000 points
-# ×4: 610 → 674 MiB). Rounded up. The model's activations are bounded separately by memory_mb.
+# ×4: 610 → 674 MiB). Rounded up. With even, the thinning's neighbour rows and weights
+# (~0.6 kB a point) come and go between the model's outputs and spreading, which then runs on
+# 1.05 × the new points. The model's activations are bounded separately by memory_mb.
 BYTES_PER_POINT = 2048.0
 # Each compute thread runs one inference batch at a time, whatever the tile: its activations
 # (~33 MB), or after inference the projection onto the MLS surface (refine) in ~29 MB blocks.

@@ -24,8 +24,8 @@ from pcstream._typing import BoolArray, FloatArray, as_points
 
 T = TypeVar("T")
 
-__all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "thin_evenly", "fit_normals", "fill_sparse", "even_out", "REACH",
-           "SUPPORT", "GAP", "SPREAD_STEPS", "BLOCK_BYTES", "EVEN_OVERSAMPLE"]
+__all__ = ["LocalFit", "mls_fit", "spread", "project_to_surface", "height", "thin_evenly", "fit_normals",
+           "fill_sparse", "even_out", "REACH", "SUPPORT", "GAP", "SPREAD_STEPS", "BLOCK_BYTES", "EVEN_OVERSAMPLE"]
 
 # New points per projection block: the fits of a block's centres ((K + 1)-NN, offsets, weights,
 # (K + 1, 6) design) and the support test (each centre's hull of SUPPORT inputs in its tangent
@@ -363,15 +363,17 @@ def thin_evenly(xyz: FloatArray, new: FloatArray, keep: int, *, spacing: float |
     radius = _EVEN_RADIUS * expected[anchor] * np.sqrt(n / (n + keep))
     tree = cKDTree(everything)
     m = len(new)
-    near = np.empty((m, _EVEN_K + 1), dtype=np.int64)
+    # (M, K + 1) rows and weights: ~160 B a candidate, ~600 B a tile point at 3.75 candidates
+    near = np.empty((m, _EVEN_K + 1), dtype=np.int32 if n + m < 2**31 else np.int64)
     weight = np.empty((m, _EVEN_K + 1))
 
     def weigh_block(start: int) -> None:
         block = slice(start, start + _BLOCK)
         dist, idx = tree.query(new[block], k=_EVEN_K + 1)
-        own = idx == n + np.arange(start, start + len(idx))[:, None]  # itself (a twin may come first)
+        rows = n + np.arange(start, start + len(idx))
+        own = idx == rows[:, None]  # itself (a twin may come first)
         offset = everything[idx] - new[block][:, None]
-        across = np.maximum(np.abs(np.einsum("nkd,nd->nk", offset, normals[n + block.start:n + block.start + len(idx)])),
+        across = np.maximum(np.abs(np.einsum("nkd,nd->nk", offset, normals[rows])),
                             np.abs(np.einsum("nkd,nkd->nk", offset, normals[idx])))
         r = radius[block][:, None]
         keep_w = (dist < r) & ~own & (across <= _EVEN_TANGENT * dist)  # a twin (0 <= 0) is the most crowded
@@ -462,8 +464,9 @@ def even_out(xyz: FloatArray, candidates: FloatArray, count: int, *, spacing: fl
     """candidates: (M, 3) float64 new points (the model's, M > ``count``) → (count, 3)
     float64 on the surface of ``xyz``, evenly spaced: the candidates projected
     (:func:`project_to_surface`, no spread), thinned (:func:`thin_evenly`) to
-    1.1 × ``count``, spread and settled, and thinned to ``count``. Each point keeps the
-    bounds of :func:`project_to_surface`. See ``EVEN_OVERSAMPLE`` for the choice."""
+    ``_EVEN_FIRST`` (1.05) × ``count``, spread and settled, and thinned to ``count``. Each
+    point keeps the bounds of :func:`project_to_surface`. See ``EVEN_OVERSAMPLE`` for the
+    choice."""
     xyz = as_points("xyz", xyz)
     if len(xyz) <= _FIT_K:
         return project_to_surface(xyz, candidates[:count], spacing=spacing, spread=True, workers=workers)
