@@ -329,19 +329,20 @@ def project_to_surface(xyz: FloatArray, new: FloatArray, *, k: int = 16, reach: 
 
 
 def thin_evenly(xyz: FloatArray, new: FloatArray, keep: int, *, spacing: float | FloatArray | None = None,
-                normals: FloatArray | None = None, workers: int = 1) -> FloatArray:
+                normals: FloatArray | None = None, tree: cKDTree | None = None, workers: int = 1) -> FloatArray:
     """new: (M, 3) float64 near the surface of ``xyz`` ((N, 3)) → (keep, 3) float64, the
     rows of ``new`` (in their order) left by removing the most crowded ones.
 
-    Weighted sample elimination (Yuksel 2015) in rounds: a point's weight sums
-    (1 − d/r)^8 over its 12 nearest points (inputs and new) within r = 2 × the spacing the
-    N + keep points will have (``spacing``, the inputs' expected spacing as in
+    Weighted sample elimination (Yuksel 2015) in rounds: a point's weight sums (1 − d/r)^8
+    over its 12 nearest points (inputs and new) within r = 2 × the spacing the N + keep
+    points will have (``spacing``, the inputs' expected spacing as in
     :func:`project_to_surface`, × sqrt(N / (N + keep))), counting only neighbours near its
     tangent plane (the normal of its nearest input's MLS fit; ``normals``: (N, 3) those of
-    every input, when at hand, see :func:`fit_normals`). Each round removes, among
-    the ``M − keep`` heaviest remaining points, those heavier than every remaining new
-    neighbour (ties: the lower row), and takes their weight off their neighbours. Inputs
-    are never removed. Deterministic; ``workers`` threads run the searches.
+    every input, when at hand, see :func:`fit_normals`; ``tree``: ``cKDTree(xyz)``). Each
+    round removes, among the ``M − keep`` heaviest remaining points, those heavier than
+    every remaining new neighbour (ties: the lower row), and takes their weight off their
+    neighbours. Inputs are never removed. Deterministic; ``workers`` threads run the
+    searches.
     """
     xyz, new = as_points("xyz", xyz), as_points("new", new)
     if not 0 <= keep <= len(new):
@@ -354,7 +355,7 @@ def thin_evenly(xyz: FloatArray, new: FloatArray, keep: int, *, spacing: float |
         spacing = reference_spacing(xyz)
     n = len(xyz)
     expected = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (n,))
-    inputs = cKDTree(xyz)
+    inputs = cKDTree(xyz) if tree is None else tree
     _, anchor = inputs.query(new, workers=workers)
     if normals is None:
         normals = fit_normals(xyz, rows=np.unique(anchor), tree=inputs, workers=workers)
@@ -470,12 +471,13 @@ def even_out(xyz: FloatArray, candidates: FloatArray, count: int, *, spacing: fl
     xyz = as_points("xyz", xyz)
     if len(xyz) <= _FIT_K:
         return project_to_surface(xyz, candidates[:count], spacing=spacing, spread=True, workers=workers)
-    normals = fit_normals(xyz, workers=workers)
+    inputs = cKDTree(xyz)  # one tree for the normals and both thinnings
+    normals = fit_normals(xyz, tree=inputs, workers=workers)
     projected = project_to_surface(xyz, candidates, spacing=spacing, spread=False, workers=workers)
     first = thin_evenly(xyz, projected, min(len(projected), round(_EVEN_FIRST * count)), spacing=spacing,
-                        normals=normals, workers=workers)
+                        normals=normals, tree=inputs, workers=workers)
     spread_out = project_to_surface(xyz, first, spacing=spacing, spread=True, workers=workers)
-    return thin_evenly(xyz, spread_out, count, spacing=spacing, normals=normals, workers=workers)
+    return thin_evenly(xyz, spread_out, count, spacing=spacing, normals=normals, tree=inputs, workers=workers)
 
 
 def _in_blocks(fn: Callable[[int], T], count: int, workers: int) -> list[T]:
