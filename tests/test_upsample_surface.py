@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tracemalloc
 import warnings
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -307,15 +308,21 @@ def test_spread_with_no_steps_too_few_inputs_or_no_new_points_changes_nothing():
     assert spread(xyz, np.empty((0, 3))).shape == (0, 3)
 
 
+@lru_cache(maxsize=2)
+def fandisk_case(method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """fandisk's 2 048 ``method`` inputs, its 8 192 ground-truth points and the default ×4
+    upsampling (shared by the tests that compare other modes against it)."""
+    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "fandisk.off")).mesh
+    xyz = synth.sample_input(mesh, 2048, method=method, seed=1)
+    return xyz, synth.poisson_disk(mesh, 8192, seed=0), upsample(xyz, target_count=8192, threads=2)
+
+
 @pytest.mark.skipif(not MESHES.is_dir(), reason="../shared/data/meshes/pugan-test not present")
 @pytest.mark.parametrize("method", ["poisson", "random"])
 def test_spread_punet_points_are_more_even_and_nearer_the_ground_truth(method):
-    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "fandisk.off")).mesh
-    xyz = synth.sample_input(mesh, 2048, method=method, seed=1)
-    even = upsample(xyz, target_count=8192, threads=2)
+    xyz, gt, even = fandisk_case(method)
     bunched = upsample(xyz, target_count=8192, threads=2, spread=False)
     np.testing.assert_array_equal(even[:2048], xyz)
-    gt = synth.poisson_disk(mesh, 8192, seed=0)
     assert metrics.nnd_cv(even) < 0.8 * metrics.nnd_cv(bunched)
     assert metrics.cd(even, gt) < metrics.cd(bunched, gt) and metrics.hd(even, gt) < metrics.hd(bunched, gt)
 
@@ -394,14 +401,11 @@ def test_thinning_removes_twins_first_without_a_warning():
 @pytest.mark.skipif(not MESHES.is_dir(), reason="../shared/data/meshes/pugan-test not present")
 @pytest.mark.parametrize("method", ["poisson", "random"])
 def test_even_punet_points_are_more_even_keep_the_inputs_and_the_reach(method):
-    mesh = synth.normalize_mesh(synth.load_mesh(MESHES / "fandisk.off")).mesh
-    xyz = synth.sample_input(mesh, 2048, method=method, seed=1)
-    spread_out = upsample(xyz, target_count=8192, threads=2)
+    xyz, gt, spread_out = fandisk_case(method)
     even = upsample(xyz, target_count=8192, threads=2, even=True)
     assert even.shape == (8192, 3)
     np.testing.assert_array_equal(even[:2048], xyz)
     assert metrics.nnd_cv(even) < 0.85 * metrics.nnd_cv(spread_out)
-    gt = synth.poisson_disk(mesh, 8192, seed=0)
     assert metrics.cd(even, gt) < metrics.cd(spread_out, gt)
     spacing = float(np.median(cKDTree(xyz).query(xyz, k=2)[0][:, 1]))
     assert cKDTree(xyz).query(even[2048:])[0].max() <= REACH * GAP * spacing * (1 + 1e-9)
